@@ -1,0 +1,318 @@
+"""The Q-Net proxy: sigmoid MLPs over index-space boxes, and its ``.npz`` file.
+
+A :class:`Proxy` stands in for a density grid.  It holds one or more
+:class:`Net` bricks; each is a one-hidden-layer sigmoid MLP acting on the
+normalised coordinate ``u = 2 (x_idx - lo) / (hi - lo) - 1`` of an axis-aligned
+box ``[lo, hi]`` in INDEX coordinates::
+
+    density(x) = y_shift + y_scale * (w2 . sigmoid(W1 u + b1) + b2)   inside [lo, hi]
+    density(x) = 0                                                     outside every box
+
+Optical depth along world rays is computed in closed form (see :mod:`.qnet`).
+
+File format (one ``.npz``, no pickle): ``qnet_format`` = "qnet-proxy",
+``qnet_format_version`` = 1, ``index_to_world`` (4,4), ``shape`` (3,),
+``brick_grid`` (3,) or (0,), per-net packed arrays ``hidden`` (n,),
+``W1`` (sum H, 3), ``b1`` / ``w2`` (sum H,), ``b2`` / ``y_scale`` / ``y_shift``
+(n,), ``lo`` / ``hi`` (n, 3), and ``meta_json`` (a JSON string).
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import __version__
+from .errors import QNetError
+from .volume import atomic_write
+
+FORMAT_MARKER = "qnet-proxy"
+FORMAT_VERSION = 1
+_ARRAY_KEYS = ("index_to_world", "shape", "brick_grid", "hidden", "W1", "b1", "w2",
+               "b2", "lo", "hi", "y_scale", "y_shift", "meta_json")
+
+# Rays x hidden units processed at once (bounds temporaries to ~ a few MB each).
+_CHUNK_ELEMENTS = 1 << 20
+
+
+class ProxyError(QNetError):
+    """A proxy file or proxy object that cannot be used."""
+
+
+def _sigmoid(z):
+    # 0.5 * (1 + tanh(z / 2)) never overflows, for any z.
+    return 0.5 + 0.5 * np.tanh(0.5 * z)
+
+
+@dataclass
+class Net:
+    """One sigmoid MLP over the index-space box ``[lo, hi]``."""
+
+    W1: np.ndarray
+    b1: np.ndarray
+    w2: np.ndarray
+    b2: float
+    lo: np.ndarray
+    hi: np.ndarray
+    y_scale: float = 1.0
+    y_shift: float = 0.0
+
+    def __post_init__(self):
+        self.W1 = np.ascontiguousarray(np.asarray(self.W1, dtype=np.float64))
+        if self.W1.ndim != 2 or self.W1.shape[1] != 3:
+            raise ProxyError(f"A net's W1 must have shape (H, 3), got {self.W1.shape}.")
+        h = self.W1.shape[0]
+        self.b1 = np.ascontiguousarray(np.asarray(self.b1, dtype=np.float64).reshape(-1))
+        self.w2 = np.ascontiguousarray(np.asarray(self.w2, dtype=np.float64).reshape(-1))
+        if self.b1.shape != (h,) or self.w2.shape != (h,):
+            raise ProxyError(f"A net with {h} hidden units needs b1 and w2 of shape ({h},), got {self.b1.shape} and {self.w2.shape}.")
+        self.b2 = float(self.b2)
+        self.lo = np.asarray(self.lo, dtype=np.float64).reshape(3).copy()
+        self.hi = np.asarray(self.hi, dtype=np.float64).reshape(3).copy()
+        self.y_scale = float(self.y_scale)
+        self.y_shift = float(self.y_shift)
+        if not (np.all(self.hi > self.lo) and np.all(np.isfinite(self.lo)) and np.all(np.isfinite(self.hi))):
+            raise ProxyError(f"A net's box must satisfy lo < hi on every axis, got lo={self.lo.tolist()} hi={self.hi.tolist()}.")
+        finite = [np.all(np.isfinite(a)) for a in (self.W1, self.b1, self.w2)]
+        if not all(finite) or not np.isfinite([self.b2, self.y_scale, self.y_shift]).all():
+            raise ProxyError("A net has NaN or infinite weights; retrain it (lower the learning rate).")
+
+    @property
+    def hidden(self) -> int:
+        return int(self.W1.shape[0])
+
+    def n_floats(self) -> int:
+        # W1 (3H) + b1 (H) + w2 (H) + b2 (1) + box (6) + y_scale, y_shift (2)
+        return 5 * self.hidden + 1 + 6 + 2
+
+    def to_unit(self, points_index):
+        """Index coordinates -> the net's normalised input u in [-1, 1]^3."""
+        return (np.asarray(points_index, dtype=np.float64) - self.lo) * (2.0 / (self.hi - self.lo)) - 1.0
+
+    def raw(self, u):
+        """The network output on normalised coordinates (no box mask): (N,3) -> (N,)."""
+        u = np.asarray(u, dtype=np.float64)
+        out = np.empty(u.shape[0])
+        step = max(1, _CHUNK_ELEMENTS // max(1, self.hidden))
+        for s in range(0, u.shape[0], step):
+            z = u[s:s + step] @ self.W1.T
+            z += self.b1
+            out[s:s + step] = _sigmoid(z) @ self.w2
+        out += self.b2
+        return self.y_shift + self.y_scale * out
+
+    def contains(self, points_index):
+        p = np.asarray(points_index, dtype=np.float64)
+        return np.all((p >= self.lo) & (p <= self.hi), axis=-1)
+
+
+@dataclass
+class Proxy:
+    """A Q-Net proxy of a volume: bricks of sigmoid MLPs in index space."""
+
+    index_to_world: np.ndarray
+    shape: tuple
+    nets: list
+    brick_grid: tuple | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        m = np.asarray(self.index_to_world, dtype=np.float64)
+        if m.shape != (4, 4) or not np.all(np.isfinite(m)) or not np.allclose(m[3], [0, 0, 0, 1]):
+            raise ProxyError("A proxy's index_to_world must be a finite affine 4x4 matrix with last row (0, 0, 0, 1).")
+        if abs(np.linalg.det(m[:3, :3])) < 1e-300:
+            raise ProxyError("A proxy's index_to_world is singular; give every axis a non-zero voxel size.")
+        self.index_to_world = m
+        self.shape = tuple(int(v) for v in self.shape)
+        if len(self.shape) != 3:
+            raise ProxyError(f"A proxy's shape must be (nx, ny, nz), got {self.shape}.")
+        self.nets = list(self.nets)
+        if not self.nets or not all(isinstance(n, Net) for n in self.nets):
+            raise ProxyError("A proxy needs at least one Net.")
+        if self.brick_grid is not None:
+            self.brick_grid = tuple(int(v) for v in self.brick_grid)
+            if len(self.brick_grid) != 3 or int(np.prod(self.brick_grid)) != len(self.nets):
+                raise ProxyError(f"brick_grid {self.brick_grid} does not match the {len(self.nets)} nets of the proxy.")
+        self.meta = dict(self.meta or {})
+        self._w2i = np.linalg.inv(m)
+
+    # ------------------------------------------------------------------ info
+    @property
+    def world_to_index(self):
+        return self._w2i
+
+    def bounds_index(self):
+        """The union box of all nets' boxes, in index coordinates."""
+        lo = np.min([n.lo for n in self.nets], axis=0)
+        hi = np.max([n.hi for n in self.nets], axis=0)
+        return lo, hi
+
+    def n_floats(self) -> int:
+        """Floats stored: sum over nets of 5H + 1 (weights) + 6 (box) + 2 (scales)."""
+        return int(sum(n.n_floats() for n in self.nets))
+
+    @property
+    def hidden(self):
+        return [n.hidden for n in self.nets]
+
+    # -------------------------------------------------------------- density
+    def density_index(self, points_index) -> np.ndarray:
+        """Density at index-space points (..., 3) -> (...); 0 outside every box.
+
+        A point on a face shared by two bricks takes the value of the first."""
+        p = np.asarray(points_index, dtype=np.float64)
+        if p.shape[-1] != 3:
+            raise ProxyError(f"Points must have a last axis of size 3, got shape {p.shape}.")
+        flat = p.reshape(-1, 3)
+        out = np.zeros(flat.shape[0])
+        todo = np.ones(flat.shape[0], dtype=bool)
+        for net in self.nets:
+            sel = np.flatnonzero(todo & net.contains(flat))
+            if sel.size:
+                out[sel] = net.raw(net.to_unit(flat[sel]))
+                todo[sel] = False
+        return out.reshape(p.shape[:-1])
+
+    def density(self, points_world) -> np.ndarray:
+        """Density at world-space points (..., 3) -> (...); 0 outside every box."""
+        p = np.asarray(points_world, dtype=np.float64)
+        if p.shape[-1] != 3:
+            raise ProxyError(f"Points must have a last axis of size 3, got shape {p.shape}.")
+        m = self._w2i
+        return self.density_index(p @ m[:3, :3].T + m[:3, 3])
+
+    # ------------------------------------------------------- closed forms
+    def optical_depth(self, origins, directions, density_multiplier=1.0, backend="numpy", device=None,
+                      dtype=None) -> np.ndarray:
+        """Optical depth tau = integral of density ds (world units) along
+        ``origins + t * directions`` for t >= 0, in closed form.
+
+        ``origins``/``directions``: (..., 3) world space, any direction length
+        (broadcast against each other).  Returns float64 (...).
+        ``backend="torch"`` runs the same math batched in torch (``device``
+        e.g. "cuda"; ``dtype`` torch.float32 or torch.float64, default float64).
+        """
+        if backend == "numpy":
+            from .qnet import proxy_optical_depth
+            return proxy_optical_depth(self, origins, directions, density_multiplier)
+        if backend == "torch":
+            from .qnet_torch import proxy_optical_depth_torch
+            return proxy_optical_depth_torch(self, origins, directions, density_multiplier,
+                                             device=device, dtype=dtype)
+        raise ProxyError(f"Unknown optical-depth backend {backend!r}; use 'numpy' or 'torch'.")
+
+    def total_mass(self) -> float:
+        """Exact integral of the density over all boxes, in world units (volume x density)."""
+        from .qnet import proxy_total_mass
+        return proxy_total_mass(self)
+
+    def cell_averages(self, shape=None) -> np.ndarray:
+        """Exact averages of the density over voxel cells [i-0.5, i+0.5]^3 of
+        a grid of ``shape`` (default: the source shape) in index coordinates."""
+        from .qnet import proxy_cell_averages
+        return proxy_cell_averages(self, self.shape if shape is None else shape)
+
+    # ------------------------------------------------------------------ I/O
+    def _arrays(self):
+        nets = self.nets
+        meta_json = json.dumps(self.meta, sort_keys=True, default=_json_default)
+        return {
+            "qnet_format": np.array(FORMAT_MARKER),
+            "qnet_format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+            "library_version": np.array(__version__),
+            "index_to_world": self.index_to_world,
+            "shape": np.array(self.shape, dtype=np.int64),
+            "brick_grid": np.array(self.brick_grid if self.brick_grid is not None else [], dtype=np.int64),
+            "hidden": np.array([n.hidden for n in nets], dtype=np.int64),
+            "W1": np.concatenate([n.W1 for n in nets], axis=0),
+            "b1": np.concatenate([n.b1 for n in nets]),
+            "w2": np.concatenate([n.w2 for n in nets]),
+            "b2": np.array([n.b2 for n in nets], dtype=np.float64),
+            "lo": np.array([n.lo for n in nets], dtype=np.float64).reshape(-1, 3),
+            "hi": np.array([n.hi for n in nets], dtype=np.float64).reshape(-1, 3),
+            "y_scale": np.array([n.y_scale for n in nets], dtype=np.float64),
+            "y_shift": np.array([n.y_shift for n in nets], dtype=np.float64),
+            "meta_json": np.array(meta_json),
+        }
+
+    def save(self, path):
+        """Write the proxy as one ``.npz`` (atomic: temp file + rename)."""
+        arrays = self._arrays()
+
+        def write(f):
+            np.savez(f, **arrays)
+        atomic_write(path, write)
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, **self._arrays())
+        return buf.getvalue()
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+_FIT_HINT = "fit a model first with `python -m qnet_addon fit`."
+
+
+def load_proxy(path) -> Proxy:
+    """Read a proxy ``.npz`` written by :meth:`Proxy.save`.
+
+    Raises :class:`ProxyError` (one sentence) for missing, corrupt, truncated or
+    foreign files."""
+    name = os.fspath(path) if not isinstance(path, (io.IOBase,)) else "<stream>"
+    if isinstance(path, (str, os.PathLike)) and not os.path.exists(name):
+        raise ProxyError(f"Proxy file {name!r} does not exist; {_FIT_HINT}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            files = set(z.files)
+            if "qnet_format" not in files:
+                raise ProxyError(f"{name!r} is not a Q-Net proxy file (missing 'qnet_format'); {_FIT_HINT}")
+            marker = str(z["qnet_format"][()])
+            if marker != FORMAT_MARKER:
+                raise ProxyError(f"{name!r} is not a Q-Net proxy file (qnet_format is {marker!r}); {_FIT_HINT}")
+            version = int(z["qnet_format_version"][()]) if "qnet_format_version" in files else -1
+            if version != FORMAT_VERSION:
+                raise ProxyError(f"{name!r} is a Q-Net proxy of format version {version}, but this library "
+                                 f"({__version__}) reads version {FORMAT_VERSION}; refit it with `python -m qnet_addon fit`.")
+            missing = [k for k in _ARRAY_KEYS if k not in files]
+            if missing:
+                raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (missing {', '.join(missing)}); {_FIT_HINT}")
+            a = {k: z[k] for k in _ARRAY_KEYS}
+        hidden = a["hidden"].astype(np.int64).reshape(-1)
+        n = hidden.size
+        total = int(hidden.sum())
+        ok = (n > 0 and np.all(hidden > 0) and a["W1"].shape == (total, 3) and a["b1"].shape == (total,)
+              and a["w2"].shape == (total,) and a["b2"].shape == (n,) and a["lo"].shape == (n, 3)
+              and a["hi"].shape == (n, 3) and a["y_scale"].shape == (n,) and a["y_shift"].shape == (n,)
+              and a["shape"].shape == (3,) and a["brick_grid"].shape in ((0,), (3,)))
+        if not ok:
+            raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (inconsistent array shapes); {_FIT_HINT}")
+        meta = json.loads(str(a["meta_json"][()]))
+        if not isinstance(meta, dict):
+            raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (metadata is not a JSON object); {_FIT_HINT}")
+        nets = []
+        offsets = np.concatenate([[0], np.cumsum(hidden)])
+        for i in range(n):
+            s, e = offsets[i], offsets[i + 1]
+            nets.append(Net(W1=a["W1"][s:e], b1=a["b1"][s:e], w2=a["w2"][s:e], b2=a["b2"][i],
+                            lo=a["lo"][i], hi=a["hi"][i], y_scale=a["y_scale"][i], y_shift=a["y_shift"][i]))
+        brick_grid = tuple(int(v) for v in a["brick_grid"]) if a["brick_grid"].size else None
+        return Proxy(index_to_world=a["index_to_world"], shape=tuple(int(v) for v in a["shape"]),
+                     nets=nets, brick_grid=brick_grid, meta=meta)
+    except ProxyError:
+        raise
+    except Exception as exc:  # BadZipFile, EOFError, ValueError (pickled object arrays), OSError, JSON ...
+        raise ProxyError(f"{name!r} is not a readable Q-Net proxy file ({type(exc).__name__}: {exc}); {_FIT_HINT}") from None

@@ -1,0 +1,173 @@
+"""Proxy container: density evaluation, n_floats, exact .npz round trip, clear errors."""
+import os
+import zipfile
+
+import numpy as np
+import pytest
+
+import qnet_addon
+from qnet_addon.errors import QNetError
+from qnet_addon.proxy import Net, Proxy, ProxyError, load_proxy
+from qnet_addon.volume import Volume
+
+
+def _net(rng, h, lo, hi, scale=1.0, shift=0.0):
+    return Net(W1=rng.normal(size=(h, 3)) * 3, b1=rng.normal(size=h), w2=rng.normal(size=h),
+               b2=float(rng.normal()), lo=lo, hi=hi, y_scale=scale, y_shift=shift)
+
+
+def _matrix():
+    m = np.eye(4)
+    m[:3, :3] = [[0.1, 0.02, 0.0], [0.0, 0.12, 0.01], [0.03, 0.0, 0.09]]
+    m[:3, 3] = [-1.0, 0.5, 2.0]
+    return m
+
+
+def _bricked(rng):
+    nets = []
+    for i in range(2):
+        for j in range(2):
+            for k in range(2):
+                lo = np.array([i, j, k]) * 4.0 - 0.5
+                nets.append(_net(rng, 5 + i + j + k, lo, lo + 4.0, scale=0.7, shift=0.1))
+    meta = {"source": "smoke/cache/fluid_data_0042.vdb", "frame": 42, "grid": "density",
+            "bounds": [[-0.5, -0.5, -0.5], [7.5, 7.5, 7.5]], "sizes": [8, 8, 8],
+            "training_error": {"rmse": 0.01, "mse": 1e-4, "max": 0.2}, "library_version": qnet_addon.__version__}
+    return Proxy(index_to_world=_matrix(), shape=(8, 8, 8), nets=nets, brick_grid=(2, 2, 2), meta=meta)
+
+
+def test_density_matches_the_formula_inside_and_is_zero_outside():
+    rng = np.random.default_rng(1)
+    net = _net(rng, 7, [-0.5, -0.5, -0.5], [9.5, 5.5, 3.5], scale=2.0, shift=-0.25)
+    p = Proxy(index_to_world=_matrix(), shape=(10, 6, 4), nets=[net])
+    x = rng.uniform(-0.5, [9.5, 5.5, 3.5], size=(50, 3))
+    u = 2 * (x - net.lo) / (net.hi - net.lo) - 1
+    want = -0.25 + 2.0 * (1 / (1 + np.exp(-(u @ net.W1.T + net.b1))) @ net.w2 + net.b2)
+    np.testing.assert_allclose(p.density_index(x), want, rtol=1e-13, atol=1e-13)
+    # world points map through index_to_world
+    xw = x @ p.index_to_world[:3, :3].T + p.index_to_world[:3, 3]
+    np.testing.assert_allclose(p.density(xw), want, rtol=1e-11, atol=1e-12)
+    # shapes (...,3) -> (...)
+    assert p.density_index(x.reshape(5, 10, 3)).shape == (5, 10)
+    outside = np.array([[-0.6, 1, 1], [1, 5.6, 1], [1, 1, 3.51], [100, 100, 100]])
+    assert np.all(p.density_index(outside) == 0)
+
+
+def test_bricked_density_picks_the_brick_containing_the_point():
+    rng = np.random.default_rng(2)
+    p = _bricked(rng)
+    x = rng.uniform(-0.5, 7.5, size=(200, 3))
+    got = p.density_index(x)
+    for n, (xi, g) in enumerate(zip(x, got)):
+        owners = [net for net in p.nets if net.contains(xi)]
+        assert len(owners) == 1
+        assert g == pytest.approx(owners[0].raw(owners[0].to_unit(xi[None]))[0], rel=1e-14, abs=1e-14)
+
+
+def test_n_floats_counts_weights_box_and_scales():
+    rng = np.random.default_rng(3)
+    p = _bricked(rng)
+    assert p.n_floats() == sum(5 * n.hidden + 1 + 6 + 2 for n in p.nets)
+    single = Proxy(np.eye(4), (4, 4, 4), [_net(rng, 128, [-0.5] * 3, [3.5] * 3)])
+    assert single.n_floats() == 5 * 128 + 9
+
+
+def test_save_load_round_trips_exactly(tmp_path):
+    rng = np.random.default_rng(4)
+    p = _bricked(rng)
+    path = tmp_path / "sub" / "proxy.npz"
+    p.save(path)
+    assert sorted(os.listdir(path.parent)) == ["proxy.npz"]  # no temp file left behind
+    q = load_proxy(path)
+    assert q.shape == p.shape and q.brick_grid == p.brick_grid and q.meta == p.meta
+    assert q.index_to_world.tobytes() == p.index_to_world.tobytes()
+    assert len(q.nets) == len(p.nets)
+    for a, b in zip(p.nets, q.nets):
+        for key in ("W1", "b1", "w2", "lo", "hi"):
+            assert getattr(a, key).dtype == getattr(b, key).dtype == np.float64
+            assert getattr(a, key).tobytes() == getattr(b, key).tobytes()
+        for key in ("b2", "y_scale", "y_shift"):
+            assert getattr(a, key) == getattr(b, key)
+    x = rng.uniform(-1, 8, size=(100, 3))
+    assert np.array_equal(p.density_index(x), q.density_index(x))
+    # and the file has no pickled objects
+    with np.load(path, allow_pickle=False) as z:
+        assert str(z["qnet_format"]) == "qnet-proxy"
+        assert int(z["qnet_format_version"]) == 1
+        assert str(z["library_version"]) == qnet_addon.__version__
+
+
+def test_single_net_round_trip_keeps_brick_grid_none(tmp_path):
+    rng = np.random.default_rng(5)
+    p = Proxy(_matrix(), (3, 4, 5), [_net(rng, 3, [-0.5] * 3, [2.5, 3.5, 4.5])], meta={"frame": 1})
+    p.save(tmp_path / "p.npz")
+    q = load_proxy(tmp_path / "p.npz")
+    assert q.brick_grid is None and q.meta == {"frame": 1}
+
+
+def test_meta_with_numpy_values_is_saved_as_json(tmp_path):
+    rng = np.random.default_rng(6)
+    p = Proxy(np.eye(4), (2, 2, 2), [_net(rng, 2, [-0.5] * 3, [1.5] * 3)],
+              meta={"rmse": np.float32(0.5), "sizes": np.array([2, 2, 2])})
+    p.save(tmp_path / "p.npz")
+    assert load_proxy(tmp_path / "p.npz").meta == {"rmse": 0.5, "sizes": [2, 2, 2]}
+
+
+def test_a_volume_npz_is_not_a_proxy(tmp_path):
+    v = Volume(np.ones((2, 2, 2), np.float32), np.eye(4))
+    v.save(tmp_path / "vol.npz")
+    with pytest.raises(ProxyError, match=r"is not a Q-Net proxy file \(missing 'qnet_format'\); fit a model first with `python -m qnet_addon fit`"):
+        load_proxy(tmp_path / "vol.npz")
+
+
+def test_random_bytes_truncated_and_missing_files_give_proxy_error(tmp_path):
+    rng = np.random.default_rng(7)
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(rng.integers(0, 256, 4000, dtype=np.uint8).tobytes())
+    with pytest.raises(ProxyError):
+        load_proxy(junk)
+    good = tmp_path / "good.npz"
+    _bricked(rng).save(good)
+    data = good.read_bytes()
+    for cut in (10, len(data) // 2, len(data) - 30):
+        bad = tmp_path / f"cut{cut}.npz"
+        bad.write_bytes(data[:cut])
+        with pytest.raises(ProxyError) as e:
+            load_proxy(bad)
+        assert isinstance(e.value, QNetError) and "\n" not in str(e.value)
+    with pytest.raises(ProxyError, match="does not exist"):
+        load_proxy(tmp_path / "nope.npz")
+
+
+def test_foreign_marker_wrong_version_and_damaged_arrays(tmp_path):
+    rng = np.random.default_rng(8)
+    arrays = _bricked(rng)._arrays()
+    cases = {
+        "marker": dict(arrays, qnet_format=np.array("something-else")),
+        "version": dict(arrays, qnet_format_version=np.array(99)),
+        "missing": {k: v for k, v in arrays.items() if k != "W1"},
+        "shapes": dict(arrays, W1=arrays["W1"][:-1]),
+        "nan": dict(arrays, w2=np.full_like(arrays["w2"], np.nan)),
+        "meta": dict(arrays, meta_json=np.array("{not json")),
+    }
+    for name, arr in cases.items():
+        path = tmp_path / f"{name}.npz"
+        np.savez(path, **arr)
+        with pytest.raises(ProxyError):
+            load_proxy(path)
+    # a pickled object array is refused, not executed
+    path = tmp_path / "pickle.npz"
+    np.savez(path, **dict(arrays, meta_json=np.array([{"a": 1}], dtype=object)))
+    with pytest.raises(ProxyError):
+        load_proxy(path)
+    assert zipfile.is_zipfile(path)
+
+
+def test_invalid_nets_are_refused():
+    with pytest.raises(ProxyError):
+        Net(W1=np.zeros((3, 2)), b1=np.zeros(3), w2=np.zeros(3), b2=0, lo=[0] * 3, hi=[1] * 3)
+    with pytest.raises(ProxyError):
+        Net(W1=np.zeros((3, 3)), b1=np.zeros(3), w2=np.zeros(3), b2=0, lo=[0] * 3, hi=[1, 0, 1])
+    rng = np.random.default_rng(9)
+    with pytest.raises(ProxyError):
+        Proxy(np.eye(4), (2, 2, 2), [_net(rng, 2, [0] * 3, [1] * 3)], brick_grid=(2, 1, 1))
