@@ -1,0 +1,472 @@
+"""Exact optical depth through a voxel grid: the reference every proxy is measured against.
+
+Two interpretations of the grid, both integrated exactly along each ray:
+
+``nearest``
+    Voxels are piecewise constant (the dissertation's reference, §3.3).  An
+    Amanatides-Woo traversal visits every voxel the ray crosses and sums
+    ``density * segment length``.
+
+``trilinear``
+    The trilinearly interpolated field (what Blender's renderer samples).  Cells
+    of that field lie between voxel centres; inside a cell the field along a ray
+    is a cubic polynomial in t, so two-point Gauss-Legendre quadrature per cell
+    segment is exact.
+
+Conventions shared by the whole library:
+
+* index coordinates put voxel (i, j, k)'s centre at (i, j, k);
+* outside the stored array the density is 0 (the VDB background);
+* rays are world-space ``origin + t * direction`` (any direction length) and are
+  integrated over ``t >= 0`` (optionally clipped further by ``t_min``/``t_max``);
+* tau is in world units: ``tau = integral of density * |direction| dt``.
+
+Policy for bad voxels: NaN or infinite voxels raise :class:`VolumeError`;
+negative voxels are integrated as given (tau is linear in the density), so the
+caller decides whether to clamp them.
+
+Rays that miss the grid's bounds are removed by a vectorised slab test before
+any traversal and cost nothing more.  The traversal runs in a compiled kernel
+when numba is available (``backend="numba"``) and in a vectorised NumPy
+lock-step loop otherwise (``backend="numpy"``); both implement the same
+algorithm on the same per-ray setup and are tested against the same
+brute-force integrals.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import QNetError, VolumeError
+
+INTERPOLATIONS = ("nearest", "trilinear")
+
+# Two-point Gauss-Legendre nodes on [0, 1]: exact for cubics.
+_G0 = 0.5 - 0.5 / np.sqrt(3.0)
+_G1 = 0.5 + 0.5 / np.sqrt(3.0)
+
+try:  # pragma: no cover - exercised through both backends in the tests
+    import numba as _numba
+except Exception:  # ImportError, or a numba that does not match this numpy
+    _numba = None
+
+
+def available_backends():
+    return ("numba", "numpy") if _numba is not None else ("numpy",)
+
+
+def default_backend():
+    return available_backends()[0]
+
+
+# --------------------------------------------------------------------------
+# Per-ray setup (shared by both backends)
+# --------------------------------------------------------------------------
+
+def _as_rays(origins, directions):
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    if o.shape[-1:] != (3,) or d.shape[-1:] != (3,):
+        raise QNetError(f"Ray origins and directions must have a last axis of length 3, got {o.shape} and {d.shape}.")
+    o, d = np.broadcast_arrays(o, d)
+    shape = o.shape[:-1]
+    o = o.reshape(-1, 3)
+    d = d.reshape(-1, 3)
+    if not (np.all(np.isfinite(o)) and np.all(np.isfinite(d))):
+        raise QNetError("Some ray origins or directions are NaN or infinite; pass finite rays.")
+    return o, d, shape
+
+
+def clip_to_box(o, d, lo, hi, t_min=None, t_max=None):
+    """Slab test of rays ``o + t d`` (index space) against the box [lo, hi].
+
+    Returns ``(t0, t1)``, with ``t1 <= t0`` for rays that miss.  Exact for
+    direction components of +-0 (the ray is inside the slab or misses it) and
+    robust for tiny ones such as 1e-30.  ``t`` is clipped to ``t >= 0``.
+    """
+    n = o.shape[0]
+    t0 = np.zeros(n) if t_min is None else np.maximum(np.broadcast_to(np.asarray(t_min, np.float64).reshape(-1), (n,)), 0.0)
+    t1 = np.full(n, np.inf) if t_max is None else np.broadcast_to(np.asarray(t_max, np.float64).reshape(-1), (n,)).copy()
+    t0 = t0.copy()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for a in range(3):
+            da = d[:, a]
+            oa = o[:, a]
+            moving = da != 0.0
+            inv = np.where(moving, 1.0 / np.where(moving, da, 1.0), 0.0)
+            ta = (lo[a] - oa) * inv
+            tb = (hi[a] - oa) * inv
+            near = np.where(moving, np.minimum(ta, tb), -np.inf)
+            far = np.where(moving, np.maximum(ta, tb), np.inf)
+            # A ray parallel to the slab is inside it or misses it entirely.
+            outside = ~moving & ((oa < lo[a]) | (oa > hi[a]))
+            far = np.where(outside, -np.inf, far)
+            t0 = np.maximum(t0, near)
+            t1 = np.minimum(t1, far)
+    return t0, t1
+
+
+def _start_cells(p0, d, cell_lo, cell_hi):
+    """Cell index containing the first stretch of each ray.
+
+    ``p0`` is the entry point in cell coordinates (cell c spans [c, c+1)).  On
+    a cell face the cell ahead of the ray is chosen: floor for d >= 0 and
+    ceil - 1 for d < 0.  Clamped into range so that rounding at the box faces
+    can never index outside the array.
+    """
+    fl = np.floor(p0)
+    cell = np.where(d < 0.0, np.ceil(p0) - 1.0, fl)
+    cell = np.clip(cell, cell_lo, cell_hi)
+    return cell.astype(np.int64)
+
+
+# --------------------------------------------------------------------------
+# NumPy lock-step kernels (the fallback when numba is missing)
+# --------------------------------------------------------------------------
+
+def _np_next_crossings(cell, p0, d, inv, origin_shift):
+    """t (from the entry point) at which each ray leaves its current cell along each axis."""
+    with np.errstate(invalid="ignore"):
+        bound = cell + origin_shift + (d > 0)
+        t = (bound - p0) * inv
+    return np.where(d != 0.0, t, np.inf)
+
+
+def _np_nearest(grid, p0, d, length, cell):
+    n = np.array(grid.shape)
+    flat = grid.reshape(-1)
+    strides = np.array([grid.shape[1] * grid.shape[2], grid.shape[2], 1])
+    with np.errstate(divide="ignore"):
+        inv = np.where(d != 0.0, 1.0 / np.where(d != 0.0, d, 1.0), 0.0)
+    step = np.sign(d).astype(np.int64)
+    acc = np.zeros(p0.shape[0])
+    steps = np.zeros(p0.shape[0], dtype=np.int64)
+    idx = np.arange(p0.shape[0])
+    t = np.zeros(p0.shape[0])
+    cell = cell.copy()
+    tnext = _np_next_crossings(cell, p0, d, inv, 0.0)
+    while idx.size:
+        a = np.argmin(tnext, axis=1)
+        rows = np.arange(idx.size)
+        tn = tnext[rows, a]
+        end = np.minimum(tn, length)
+        seg = np.maximum(end - t, 0.0)
+        acc[idx] += flat[cell @ strides] * seg
+        steps[idx] += 1
+        t = end
+        cell[rows, a] += step[rows, a]
+        ca = cell[rows, a]
+        alive = (end < length) & (ca >= 0) & (ca < n[a])
+        tnext[rows, a] = (cell[rows, a] + (d[rows, a] > 0) - p0[rows, a]) * inv[rows, a]
+        if not alive.all():
+            idx, p0, d, length, cell, inv, step, t, tnext = (
+                x[alive] for x in (idx, p0, d, length, cell, inv, step, t, tnext))
+    return acc, steps
+
+
+def _np_trilinear(grid, p0, d, length, cell):
+    # Pad with one layer of zeros so that every cell corner in [-1, n] is stored.
+    padded = np.pad(grid.astype(np.float64, copy=False), 1)
+    flat = padded.reshape(-1)
+    n = np.array(grid.shape)
+    sx, sy = padded.shape[1] * padded.shape[2], padded.shape[2]
+    strides = np.array([sx, sy, 1])
+    corner_offsets = np.array([a * sx + b * sy + c for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    with np.errstate(divide="ignore"):
+        inv = np.where(d != 0.0, 1.0 / np.where(d != 0.0, d, 1.0), 0.0)
+    step = np.sign(d).astype(np.int64)
+    acc = np.zeros(p0.shape[0])
+    steps = np.zeros(p0.shape[0], dtype=np.int64)
+    idx = np.arange(p0.shape[0])
+    t = np.zeros(p0.shape[0])
+    cell = cell.copy()
+    tnext = _np_next_crossings(cell, p0, d, inv, 0.0)
+    while idx.size:
+        a = np.argmin(tnext, axis=1)
+        rows = np.arange(idx.size)
+        tn = tnext[rows, a]
+        end = np.minimum(tn, length)
+        seg = np.maximum(end - t, 0.0)
+        base = (cell + 1) @ strides
+        c = flat[base[:, None] + corner_offsets]  # (m, 8) corners, x-major
+        total = np.zeros(idx.size)
+        for g in (_G0, _G1):
+            tg = t + g * seg
+            f = p0 + tg[:, None] * d - cell  # local coordinates in [0, 1]
+            f = np.clip(f, 0.0, 1.0)
+            fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+            c00 = c[:, 0] * (1 - fz) + c[:, 1] * fz
+            c01 = c[:, 2] * (1 - fz) + c[:, 3] * fz
+            c10 = c[:, 4] * (1 - fz) + c[:, 5] * fz
+            c11 = c[:, 6] * (1 - fz) + c[:, 7] * fz
+            total += (c00 * (1 - fy) + c01 * fy) * (1 - fx) + (c10 * (1 - fy) + c11 * fy) * fx
+        acc[idx] += 0.5 * seg * total
+        steps[idx] += 1
+        t = end
+        cell[rows, a] += step[rows, a]
+        ca = cell[rows, a]
+        alive = (end < length) & (ca >= -1) & (ca < n[a])
+        tnext[rows, a] = (cell[rows, a] + (d[rows, a] > 0) - p0[rows, a]) * inv[rows, a]
+        if not alive.all():
+            idx, p0, d, length, cell, inv, step, t, tnext = (
+                x[alive] for x in (idx, p0, d, length, cell, inv, step, t, tnext))
+    return acc, steps
+
+
+# --------------------------------------------------------------------------
+# numba kernels (same algorithm, one ray at a time, rays in parallel)
+# --------------------------------------------------------------------------
+
+def _make_numba_kernels():
+    """Compile the kernels (cached on disk by numba)."""
+    njit = _numba.njit
+    prange = _numba.prange
+
+    @njit(cache=True, inline="always")
+    def _next_t(c, p, dd, inv):
+        if dd > 0.0:
+            return (c + 1.0 - p) * inv
+        if dd < 0.0:
+            return (c - p) * inv
+        return np.inf
+
+    @njit(parallel=True, cache=True, fastmath=False)
+    def nearest(grid, p0, d, length, cell, acc, steps):
+        nx, ny, nz = grid.shape
+        for r in prange(p0.shape[0]):
+            px, py, pz = p0[r, 0], p0[r, 1], p0[r, 2]
+            dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
+            ix, iy, iz = cell[r, 0], cell[r, 1], cell[r, 2]
+            invx = 1.0 / dx if dx != 0.0 else 0.0
+            invy = 1.0 / dy if dy != 0.0 else 0.0
+            invz = 1.0 / dz if dz != 0.0 else 0.0
+            sx = 1 if dx > 0.0 else -1
+            sy = 1 if dy > 0.0 else -1
+            sz = 1 if dz > 0.0 else -1
+            tx = _next_t(ix, px, dx, invx)
+            ty = _next_t(iy, py, dy, invy)
+            tz = _next_t(iz, pz, dz, invz)
+            L = length[r]
+            t = 0.0
+            s = 0.0
+            n = 0
+            while True:
+                if tx <= ty and tx <= tz:
+                    tn = tx
+                    axis = 0
+                elif ty <= tz:
+                    tn = ty
+                    axis = 1
+                else:
+                    tn = tz
+                    axis = 2
+                end = tn if tn < L else L
+                seg = end - t
+                if seg > 0.0:
+                    s += grid[ix, iy, iz] * seg
+                n += 1
+                t = end
+                if end >= L:
+                    break
+                if axis == 0:
+                    ix += sx
+                    if ix < 0 or ix >= nx:
+                        break
+                    tx = _next_t(ix, px, dx, invx)
+                elif axis == 1:
+                    iy += sy
+                    if iy < 0 or iy >= ny:
+                        break
+                    ty = _next_t(iy, py, dy, invy)
+                else:
+                    iz += sz
+                    if iz < 0 or iz >= nz:
+                        break
+                    tz = _next_t(iz, pz, dz, invz)
+            acc[r] = s
+            steps[r] = n
+
+    @njit(cache=True, inline="always")
+    def _corner(grid, i, j, k):
+        nx, ny, nz = grid.shape
+        if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
+            return 0.0
+        return grid[i, j, k]
+
+    @njit(cache=True, inline="always")
+    def _clip01(v):
+        return 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+
+    @njit(parallel=True, cache=True, fastmath=False)
+    def trilinear(grid, p0, d, length, cell, acc, steps):
+        nx, ny, nz = grid.shape
+        g0 = 0.5 - 0.5 / np.sqrt(3.0)
+        g1 = 0.5 + 0.5 / np.sqrt(3.0)
+        for r in prange(p0.shape[0]):
+            px, py, pz = p0[r, 0], p0[r, 1], p0[r, 2]
+            dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
+            ix, iy, iz = cell[r, 0], cell[r, 1], cell[r, 2]
+            invx = 1.0 / dx if dx != 0.0 else 0.0
+            invy = 1.0 / dy if dy != 0.0 else 0.0
+            invz = 1.0 / dz if dz != 0.0 else 0.0
+            sx = 1 if dx > 0.0 else -1
+            sy = 1 if dy > 0.0 else -1
+            sz = 1 if dz > 0.0 else -1
+            tx = _next_t(ix, px, dx, invx)
+            ty = _next_t(iy, py, dy, invy)
+            tz = _next_t(iz, pz, dz, invz)
+            L = length[r]
+            t = 0.0
+            s = 0.0
+            n = 0
+            while True:
+                if tx <= ty and tx <= tz:
+                    tn = tx
+                    axis = 0
+                elif ty <= tz:
+                    tn = ty
+                    axis = 1
+                else:
+                    tn = tz
+                    axis = 2
+                end = tn if tn < L else L
+                seg = end - t
+                if seg > 0.0:
+                    c000 = _corner(grid, ix, iy, iz)
+                    c001 = _corner(grid, ix, iy, iz + 1)
+                    c010 = _corner(grid, ix, iy + 1, iz)
+                    c011 = _corner(grid, ix, iy + 1, iz + 1)
+                    c100 = _corner(grid, ix + 1, iy, iz)
+                    c101 = _corner(grid, ix + 1, iy, iz + 1)
+                    c110 = _corner(grid, ix + 1, iy + 1, iz)
+                    c111 = _corner(grid, ix + 1, iy + 1, iz + 1)
+                    tot = 0.0
+                    for gi in range(2):
+                        tg = t + (g0 if gi == 0 else g1) * seg
+                        fx = _clip01(px + tg * dx - ix)
+                        fy = _clip01(py + tg * dy - iy)
+                        fz = _clip01(pz + tg * dz - iz)
+                        a00 = c000 + (c001 - c000) * fz
+                        a01 = c010 + (c011 - c010) * fz
+                        a10 = c100 + (c101 - c100) * fz
+                        a11 = c110 + (c111 - c110) * fz
+                        b0 = a00 + (a01 - a00) * fy
+                        b1 = a10 + (a11 - a10) * fy
+                        tot += b0 + (b1 - b0) * fx
+                    s += 0.5 * seg * tot
+                n += 1
+                t = end
+                if end >= L:
+                    break
+                if axis == 0:
+                    ix += sx
+                    if ix < -1 or ix >= nx:
+                        break
+                    tx = _next_t(ix, px, dx, invx)
+                elif axis == 1:
+                    iy += sy
+                    if iy < -1 or iy >= ny:
+                        break
+                    ty = _next_t(iy, py, dy, invy)
+                else:
+                    iz += sz
+                    if iz < -1 or iz >= nz:
+                        break
+                    tz = _next_t(iz, pz, dz, invz)
+            acc[r] = s
+            steps[r] = n
+
+    return {"nearest": nearest, "trilinear": trilinear}
+
+
+_NUMBA_KERNELS = None
+
+
+def _numba_kernel(interpolation):
+    global _NUMBA_KERNELS
+    if _NUMBA_KERNELS is None:
+        _NUMBA_KERNELS = _make_numba_kernels()
+    return _NUMBA_KERNELS[interpolation]
+
+
+# --------------------------------------------------------------------------
+# Public entry point
+# --------------------------------------------------------------------------
+
+def march(volume, origins, directions, interpolation="nearest", density_multiplier=1.0,
+          t_min=None, t_max=None, backend=None, return_steps=False):
+    """Exact optical depth along each ray through ``volume``.
+
+    Parameters
+    ----------
+    volume : Volume
+    origins, directions : array_like (..., 3)
+        World-space rays ``origin + t * direction``; any direction length.
+    interpolation : "nearest" | "trilinear"
+    density_multiplier : float
+        tau is computed for ``grid value * density_multiplier``.
+    t_min, t_max : array_like (...) or None
+        Optional clip range of the ray parameter (e.g. camera clipping);
+        the integral is always over ``t >= 0``.
+    backend : "numba" | "numpy" | None
+    return_steps : bool
+        Also return the number of cells each ray visited (for benchmarks).
+
+    Returns
+    -------
+    tau : ndarray (...) float64, in world units.
+    """
+    if interpolation not in INTERPOLATIONS:
+        raise QNetError(f"Unknown interpolation {interpolation!r}; use 'nearest' or 'trilinear'.")
+    backend = backend or default_backend()
+    if backend not in available_backends():
+        raise QNetError(f"DDA backend {backend!r} is not available here; use one of {available_backends()}.")
+    grid = np.asarray(volume.density)
+    if grid.dtype not in (np.float32, np.float64):
+        grid = grid.astype(np.float32)
+    if not np.all(np.isfinite(grid)):
+        bad = int(np.count_nonzero(~np.isfinite(grid)))
+        raise VolumeError(f"The density grid has {bad} NaN or infinite voxels; re-bake the simulation or clean the grid before rendering.")
+    o_w, d_w, shape = _as_rays(origins, directions)
+    tau = np.zeros(o_w.shape[0])
+    steps = np.zeros(o_w.shape[0], dtype=np.int64)
+    if grid.size == 0 or o_w.shape[0] == 0:
+        return (tau.reshape(shape), steps.reshape(shape)) if return_steps else tau.reshape(shape)
+
+    w2i = np.linalg.inv(volume.index_to_world)
+    o = o_w @ w2i[:3, :3].T + w2i[:3, 3]
+    d = d_w @ w2i[:3, :3].T
+    n = np.array(grid.shape, dtype=np.float64)
+    if interpolation == "nearest":
+        # Cell c of the piecewise-constant field spans [c - 1/2, c + 1/2).
+        shift = 0.5
+        lo, hi = np.zeros(3), n
+        cell_lo = 0
+    else:
+        # Cell c of the trilinear field spans [c, c + 1); the field is zero
+        # beyond the ring of cells that touch the array, [-1, n].
+        shift = 0.0
+        lo, hi = np.full(3, -1.0), n
+        cell_lo = -1
+    o = o + shift
+    t0, t1 = clip_to_box(o, d, lo, hi, t_min, t_max)
+    # A zero direction is a zero-length ray: tau = 0.
+    hit = np.flatnonzero((t1 > t0) & np.any(d != 0.0, axis=1))
+    if hit.size:
+        dh = d[hit]
+        th = t0[hit]
+        p0 = o[hit] + th[:, None] * dh  # entry point: t is measured from here on
+        length = t1[hit] - th
+        cell = _start_cells(p0, dh, cell_lo, n - 1)
+        acc = np.zeros(hit.size)
+        st = np.zeros(hit.size, dtype=np.int64)
+        if backend == "numba":
+            _numba_kernel(interpolation)(grid, np.ascontiguousarray(p0), np.ascontiguousarray(dh),
+                                         np.ascontiguousarray(length), np.ascontiguousarray(cell), acc, st)
+        elif interpolation == "nearest":
+            acc, st = _np_nearest(grid, p0, dh, length, cell)
+        else:
+            acc, st = _np_trilinear(grid, p0, dh, length, cell)
+        tau[hit] = acc * np.linalg.norm(d_w[hit], axis=1) * float(density_multiplier)
+        steps[hit] = st
+    tau = tau.reshape(shape)
+    return (tau, steps.reshape(shape)) if return_steps else tau
