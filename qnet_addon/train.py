@@ -1,0 +1,763 @@
+"""Fit a neural density proxy (one sigmoid MLP, or a grid of small ones) to a Volume.
+
+The proxy approximates the voxel values at the voxel centres of the volume's
+tight bounds.  Each net is ``f(u) = w2 . sigmoid(W1 u + b1) + b2`` on the
+normalised coordinates ``u = 2 (x_idx - lo) / (hi - lo) - 1`` of its box, and
+the density is ``y_shift + y_scale * f(u)``: both normalisations live inside
+the proxy, so the fitted proxy speaks the volume's original units (the
+dissertation's section 3.2.3 rescaling bug cannot happen).
+
+Training (all full-batch, all bricks of a bricked proxy batched together):
+
+* ``"vp-lm"``    variable projection + Levenberg-Marquardt: the linear output
+  layer (w2, b2) is solved exactly by ridge-regularised weighted least squares
+  after every step, and LM steps move only (W1, b1) with the Jacobian taken at
+  the projected output layer;
+* ``"lm"``       plain Levenberg-Marquardt on all parameters;
+* ``"vp-lbfgs"`` variable projection + L-BFGS (torch.optim.LBFGS, strong Wolfe
+  line search) on (W1, b1); by the envelope theorem the gradient of the
+  projected loss is the partial gradient at the solved output layer;
+* ``"lbfgs"``    L-BFGS on all parameters;
+* ``"adam"``     Adam on all parameters (the baseline).
+
+``method=None`` picks the measured winner (see ``bench/bench_fit.py``):
+``DEFAULT_METHOD`` for small nets, ``DEFAULT_METHOD_LARGE`` when a net has more
+than ``LM_MAX_NEURONS`` neurons (an LM step costs O(samples x params^2)).
+
+Samples: every voxel of the brick when it fits the sample budget, otherwise
+all voxels of the dilated non-zero mask ("near": the occupied voxels and their
+edges) plus a random subset of the empty rest ("far"), each stratum weighted by
+population / samples so the weighted loss estimates the full-grid MSE.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .errors import QNetError
+
+METHODS = ("vp-lm", "lm", "vp-lbfgs", "lbfgs", "adam")
+DEFAULT_METHOD = "vp-lm"
+DEFAULT_METHOD_LARGE = "vp-lbfgs"
+LM_MAX_NEURONS = 128
+DEFAULT_NEURONS_SINGLE = 256
+DEFAULT_NEURONS_BRICK = 24
+DEFAULT_MAX_SAMPLES = 65536
+DILATION = 2
+PROGRESS_INTERVAL = 0.1
+# Auto-search ladders (see _auto_fit).
+AUTO_NEURONS = (4, 8, 16, 32, 64, 128, 256, 512)
+AUTO_BRICKS = ((1, 1, 1), (2, 2, 2), (3, 3, 3), (4, 4, 4), (6, 6, 6))
+
+
+class FitCancelled(QNetError):
+    """The fit was cancelled by the caller."""
+
+
+class FitError(QNetError):
+    """A volume or a setting that cannot be fitted."""
+
+
+def _import_torch():
+    try:
+        import torch
+    except ImportError:
+        raise FitError("Fitting needs PyTorch; install it with `pip install torch==2.13.0` "
+                       "(into Blender's Python or the worker environment) and try again.") from None
+    return torch
+
+
+# --------------------------------------------------------------------- clock
+class _Clock:
+    """Deadline, cancellation and throttled progress reports."""
+
+    def __init__(self, seconds, progress, cancel, start=None):
+        self.start = time.perf_counter() if start is None else start
+        self.deadline = self.start + float(seconds)
+        self.progress = progress
+        self.cancel = cancel
+        self.last = -1e9
+        self.stage = "prepare"
+        self.iteration = 0
+        self.loss = float("nan")
+        self.rmse = float("nan")
+
+    def elapsed(self):
+        return time.perf_counter() - self.start
+
+    def left(self):
+        return self.deadline - time.perf_counter()
+
+    def cancelled(self):
+        c = self.cancel
+        if c is None:
+            return False
+        if hasattr(c, "is_set"):
+            return bool(c.is_set())
+        return bool(c())
+
+    def tick(self, force=False):
+        """Raise FitCancelled if asked to; report progress every PROGRESS_INTERVAL s."""
+        if self.cancelled():
+            raise FitCancelled("The fit was cancelled; nothing was saved.")
+        now = time.perf_counter()
+        if self.progress is not None and (force or now - self.last >= PROGRESS_INTERVAL):
+            self.last = now
+            self.progress(dict(iteration=int(self.iteration), loss=float(self.loss), rmse=float(self.rmse),
+                               elapsed=now - self.start, eta=max(0.0, self.deadline - now), stage=self.stage))
+
+
+# ------------------------------------------------------------------ bricking
+def _normalise_bricks(bricks, shape):
+    if bricks is None:
+        return (1, 1, 1)
+    if isinstance(bricks, (int, np.integer)):
+        bricks = (int(bricks),) * 3
+    try:
+        b = tuple(int(v) for v in bricks)
+    except (TypeError, ValueError):
+        raise FitError(f"bricks must be None, an int, 'auto' or three ints, got {bricks!r}.") from None
+    if len(b) != 3 or min(b) < 1:
+        raise FitError(f"bricks must be three positive ints, got {bricks!r}.")
+    return tuple(min(v, n) for v, n in zip(b, shape))
+
+
+def _edges(n, b):
+    """Integer voxel boundaries splitting n voxels into b near-equal runs."""
+    return [int(round(v)) for v in np.linspace(0, n, b + 1)]
+
+
+def _dilate(mask, r):
+    """Binary dilation by a (2r+1)^3 cube, numpy only (no scipy in Blender)."""
+    out = mask.copy()
+    for axis in range(3):
+        acc = out.copy()
+        for s in range(1, r + 1):
+            sl_a = [slice(None)] * 3
+            sl_b = [slice(None)] * 3
+            sl_a[axis] = slice(s, None)
+            sl_b[axis] = slice(None, -s)
+            acc[tuple(sl_a)] |= out[tuple(sl_b)]
+            acc[tuple(sl_b)] |= out[tuple(sl_a)]
+        out = acc
+    return out
+
+
+class _Problem:
+    """Tight-bounds data, brick partition and (weighted) training samples."""
+
+    def __init__(self, volume, bricks, max_samples, rng):
+        d = np.asarray(volume.density)
+        if d.size == 0:
+            raise FitError("The volume is empty (a zero-size grid); bake or load a frame with smoke before fitting.")
+        if not np.all(np.isfinite(d)):
+            bad = int(np.count_nonzero(~np.isfinite(d)))
+            raise FitError(f"The density grid has {bad} NaN or infinite voxels; clean the grid "
+                           "(e.g. numpy.nan_to_num) or re-bake the simulation before fitting.")
+        mask = d != 0
+        if not mask.any():
+            raise FitError("The density grid is all zero; there is nothing to fit (pick a frame with smoke).")
+        self.source_shape = tuple(int(v) for v in d.shape)
+        lo, hi = [], []
+        for axis in range(3):
+            other = tuple(a for a in range(3) if a != axis)
+            nz = np.flatnonzero(mask.any(axis=other))
+            lo.append(int(nz[0]))
+            hi.append(int(nz[-1]) + 1)
+        self.offset = np.array(lo)
+        t = np.ascontiguousarray(d[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], dtype=np.float64)
+        self.tight = t
+        self.shape = t.shape
+        self.n_total = int(t.size)
+        self.y_scale = float(np.max(np.abs(t)))
+        self.y_shift = 0.0
+        tmask = t != 0
+        near = _dilate(tmask, DILATION)
+        self.grid = _normalise_bricks(bricks, self.shape)
+        e = [_edges(n, b) for n, b in zip(self.shape, self.grid)]
+        self.bricks = []   # dicts for the non-empty bricks
+        self.empty = 0
+        sizes = []
+        for bi in range(self.grid[0]):
+            for bj in range(self.grid[1]):
+                for bk in range(self.grid[2]):
+                    sl = (slice(e[0][bi], e[0][bi + 1]), slice(e[1][bj], e[1][bj + 1]), slice(e[2][bk], e[2][bk + 1]))
+                    if not tmask[sl].any():
+                        self.empty += 1
+                        continue
+                    start = np.array([s.start for s in sl])
+                    stop = np.array([s.stop for s in sl])
+                    self.bricks.append(dict(index=(bi, bj, bk), sl=sl,
+                                            lo=self.offset + start - 0.5, hi=self.offset + stop - 0.5))
+                    sizes.append(int(np.prod(stop - start)))
+        total_nonempty = sum(sizes)
+        budget = max(int(max_samples), 64 * len(self.bricks))
+        for b, n_b in zip(self.bricks, sizes):
+            sl = b["sl"]
+            vals = t[sl] / self.y_scale
+            idx = np.indices(vals.shape).reshape(3, -1).T.astype(np.float64)
+            u = 2.0 * (idx + 0.5) / np.array(vals.shape, dtype=np.float64) - 1.0
+            y = vals.reshape(-1)
+            b["u_full"], b["y_full"] = u, y
+            cap = n_b if total_nonempty <= budget else max(64, int(budget * n_b / total_nonempty))
+            if cap >= n_b:
+                b["u"], b["y"], b["w"] = u, y, np.ones(n_b)
+            else:
+                nm = near[sl].reshape(-1)
+                i_near = np.flatnonzero(nm)
+                i_far = np.flatnonzero(~nm)
+                m_far = min(len(i_far), max(cap // 8, cap - len(i_near)))
+                m_near = min(len(i_near), cap - m_far)
+                s_near = rng.choice(i_near, m_near, replace=False) if m_near < len(i_near) else i_near
+                s_far = rng.choice(i_far, m_far, replace=False) if m_far < len(i_far) else i_far
+                sel = np.concatenate([np.sort(s_near), np.sort(s_far)])
+                w = np.concatenate([np.full(len(s_near), len(i_near) / max(1, len(s_near))),
+                                    np.full(len(s_far), len(i_far) / max(1, len(s_far)))])
+                b["u"], b["y"], b["w"] = u[sel], y[sel], w
+            occ = np.flatnonzero(tmask[sl].reshape(-1))
+            b["occ_u"] = u[occ]
+            b["extent"] = np.array(vals.shape, dtype=np.float64)
+
+    # Brick-ray statistics for the auto search.
+    def bricks_crossed(self):
+        occ = np.zeros(self.grid, dtype=bool)
+        for b in self.bricks:
+            occ[b["index"]] = True
+        vals = []
+        for axis in range(3):
+            cnt = occ.sum(axis=axis)
+            if (cnt > 0).any():
+                vals.append(float(cnt[cnt > 0].mean()))
+        return float(np.mean(vals)) if vals else 0.0
+
+
+# ------------------------------------------------------------- the trainer
+class _Trainer:
+    def __init__(self, torch, prob, neurons, dtype, device, seed, clock):
+        self.torch = torch
+        self.prob = prob
+        self.H = H = int(neurons)
+        self.dtype = dtype
+        self.dev = device
+        self.clock = clock
+        B = len(prob.bricks)
+        self.B = B
+        rng = np.random.default_rng(seed)
+        nmax = max(len(b["y"]) for b in prob.bricks)
+        U = np.zeros((B, nmax, 3))
+        Y = np.zeros((B, nmax))
+        Wt = np.zeros((B, nmax))
+        for i, b in enumerate(prob.bricks):
+            n = len(b["y"])
+            U[i, :n], Y[i, :n], Wt[i, :n] = b["u"], b["y"], b["w"]
+        Wt /= prob.n_total     # weighted sum of squares = full-grid MSE estimate (normalised units)
+        t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)
+        self.U, self.Y, self.Wt = t(U), t(Y), t(Wt)
+        self.sw = self.Wt.sqrt()
+        # Initialisation: hidden hyperplanes through random occupied voxels with
+        # random unit normals and random steepness (transition 1 voxel .. the box).
+        W1 = np.zeros((B, H, 3))
+        b1 = np.zeros((B, H))
+        for i, b in enumerate(prob.bricks):
+            occ = b["occ_u"]
+            ext = b["extent"]
+            p = occ[rng.integers(0, len(occ), H)] + rng.uniform(-1, 1, (H, 3)) / ext
+            v = rng.normal(size=(H, 3))
+            v /= np.linalg.norm(v, axis=1, keepdims=True)
+            L = float(ext.max())
+            s = np.exp(rng.uniform(math.log(4.0 / L), math.log(4.0), H))   # per voxel
+            W1[i] = (s[:, None] * v) * (ext / 2.0)[None, :]
+            b1[i] = -np.einsum("hd,hd->h", W1[i], p)
+        self.W1, self.b1 = t(W1), t(b1)
+        self.ridge = 1e-9 if dtype == torch.float64 else 1e-6
+        self.w2, self.b2, _ = self.project(self.W1, self.b1)
+        self.iterations = 0
+        self.history = []
+
+    # ---------------------------------------------------------- primitives
+    def feats(self, W1, b1, U=None):
+        torch = self.torch
+        U = self.U if U is None else U
+        return torch.sigmoid(torch.baddbmm(b1[:, None, :], U, W1.transpose(1, 2)))
+
+    def predict(self, S, w2, b2):
+        return self.torch.bmm(S, w2[:, :, None])[:, :, 0] + b2[:, None]
+
+    def project(self, W1, b1, S=None):
+        """Exact ridge least-squares output layer for the hidden layer (W1, b1).
+
+        Returns (w2, b2, per-brick loss) where loss = weighted SSE + ridge term."""
+        torch = self.torch
+        with torch.no_grad():
+            if S is None:
+                S = self.feats(W1, b1)
+            Phi = torch.cat([S, torch.ones_like(S[:, :, :1])], dim=2)
+            Pw = Phi * self.Wt[:, :, None]
+            G = torch.bmm(Pw.transpose(1, 2), Phi).double()
+            r = torch.bmm(Pw.transpose(1, 2), self.Y[:, :, None]).double()
+            lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
+            G = G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device)
+            c = torch.linalg.solve(G, r)[:, :, 0]
+            c_t = c.to(self.dtype)
+            f = torch.bmm(Phi, c_t[:, :, None])[:, :, 0]
+            loss = ((f - self.Y) ** 2 * self.Wt).sum(dim=1).double() + lam * (c * c).sum(dim=1)
+        return c_t[:, :-1].contiguous(), c_t[:, -1].contiguous(), loss
+
+    def data_loss(self, W1, b1, w2, b2):
+        S = self.feats(W1, b1)
+        return ((self.predict(S, w2, b2) - self.Y) ** 2 * self.Wt).sum(dim=1)
+
+    def report(self, loss_total):
+        c = self.clock
+        c.iteration = self.iterations
+        c.loss = float(loss_total)
+        c.rmse = math.sqrt(max(float(loss_total), 0.0)) * self.prob.y_scale
+        self.history.append((c.elapsed(), c.rmse))
+        c.tick()
+
+    # ------------------------------------------------------ full-grid error
+    def full_error(self, W1=None, b1=None, w2=None, b2=None, chunk_elems=1 << 22):
+        """(sse, max_abs) over every voxel of the tight bounds, ORIGINAL units."""
+        torch = self.torch
+        W1 = self.W1 if W1 is None else W1
+        b1 = self.b1 if b1 is None else b1
+        w2 = self.w2 if w2 is None else w2
+        b2 = self.b2 if b2 is None else b2
+        sse = 0.0
+        mx = 0.0
+        step = max(1, chunk_elems // max(1, self.H))
+        with torch.no_grad():
+            for i, b in enumerate(self.prob.bricks):
+                u, y = b["u_full"], b["y_full"]
+                for s in range(0, len(y), step):
+                    self.clock.tick()
+                    U = torch.as_tensor(u[s:s + step], dtype=self.dtype, device=self.dev)[None]
+                    S = self.feats(W1[i:i + 1], b1[i:i + 1], U)
+                    f = self.predict(S, w2[i:i + 1], b2[i:i + 1])[0].double().cpu().numpy()
+                    err = (f - y[s:s + step]) * self.prob.y_scale
+                    sse += float(np.dot(err, err))
+                    mx = max(mx, float(np.abs(err).max()))
+        return sse, mx
+
+    def full_rmse(self, **kw):
+        sse, _ = self.full_error(**kw)
+        return math.sqrt(sse / self.prob.n_total)
+
+    # ------------------------------------------------------------- methods
+    def run(self, method, target_rmse):
+        fn = {"vp-lm": self._lm_vp, "lm": self._lm_full, "vp-lbfgs": self._lbfgs_vp,
+              "lbfgs": self._lbfgs_full, "adam": self._adam}[method]
+        self.target = target_rmse
+        self._last_check = -1e9
+        self.reached = False
+        self.clock.stage = "training"
+        fn()
+
+    def _stop(self, loss_total):
+        """True when time is up or the target is met on the full grid."""
+        if self.clock.left() <= 0:
+            return True
+        if self.target is not None:
+            est = math.sqrt(max(float(loss_total), 0.0)) * self.prob.y_scale
+            now = self.clock.elapsed()
+            if est <= self.target and now - self._last_check > 0.5:
+                self._last_check = now
+                if self.full_rmse() <= self.target:
+                    self.reached = True
+                    return True
+        return False
+
+    # J columns for the hidden parameters, ordered [W1[:,:,0], W1[:,:,1], W1[:,:,2], b1].
+    def _jac(self, S, sl, w2, full):
+        torch = self.torch
+        U = self.U[:, sl]
+        sw = self.sw[:, sl, None]
+        A = S * (1 - S) * w2[:, None, :] * sw
+        cols = [A * U[:, :, 0:1], A * U[:, :, 1:2], A * U[:, :, 2:3], A]
+        if full:
+            cols += [S * sw, sw]
+        return torch.cat(cols, dim=2)
+
+    def _lm(self, full):
+        torch = self.torch
+        B, H = self.B, self.H
+        N = self.U.shape[1]
+        P = 5 * H + 1 if full else 4 * H
+        chunk = max(256, (1 << 23) // max(1, B * P))
+        mu = torch.full((B,), 1e-3, dtype=torch.float64, device=self.dev)
+        if full:
+            loss = self.data_loss(self.W1, self.b1, self.w2, self.b2).double()
+        else:
+            self.w2, self.b2, loss = self.project(self.W1, self.b1)
+        eye = torch.eye(P, dtype=torch.float64, device=self.dev)
+        with torch.no_grad():
+            while True:
+                self.report(loss.sum())
+                if self._stop(loss.sum()):
+                    return
+                JtJ = torch.zeros((B, P, P), dtype=torch.float64, device=self.dev)
+                g = torch.zeros((B, P), dtype=torch.float64, device=self.dev)
+                for s in range(0, N, chunk):
+                    self.clock.tick()
+                    sl = slice(s, s + chunk)
+                    S = self.feats(self.W1, self.b1, self.U[:, sl])
+                    r = (self.predict(S, self.w2, self.b2) - self.Y[:, sl]) * self.sw[:, sl]
+                    J = self._jac(S, sl, self.w2, full)
+                    JtJ += torch.bmm(J.transpose(1, 2), J).double()
+                    g += torch.bmm(J.transpose(1, 2), r[:, :, None])[:, :, 0].double()
+                diag = torch.diagonal(JtJ, dim1=1, dim2=2)
+                dmean = diag.mean(dim=1, keepdim=True).clamp_min(1e-30)
+                # Try damping until some brick improves (at most a few solves per J).
+                for _ in range(8):
+                    self.clock.tick()
+                    A = JtJ + (mu[:, None, None] * (diag + 1e-6 * dmean)[:, :, None]) * eye
+                    try:
+                        delta = -torch.linalg.solve(A, g[:, :, None])[:, :, 0]
+                    except RuntimeError:
+                        mu *= 10
+                        continue
+                    delta = delta.to(self.dtype)
+                    W1n = self.W1 + torch.stack([delta[:, 0:H], delta[:, H:2 * H], delta[:, 2 * H:3 * H]], dim=2)
+                    b1n = self.b1 + delta[:, 3 * H:4 * H]
+                    if full:
+                        w2n = self.w2 + delta[:, 4 * H:5 * H]
+                        b2n = self.b2 + delta[:, 5 * H]
+                        lossn = self.data_loss(W1n, b1n, w2n, b2n).double()
+                    else:
+                        w2n, b2n, lossn = self.project(W1n, b1n)
+                    ok = torch.isfinite(lossn) & (lossn < loss)
+                    mu = torch.where(ok, (mu / 3).clamp_min(1e-12), (mu * 4).clamp_max(1e12))
+                    if ok.any():
+                        k = ok.to(self.dtype)
+                        self.W1 = torch.where(ok[:, None, None], W1n, self.W1)
+                        self.b1 = torch.where(ok[:, None], b1n, self.b1)
+                        self.w2 = torch.where(ok[:, None], w2n, self.w2)
+                        self.b2 = torch.where(ok, b2n, self.b2)
+                        loss = torch.where(ok, lossn, loss)
+                        del k
+                        break
+                    if self.clock.left() <= 0:
+                        break
+                self.iterations += 1
+
+    def _lm_vp(self):
+        self._lm(full=False)
+
+    def _lm_full(self):
+        self._lm(full=True)
+
+    def _lbfgs(self, vp):
+        torch = self.torch
+        W1 = self.W1.clone().requires_grad_(True)
+        b1 = self.b1.clone().requires_grad_(True)
+        if vp:
+            params = [W1, b1]
+            w2, b2 = self.w2, self.b2
+        else:
+            w2 = self.w2.clone().requires_grad_(True)
+            b2 = self.b2.clone().requires_grad_(True)
+            params = [W1, b1, w2, b2]
+        state = dict(w2=self.w2, b2=self.b2, loss=float("inf"))
+        scale = 1.0 / max(float(self.project(self.W1, self.b1)[2].sum()), 1e-30)
+        best = dict(loss=float("inf"))
+        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=10, history_size=50, tolerance_grad=0.0,
+                                tolerance_change=0.0, line_search_fn="strong_wolfe")
+
+        def closure():
+            self.clock.tick()
+            opt.zero_grad()
+            if vp:
+                with torch.no_grad():
+                    cw2, cb2, ploss = self.project(W1, b1)
+                state["w2"], state["b2"] = cw2, cb2
+                loss = self.data_loss(W1, b1, cw2, cb2).sum()
+                extra = float(ploss.sum()) - float(loss)    # the ridge term: constant in (W1, b1)
+                total = (loss + extra) * scale
+            else:
+                loss = self.data_loss(W1, b1, w2, b2).sum()
+                total = loss * scale
+            total.backward()
+            val = float(total) / scale
+            if math.isfinite(val) and val < best["loss"]:
+                best.update(loss=val, W1=W1.detach().clone(), b1=b1.detach().clone(),
+                            w2=(state["w2"] if vp else w2.detach()).clone(),
+                            b2=(state["b2"] if vp else b2.detach()).clone())
+            return total
+
+        stalls = 0
+        while True:
+            before = best["loss"]
+            opt.step(closure)
+            self.iterations += 10
+            self.W1, self.b1, self.w2, self.b2 = best["W1"], best["b1"], best["w2"], best["b2"]
+            self.report(best["loss"])
+            if self._stop(best["loss"]):
+                return
+            if not best["loss"] < before:
+                stalls += 1
+                if stalls >= 3:
+                    return
+                # restart the quasi-Newton memory from the best point
+                with torch.no_grad():
+                    W1.copy_(self.W1)
+                    b1.copy_(self.b1)
+                    if not vp:
+                        w2.copy_(self.w2)
+                        b2.copy_(self.b2)
+                opt = torch.optim.LBFGS(params, lr=1.0, max_iter=10, history_size=50, tolerance_grad=0.0,
+                                        tolerance_change=0.0, line_search_fn="strong_wolfe")
+            else:
+                stalls = 0
+
+    def _lbfgs_vp(self):
+        self._lbfgs(vp=True)
+
+    def _lbfgs_full(self):
+        self._lbfgs(vp=False)
+
+    def _adam(self):
+        torch = self.torch
+        params = [p.clone().requires_grad_(True) for p in (self.W1, self.b1, self.w2, self.b2)]
+        lr0 = 1e-2
+        opt = torch.optim.Adam(params, lr=lr0)
+        total_t = max(self.clock.left(), 1e-3)
+        best = float("inf")
+        scale = 1.0 / max(float(self.data_loss(*[p.detach() for p in params]).sum()), 1e-30)
+        while True:
+            opt.zero_grad()
+            loss = self.data_loss(*params).sum()
+            (loss * scale).backward()
+            val = float(loss)
+            if val < best:
+                best = val
+                self.W1, self.b1, self.w2, self.b2 = [p.detach().clone() for p in params]
+            self.iterations += 1
+            self.report(best)
+            if self._stop(best):
+                return
+            frac = min(1.0, 1.0 - self.clock.left() / total_t)
+            for gr in opt.param_groups:
+                gr["lr"] = lr0 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+            opt.step()
+
+    def params_numpy(self):
+        return [a.detach().double().cpu().numpy() for a in (self.W1, self.b1, self.w2, self.b2)]
+
+
+# ------------------------------------------------------------------ public
+def _resolve_dtype(torch, dtype):
+    if dtype is None:
+        return torch.float32
+    if isinstance(dtype, str):
+        name = dtype.replace("torch.", "")
+        if name in ("float32", "float", "single"):
+            return torch.float32
+        if name in ("float64", "double"):
+            return torch.float64
+        raise FitError(f"dtype must be 'float32' or 'float64', got {dtype!r}.")
+    if dtype in (torch.float32, np.float32):
+        return torch.float32
+    if dtype in (torch.float64, np.float64):
+        return torch.float64
+    raise FitError(f"dtype must be float32 or float64, got {dtype!r}.")
+
+
+def _resolve_device(torch, device):
+    try:
+        dev = torch.device(device or "cpu")
+    except (RuntimeError, TypeError):
+        raise FitError(f"Unknown torch device {device!r}; use 'cpu' or 'cuda'.") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise FitError("device='cuda' was asked for but PyTorch sees no CUDA GPU; use device='cpu'.")
+    return dev
+
+
+def _pick_method(method, neurons):
+    if method is None:
+        return DEFAULT_METHOD if neurons <= LM_MAX_NEURONS else DEFAULT_METHOD_LARGE
+    if method not in METHODS:
+        raise FitError(f"Unknown fit method {method!r}; choose one of {', '.join(METHODS)}.")
+    return method
+
+
+def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, clock, method):
+    method = _pick_method(method, neurons)
+    clock.stage = "init"
+    clock.tick(force=True)
+    t0 = clock.elapsed()
+    outer = clock.deadline
+    # Reserve time for the final full-grid evaluation (~1e8 unit evaluations a second).
+    reserve = min(0.25 * seconds, 0.05 + prob.n_total * neurons / 1e8)
+    clock.deadline = min(outer, time.perf_counter() + seconds - reserve)
+    try:
+        tr = _Trainer(torch, prob, neurons, dt, dev, seed, clock)
+        tr.run(method, target_rmse)
+    finally:
+        clock.deadline = outer
+    clock.stage = "evaluating"
+    clock.tick(force=True)
+    sse, mx = tr.full_error()
+    mse = sse / prob.n_total
+    rmse = math.sqrt(mse)
+    W1, b1, w2, b2 = tr.params_numpy()
+    info = dict(method=method, neurons=int(neurons), iterations=int(tr.iterations),
+                mse=mse, rmse=rmse, max_abs=mx, rmse_rel=rmse / prob.y_scale,
+                train_seconds=clock.elapsed() - t0, target_met=(None if target_rmse is None else bool(rmse <= target_rmse)),
+                history=tr.history)
+    return (W1, b1, w2, b2), info
+
+
+def _build_proxy(volume, prob, params, info, extra_meta):
+    from . import __version__
+    from .proxy import Net, Proxy
+    W1, b1, w2, b2 = params
+    nets = []
+    for i, b in enumerate(prob.bricks):
+        nets.append(Net(W1=np.ascontiguousarray(W1[i]), b1=np.ascontiguousarray(b1[i]),
+                        w2=np.ascontiguousarray(w2[i]), b2=float(b2[i]),
+                        lo=np.asarray(b["lo"], dtype=np.float64), hi=np.asarray(b["hi"], dtype=np.float64),
+                        y_scale=float(prob.y_scale), y_shift=float(prob.y_shift)))
+    grid = None if prob.grid == (1, 1, 1) else tuple(int(v) for v in prob.grid)
+    lo = prob.offset - 0.5
+    hi = prob.offset + np.array(prob.shape) - 0.5
+    meta = dict(volume.meta) if getattr(volume, "meta", None) else {}
+    meta.update(extra_meta)
+    meta.update(dict(
+        training=dict(mse=info["mse"], rmse=info["rmse"], max_abs=info["max_abs"], rmse_rel=info["rmse_rel"],
+                      max_density=prob.y_scale, evaluated_on="every voxel centre of the tight bounds"),
+        neurons=info["neurons"], bricks=list(prob.grid), bricks_nonempty=len(prob.bricks),
+        bricks_empty=int(prob.empty), method=info["method"], iterations=info["iterations"],
+        tight_shape=list(prob.shape), tight_offset=[int(v) for v in prob.offset],
+        bounds_index=[lo.tolist(), hi.tolist()], voxel_floats=int(prob.n_total),
+        library_version=__version__))
+    args = dict(index_to_world=np.array(volume.index_to_world, dtype=np.float64),
+                shape=tuple(int(v) for v in prob.source_shape), nets=nets, meta=meta)
+    if grid is not None and prob.empty:
+        # proxy.Proxy (format v1) insists on one net per brick; empty bricks
+        # are stored as nothing, so the grid lives in meta["bricks"] instead.
+        try:
+            return Proxy(brick_grid=grid, **args)
+        except QNetError:
+            grid = None
+    return Proxy(brick_grid=grid, **args)
+
+
+def _proxy_floats(n_bricks, neurons):
+    # W1 (3H) + b1 (H) + w2 (H) + b2 + lo/hi (6) + y_scale/y_shift (2) per net
+    return n_bricks * (5 * neurons + 1 + 8)
+
+
+def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, device="cpu", seed=0,
+        dtype=None, progress=None, cancel=None, method=None, max_samples=DEFAULT_MAX_SAMPLES):
+    """Fit a neural density proxy to ``volume`` and return a ``Proxy``.
+
+    neurons: hidden units per net (default 256 single / 24 per brick), or "auto".
+    bricks:  None or (1,1,1) for one net over the tight bounds; an int or three
+             ints for a grid of bricks over the tight bounds (empty bricks get no
+             net); or "auto".
+    seconds: wall-clock budget for the whole call (sampling, training, final
+             evaluation).  target_rmse: stop as soon as the density RMSE over
+             every voxel of the tight bounds (original units) is at most this.
+    method:  None (the measured default) or one of METHODS.
+    progress(dict(iteration, loss, rmse, elapsed, eta, stage)) is called at
+    least every 0.1 s of work; ``cancel`` (callable or threading.Event) is
+    polled at least once per optimiser step and raises FitCancelled.
+
+    Auto mode (``neurons="auto"`` and/or ``bricks="auto"``) needs a target
+    (default 3 % of the maximum density).  For each brick grid on the ladder
+    AUTO_BRICKS (just the given grid when bricks is fixed) it doubles the
+    neurons along AUTO_NEURONS (just the given count when fixed) until a fit
+    meets the target, skipping every candidate whose render cost
+    (neurons x mean non-empty bricks crossed by an axis-aligned ray) is not
+    below the best found so far; ties go to fewer stored floats.  Each
+    candidate fit stops as soon as it meets the target and gets at most a
+    quarter of the remaining budget.  The cheapest candidate that met the
+    target wins; if none did, the one with the lowest RMSE is returned and
+    ``meta['target_met']`` is False.
+    """
+    torch = _import_torch()
+    clock = _Clock(seconds, progress, cancel)
+    clock.tick(force=True)
+    dt = _resolve_dtype(torch, dtype)
+    dev = _resolve_device(torch, device)
+    if not hasattr(volume, "density") or not hasattr(volume, "index_to_world"):
+        raise FitError("fit() needs a qnet_addon Volume (density array + index_to_world matrix).")
+    if not (isinstance(seconds, (int, float)) and seconds > 0):
+        raise FitError(f"seconds must be a positive number, got {seconds!r}.")
+    auto_n = isinstance(neurons, str)
+    auto_b = isinstance(bricks, str)
+    if auto_n and neurons != "auto" or auto_b and bricks != "auto":
+        raise FitError("neurons and bricks take a number or the string 'auto'.")
+    if not auto_n and neurons is not None and (int(neurons) != neurons or neurons < 1):
+        raise FitError(f"neurons must be a positive int or 'auto', got {neurons!r}.")
+    if target_rmse is not None and not (target_rmse > 0):
+        raise FitError(f"target_rmse must be positive, got {target_rmse!r}.")
+    threads = torch.get_num_threads()
+    rng = np.random.default_rng(seed)
+    clock.stage = "sampling"
+    if not (auto_n or auto_b):
+        prob = _Problem(volume, bricks, max_samples, rng)
+        if neurons is None:
+            neurons = DEFAULT_NEURONS_SINGLE if prob.grid == (1, 1, 1) else DEFAULT_NEURONS_BRICK
+        left = clock.left()
+        params, info = _fit_one(torch, volume, prob, int(neurons), left, target_rmse, dev, seed, dt, clock, method)
+        search = None
+    else:
+        prob, params, info, search = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples,
+                                              dev, seed, dt, clock, method)
+    extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
+                 seconds=clock.elapsed(), seconds_budget=float(seconds), target_rmse=target_rmse,
+                 target_met=info["target_met"], floats=_proxy_floats(len(prob.bricks), info["neurons"]),
+                 train_samples=int(sum(len(b["y"]) for b in prob.bricks)))
+    if search is not None:
+        extra["auto_search"] = search
+    clock.stage = "done"
+    clock.tick(force=True)
+    proxy = _build_proxy(volume, prob, params, info, extra)
+    proxy.meta["history"] = [(round(a, 3), b) for a, b in info["history"][:: max(1, len(info["history"]) // 200)]]
+    return proxy
+
+
+def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method):
+    rng = np.random.default_rng(seed)
+    probe = _Problem(volume, None, 1, rng)     # cheap: only for the max density
+    if target_rmse is None:
+        target_rmse = 0.03 * probe.y_scale
+    grids = AUTO_BRICKS if bricks == "auto" else (bricks,)
+    ladder = AUTO_NEURONS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),)
+    best = None       # (cost, floats, prob, params, info)
+    fallback = None
+    tried = []
+    for g in grids:
+        prob = _Problem(volume, g, max_samples, np.random.default_rng(seed))
+        if best is not None and tuple(prob.grid) == tuple(best[2].grid):
+            continue
+        crossed = max(prob.bricks_crossed(), 1.0)
+        for H in ladder:
+            cost = H * crossed
+            floats = _proxy_floats(len(prob.bricks), H)
+            if best is not None and (cost, floats) >= best[:2]:
+                break
+            left = clock.left()
+            if left <= 0.05:
+                break
+            clock.stage = f"auto bricks={prob.grid} neurons={H}"
+            params, info = _fit_one(torch, volume, prob, H, left / 4 if left > 8 else left,
+                                    target_rmse, dev, seed, dt, clock, method)
+            tried.append(dict(bricks=list(prob.grid), neurons=H, render_cost=cost, floats=floats,
+                              rmse=info["rmse"], met=bool(info["rmse"] <= target_rmse),
+                              seconds=info["train_seconds"]))
+            if info["rmse"] <= target_rmse:
+                best = (cost, floats, prob, params, info)
+                break
+            if fallback is None or info["rmse"] < fallback[4]["rmse"]:
+                fallback = (cost, floats, prob, params, info)
+        if clock.left() <= 0.05:
+            break
+    chosen = best if best is not None else fallback
+    _, _, prob, params, info = chosen
+    info["target_met"] = best is not None
+    return prob, params, info, dict(target_rmse=target_rmse, tried=tried,
+                                    rule="least neurons x bricks-crossed meeting the target; floats break ties")
