@@ -216,10 +216,10 @@ def _np_trilinear(grid, p0, d, length, cell):
 # numba kernels (same algorithm, one ray at a time, rays in parallel)
 # --------------------------------------------------------------------------
 
-def _make_numba_kernels():
-    """Compile the kernels (cached on disk by numba)."""
+if _numba is not None:
     njit = _numba.njit
     prange = _numba.prange
+
 
     @njit(cache=True, inline="always")
     def _next_t(c, p, dd, inv):
@@ -230,7 +230,7 @@ def _make_numba_kernels():
         return np.inf
 
     @njit(parallel=True, cache=True, fastmath=False)
-    def nearest(grid, p0, d, length, cell, acc, steps):
+    def _nb_nearest(grid, p0, d, length, cell, acc, steps):
         nx, ny, nz = grid.shape
         for r in prange(p0.shape[0]):
             px, py, pz = p0[r, 0], p0[r, 1], p0[r, 2]
@@ -297,7 +297,7 @@ def _make_numba_kernels():
         return 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
 
     @njit(parallel=True, cache=True, fastmath=False)
-    def trilinear(grid, p0, d, length, cell, acc, steps):
+    def _nb_trilinear(grid, p0, d, length, cell, acc, steps):
         nx, ny, nz = grid.shape
         g0 = 0.5 - 0.5 / np.sqrt(3.0)
         g1 = 0.5 + 0.5 / np.sqrt(3.0)
@@ -375,17 +375,12 @@ def _make_numba_kernels():
             acc[r] = s
             steps[r] = n
 
-    return {"nearest": nearest, "trilinear": trilinear}
 
 
-_NUMBA_KERNELS = None
 
 
 def _numba_kernel(interpolation):
-    global _NUMBA_KERNELS
-    if _NUMBA_KERNELS is None:
-        _NUMBA_KERNELS = _make_numba_kernels()
-    return _NUMBA_KERNELS[interpolation]
+    return _nb_nearest if interpolation == "nearest" else _nb_trilinear
 
 
 # --------------------------------------------------------------------------

@@ -1,0 +1,193 @@
+"""``python -m qnet_addon``: headless access to the core.
+
+Sub-commands::
+
+    export-volume  INPUT -o volume.npz      (.blend + domain + frame, or .vdb + grid)
+    export-camera  FILE.blend -o camera.json
+    render         INPUT -o tau.exr|tau.npy  (camera from the .blend or --camera-json)
+
+Errors are reported as one sentence on stderr with exit status 2; nothing is
+written unless the command succeeds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from . import __version__
+from .errors import QNetError
+
+
+def _resolution(text):
+    try:
+        w, h = text.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--resolution must look like 320x240, got {text!r}") from None
+
+
+def load_input(path, frame=None, domain=None, grid="density", camera=None):
+    """A Volume and (when the input carries one) a camera dict from a .npz, .vdb or .blend."""
+    from .volume import Volume
+
+    ext = os.path.splitext(path)[1].lower()
+    if not os.path.exists(path):
+        raise QNetError(f"The input {path!r} does not exist; check the path.")
+    if ext == ".npz":
+        return Volume.load(path), None, {}
+    if ext == ".vdb":
+        return Volume.from_vdb(path, grid), None, {}
+    if ext == ".blend":
+        from .blend import extract
+        from .mantaflow import DomainSpec, load_domain_volume
+
+        scene = extract(path, frame=frame, domain=domain, camera=camera)
+        spec = DomainSpec.from_dict(scene["domain"])
+        if grid not in ("density", None):
+            raise QNetError(f"Only the density grid of a smoke domain is rendered by Blender; drop --grid {grid!r} for .blend inputs.")
+        vol = load_domain_volume(spec, scene["frame"])
+        return vol, scene["camera"], {"frame": scene["frame"], "domain": spec.name, "blender": scene["blender_version"]}
+    raise QNetError(f"Unsupported input {path!r}; give a .blend, a .vdb or a volume .npz.")
+
+
+def volume_summary(vol):
+    d = vol.density
+    corners = vol.world_corners()
+    return {
+        "shape": list(d.shape), "voxels": int(d.size), "active_voxels": int(np.count_nonzero(d)),
+        "bytes": int(d.nbytes), "max": float(d.max()) if d.size else 0.0,
+        "voxel_size": vol.voxel_size.tolist(),
+        "bounds_world": [corners.min(axis=0).tolist(), corners.max(axis=0).tolist()],
+    }
+
+
+def _write_image(path, tau):
+    from .imageio import write_exr
+    from .volume import atomic_write
+
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".exr":
+        write_exr(path, {"Y": tau.astype(np.float32)})
+    elif ext == ".npy":
+        atomic_write(path, lambda f: np.save(f, tau.astype(np.float32)))
+    else:
+        raise QNetError(f"Output {path!r} must end in .exr or .npy.")
+
+
+def cmd_export_volume(args):
+    t0 = time.perf_counter()
+    vol, _, info = load_input(args.input, args.frame, args.domain, args.grid)
+    if not args.output.lower().endswith(".npz"):
+        raise QNetError(f"Output {args.output!r} must end in .npz.")
+    vol.save(args.output)
+    return {"output": args.output, "volume": volume_summary(vol), **info, "seconds": time.perf_counter() - t0}
+
+
+def cmd_export_camera(args):
+    from .blend import extract
+    from .camera import CameraSpec
+
+    scene = extract(args.input, frame=args.frame, camera=args.camera)
+    cam = CameraSpec.from_dict(scene["camera"])
+    cam.to_json(args.output)
+    return {"output": args.output, "camera": cam.to_dict()}
+
+
+def cmd_render(args):
+    from .camera import CameraSpec
+    from .imageio import transmittance_preview, write_png
+    from .render import render_dda
+
+    t0 = time.perf_counter()
+    vol, cam_dict, info = load_input(args.input, args.frame, args.domain, args.grid, args.camera)
+    if args.camera_json:
+        camera = CameraSpec.from_json(args.camera_json)
+    elif cam_dict is not None:
+        camera = CameraSpec.from_dict(cam_dict)
+    else:
+        raise QNetError("No camera: give --camera-json CAMERA.json (see `export-camera`) or render a .blend that has an active camera.")
+    resolution = args.resolution
+    if resolution is None and args.percentage is not None:
+        w, h = camera.image_size()
+        resolution = (max(1, round(w * args.percentage / 100)), max(1, round(h * args.percentage / 100)))
+    t1 = time.perf_counter()
+    if args.method != "dda":
+        raise QNetError(f"Method {args.method!r} is not available in this version; use --method dda.")
+    tau, rinfo = render_dda(vol, camera, args.interpolation, args.density_multiplier, resolution,
+                            allow_inside=args.allow_inside)
+    t2 = time.perf_counter()
+    _write_image(args.output, tau)
+    outputs = [args.output]
+    if args.preview:
+        write_png(args.preview, transmittance_preview(tau))
+        outputs.append(args.preview)
+    t3 = time.perf_counter()
+    return {"input": args.input, **info, "volume": volume_summary(vol), "render": rinfo, "outputs": outputs,
+            "timings": {"load_s": t1 - t0, "render_s": t2 - t1, "write_s": t3 - t2, "total_s": t3 - t0}}
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="python -m qnet_addon", description="Q-Net Optical Depth core: exact and neural optical depth through smoke.")
+    p.add_argument("--version", action="version", version=f"qnet_addon {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp):
+        sp.add_argument("input", help=".blend (smoke domain), .vdb or volume .npz")
+        sp.add_argument("--frame", type=int, help="frame to read (.blend inputs; default: the file's current frame)")
+        sp.add_argument("--domain", help="smoke domain object name (.blend; default: the active or first domain)")
+        sp.add_argument("--grid", default="density", help="grid name for .vdb inputs (default: density)")
+        sp.add_argument("--json", action="store_true", help="print a JSON summary with timings on stdout")
+
+    sp = sub.add_parser("export-volume", help="write a volume .npz (keys density, index_to_world)")
+    common(sp)
+    sp.add_argument("-o", "--output", required=True)
+    sp.set_defaults(func=cmd_export_volume)
+
+    sp = sub.add_parser("export-camera", help="write a .blend's camera as a JSON spec")
+    sp.add_argument("input")
+    sp.add_argument("--frame", type=int)
+    sp.add_argument("--camera", help="camera object name (default: the scene camera)")
+    sp.add_argument("--json", action="store_true")
+    sp.add_argument("-o", "--output", required=True)
+    sp.set_defaults(func=cmd_export_camera)
+
+    sp = sub.add_parser("render", help="render per-pixel optical depth to .exr or .npy")
+    common(sp)
+    sp.add_argument("-o", "--output", required=True, help="tau image: .exr (channel Y) or .npy (float32, row 0 = top)")
+    sp.add_argument("--camera-json", help="camera spec JSON (default: the .blend's scene camera)")
+    sp.add_argument("--camera", help="camera object name in the .blend")
+    sp.add_argument("--method", default="dda", choices=["dda", "qnet", "both"])
+    sp.add_argument("--interpolation", default="trilinear", choices=["nearest", "trilinear"],
+                    help="voxel interpretation (default trilinear: what Blender renders)")
+    sp.add_argument("--resolution", type=_resolution, help="override the image size, e.g. 320x240")
+    sp.add_argument("--percentage", type=float, help="scale the camera's own resolution by this percentage")
+    sp.add_argument("--density-multiplier", type=float, default=1.0)
+    sp.add_argument("--preview", help="also write a PNG preview of the transmittance exp(-tau)")
+    sp.add_argument("--allow-inside", action="store_true", help="allow a camera inside the volume's bounds")
+    sp.set_defaults(func=cmd_render)
+    return p
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except QNetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted; nothing was written.", file=sys.stderr)
+        return 130
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for out in result.get("outputs", [result.get("output")]):
+            if out:
+                print(f"wrote {out}")
+    return 0
