@@ -362,21 +362,30 @@ class CameraSpec:
         xmin, xmax, ymin, ymax = spec.view_plane()
         u = (np.arange(w, dtype=np.float64) + 0.5) / w
         v = (np.arange(h, dtype=np.float64) + 0.5) / h
-        x = xmin + u * (xmax - xmin)                # left -> right
-        y = ymax - v * (ymax - ymin)                # top -> bottom
-        xx, yy = np.meshgrid(x, y)                  # (H, W)
+        x = xmin + u * (xmax - xmin)                # left -> right, (W,)
+        y = ymax - v * (ymax - ymin)                # top -> bottom, (H,)
         rot, pos = spec._rotation_position()
+        # World-space image of camera-local (x, y, z) per component, shape (H, W, 3).
+        z = -1.0 if spec.type == "PERSP" else -spec.clip_start
+        world = np.empty((h, w, 3), dtype=np.float64)
+        for k in range(3):
+            world[..., k] = (x[None, :] * rot[k, 0] + y[:, None] * rot[k, 1]) + z * rot[k, 2]
         if spec.type == "PERSP":
-            local = np.stack([xx, yy, -np.ones_like(xx)], axis=-1)
-            norm = np.linalg.norm(local, axis=-1)
-            directions = (local / norm[..., None]) @ rot.T
-            origins = np.broadcast_to(pos, directions.shape).copy()
+            # Camera-local point (x, y, -1) has depth 1, so a unit ray reaches depth D at
+            # t = D * |world vector|: clipping by depth, as Blender does.
+            norm = np.sqrt(np.einsum("hwk,hwk->hw", world, world))
+            directions = world
+            directions /= norm[..., None]
+            origins = np.empty_like(directions)
+            origins[...] = pos
             t_near = spec.clip_start * norm
             t_far = spec.clip_end * norm
         else:
-            local = np.stack([xx, yy, np.full_like(xx, -spec.clip_start)], axis=-1)
-            origins = local @ rot.T + pos
-            directions = np.broadcast_to(-rot[:, 2], origins.shape).copy()
+            origins = world
+            origins += pos
+            axis = -rot[:, 2] / np.linalg.norm(rot[:, 2])
+            directions = np.empty_like(origins)
+            directions[...] = axis
             t_near = np.zeros((h, w))
             t_far = np.full((h, w), spec.clip_end - spec.clip_start)
         return origins, directions, t_near, t_far
