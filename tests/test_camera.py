@@ -453,7 +453,8 @@ def _emitting_sphere(bpy, scene, centre, radius):
     bm.to_mesh(mesh)
     bm.free()
     mat = bpy.data.materials.new("Glow")
-    mat.use_nodes = True
+    if mat.node_tree is None:                         # Blender < 5 needs use_nodes
+        mat.use_nodes = True
     nodes = mat.node_tree.nodes
     nodes.clear()
     emit = nodes.new("ShaderNodeEmission")
