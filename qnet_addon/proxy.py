@@ -43,8 +43,10 @@ class ProxyError(QNetError):
 
 
 def _sigmoid(z):
-    # 0.5 * (1 + tanh(z / 2)) never overflows, for any z.
-    return 0.5 + 0.5 * np.tanh(0.5 * z)
+    # From exp(-|z|): never overflows, relatively accurate in both tails.
+    e = np.exp(-np.abs(z))
+    r = 1.0 / (1.0 + e)
+    return np.where(z >= 0, r, e * r)
 
 
 @dataclass
@@ -104,9 +106,14 @@ class Net:
         out += self.b2
         return self.y_shift + self.y_scale * out
 
-    def contains(self, points_index):
+    def contains(self, points_index, closed_hi=True):
+        """lo <= x <= hi per axis; where ``closed_hi`` (bool or (3,) bools) is
+        False the upper face is open (x < hi), so that bricks sharing a face
+        own each point exactly once."""
         p = np.asarray(points_index, dtype=np.float64)
-        return np.all((p >= self.lo) & (p <= self.hi), axis=-1)
+        closed = np.broadcast_to(np.asarray(closed_hi, dtype=bool), (3,))
+        upper = np.where(closed, p <= self.hi, p < self.hi)
+        return np.all((p >= self.lo) & upper, axis=-1)
 
 
 @dataclass
@@ -150,6 +157,11 @@ class Proxy:
         hi = np.max([n.hi for n in self.nets], axis=0)
         return lo, hi
 
+    def closed_hi(self, net):
+        """Per axis: is this net's upper face closed?  Only where it lies on the
+        proxy's outer boundary; faces shared with a neighbouring brick are open."""
+        return np.asarray(net.hi >= self.bounds_index()[1])
+
     def n_floats(self) -> int:
         """Floats stored: sum over nets of 5H + 1 (weights) + 6 (box) + 2 (scales)."""
         return int(sum(n.n_floats() for n in self.nets))
@@ -162,7 +174,8 @@ class Proxy:
     def density_index(self, points_index) -> np.ndarray:
         """Density at index-space points (..., 3) -> (...); 0 outside every box.
 
-        A point on a face shared by two bricks takes the value of the first."""
+        Boxes are closed on the proxy's outer boundary; a point on a face shared
+        by two bricks belongs to the brick above it (half-open [lo, hi))."""
         p = np.asarray(points_index, dtype=np.float64)
         if p.shape[-1] != 3:
             raise ProxyError(f"Points must have a last axis of size 3, got shape {p.shape}.")
@@ -170,7 +183,7 @@ class Proxy:
         out = np.zeros(flat.shape[0])
         todo = np.ones(flat.shape[0], dtype=bool)
         for net in self.nets:
-            sel = np.flatnonzero(todo & net.contains(flat))
+            sel = np.flatnonzero(todo & net.contains(flat, self.closed_hi(net)))
             if sel.size:
                 out[sel] = net.raw(net.to_unit(flat[sel]))
                 todo[sel] = False

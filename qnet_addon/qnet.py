@@ -1,0 +1,506 @@
+"""Closed-form integrals of sigmoid MLPs (Q-Net, dissertation §2.4, eq 2.9-2.15).
+
+A net ``f(u) = w2 . sigmoid(W1 u + b1) + b2`` is integrated exactly with
+polylogarithms.  Writing ``G_n(a) = -Li_n(-e^a)`` we have ``G_0 = sigmoid``,
+``G_1 = softplus`` and ``d/da G_n = G_{n-1}``, so along one axis
+
+    integral_l^h G_n(w x + c) dx = (G_{n+1}(w h + c) - G_{n+1}(w l + c)) / w,
+
+and over a box the d-fold application gives eq 2.11 (with the box vertices as
+the rows of S, signs a_m, and prod(hi - lo) in place of 2^d for sub-domains).
+
+Stability (all real arguments, never NaN/inf):
+
+* ``softplus(a) = max(a, 0) + log1p(exp(-|a|))``; ``sigmoid`` from ``exp(-|a|)``.
+* 1-D (the ray integral, Li_1): with ``delta = s L`` computed from the slope
+  directly (never as a1 - a0) and ``a_lo = min(a0, a1)``,
+  ``softplus(a_lo + |delta|) - softplus(a_lo) = log1p(sigmoid(a_lo) expm1(|delta|))``
+  (exact identity, no cancellation for small delta, no overflow for
+  |delta| <= 700); for |delta| < 1e-3 the mean value of the sigmoid over the
+  interval is the midpoint series ``s(m) + s''(m) delta^2/24 + s''''(m) delta^4/1920``
+  (so s = 0 or 1e-300 is exact: L * sigmoid(a0)); for |delta| > 700 the
+  relu + log1p form of the softplus difference.
+* Li_2, Li_3 of -e^a: Taylor series in a about 0 with Dirichlet-eta
+  coefficients for |a| <= 1, the defining series in e^a for a < -1, and the
+  inversion formulas for a > 1:
+  ``Li_2(-e^a) = -pi^2/6 - a^2/2 - Li_2(-e^-a)``,
+  ``Li_3(-e^a) = Li_3(-e^-a) - pi^2 a/6 - a^3/6``.
+* Box integrals with a row weight w ~ 0 (where dividing by w-tilde would
+  cancel catastrophically): along any axis with |w L| < 0.05 the integral is
+  the midpoint series ``L sum_k (wL/2)^{2k}/(2k+1)! G_{n-2k}(w m + c)`` (for w = 0
+  exactly: length x the lower-dimensional integral); boxes whose centre has
+  a positive pre-activation use sigmoid(z) = 1 - sigmoid(-z).
+
+The ray integral reads as the paper's recipe: the affine transform (eq 2.14)
+of the net by the ray's parametrisation u(t) = u_o + t u_d gives a 1-D net in
+t, whose integral over the clipped sub-domain [t0, t1] (§2.4.3.3) is the Li_1
+case above.  It is vectorised over rays (chunks of rays x hidden units).
+"""
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import numpy as np
+
+_CHUNK_ELEMENTS = 1 << 19   # rays x hidden units per chunk (4 MB per float64 temporary)
+_TINY_DELTA = 1e-3          # below: midpoint series of the mean sigmoid
+_HUGE_DELTA = 700.0         # above: expm1 would overflow; relu + log1p form
+_SERIES_WL = 0.05           # box axes with |w L| below this use the midpoint series
+_SERIES_ORDER = 2           # total order k of the series corrections (error ~ (wL/2)^6/5040)
+
+_ZETA3 = 1.2020569031595942853997381615114499907649862923405
+_PI2_6 = math.pi ** 2 / 6.0
+
+
+# --------------------------------------------------------------------------
+# Elementary stable functions
+# --------------------------------------------------------------------------
+def sigmoid(a):
+    """1 / (1 + e^-a), relatively accurate in both tails."""
+    a = np.asarray(a, dtype=np.float64)
+    e = np.exp(-np.abs(a))
+    r = 1.0 / (1.0 + e)
+    return np.where(a >= 0, r, e * r)
+
+
+def softplus(a):
+    """log(1 + e^a) = max(a, 0) + log1p(exp(-|a|)); no overflow."""
+    a = np.asarray(a, dtype=np.float64)
+    return np.maximum(a, 0.0) + np.log1p(np.exp(-np.abs(a)))
+
+
+def _sig_parts(a):
+    """sigmoid(a), p = sigmoid(a) sigmoid(-a), t = tanh(a/2) -- all stable."""
+    e = np.exp(-np.abs(a))
+    r = 1.0 / (1.0 + e)
+    s = np.where(a >= 0, r, e * r)
+    p = e * r * r
+    t = np.tanh(0.5 * a)
+    return s, p, t
+
+
+# Dirichlet eta at integers: eta(n) for n = 3, 2, 1, 0, -1, -2, ...
+def _eta_table(nmax_neg):
+    b = [Fraction(1)]                      # Bernoulli numbers B_0..B_m (B_1 = -1/2)
+    for m in range(1, nmax_neg + 2):
+        b.append(-sum(math.comb(m + 1, j) * b[j] for j in range(m)) / (m + 1))
+    eta = {3: 0.75 * _ZETA3, 2: math.pi ** 2 / 12.0, 1: math.log(2.0), 0: 0.5}
+    for k in range(1, nmax_neg + 1):       # eta(-k) = (2^{k+1} - 1) B_{k+1} / (k + 1)
+        eta[-k] = float((2 ** (k + 1) - 1) * b[k + 1] / (k + 1))
+    return eta
+
+
+_TAYLOR_TERMS = 36
+_ETA = _eta_table(_TAYLOR_TERMS + 2)
+
+
+def _taylor_coeffs(n):
+    """G_n(a) = sum_k eta(n - k) a^k / k!  (|a| < pi)."""
+    return np.array([_ETA[n - k] / math.factorial(k) for k in range(_TAYLOR_TERMS)])
+
+
+_COEFFS = {n: _taylor_coeffs(n) for n in (1, 2, 3)}
+
+
+def _g_nonpos_arg(n, x):
+    """G_n(x) for x <= 0, n in {1, 2, 3}."""
+    out = np.empty_like(x)
+    near = x >= -1.0
+    if np.any(near):
+        xs = x[near]
+        c = _COEFFS[n]
+        acc = np.full_like(xs, c[-1])
+        for ck in c[-2::-1]:
+            acc = acc * xs + ck
+        out[near] = acc
+    far = ~near
+    if np.any(far):
+        y = np.exp(x[far])                 # <= e^-1: sum (-1)^{k+1} y^k / k^n converges fast
+        acc = np.zeros_like(y)
+        yk = np.ones_like(y)
+        for k in range(1, 40):
+            yk = yk * y
+            acc += (1.0 if k % 2 else -1.0) * yk / float(k) ** n
+        out[far] = acc
+    return out
+
+
+def G(n, a):
+    """G_n(a) = -Li_n(-e^a) for integer -4 <= n <= 3, stable for all real a.
+
+    n = 0 is the sigmoid, n = 1 the softplus, n < 0 the sigmoid's derivatives."""
+    a = np.asarray(a, dtype=np.float64)
+    if n == 1:
+        return softplus(a)
+    if n in (2, 3):
+        x = -np.abs(a)
+        g = _g_nonpos_arg(n, x)
+        pos = a > 0
+        if n == 2:
+            return np.where(pos, _PI2_6 + 0.5 * a * a - g, g)
+        return np.where(pos, g + _PI2_6 * a + a * a * a / 6.0, g)
+    s, p, t = _sig_parts(a)
+    if n == 0:
+        return s
+    if n == -1:
+        return p
+    if n == -2:
+        return -p * t
+    if n == -3:
+        return p * (1.0 - 6.0 * p)
+    if n == -4:
+        return -p * t * (1.0 - 12.0 * p)
+    raise ValueError(f"G_n is implemented for -4 <= n <= 3, not n = {n}")
+
+
+def li1_neg_exp(a):
+    """Li_1(-e^a) = -softplus(a)."""
+    return -softplus(a)
+
+
+def li2_neg_exp(a):
+    """Li_2(-e^a) for any real a (float64)."""
+    return -G(2, a)
+
+
+def li3_neg_exp(a):
+    """Li_3(-e^a) for any real a (float64)."""
+    return -G(3, a)
+
+
+# --------------------------------------------------------------------------
+# Q-Net operations (§2.4.3)
+# --------------------------------------------------------------------------
+def affine_transform(W1, b1, M, c):
+    """Eq 2.14: the net evaluated at ``M x + c`` is a net in x with
+    ``W1~ = W1 M`` and ``b1~ = b1 + W1 c``.
+
+    ``M`` is (d, d') (or batched (..., d, d')), ``c`` (d,) (or (..., d)).
+    Returns ``(W1~, b1~, jac)`` with ``jac`` the volume factor of the map:
+    |det M| for square M (integral over x of the new net = integral over the
+    mapped domain of the old one / |det M|), sqrt(det(M^T M)) otherwise.
+    """
+    W1 = np.asarray(W1, dtype=np.float64)
+    M = np.asarray(M, dtype=np.float64)
+    c = np.asarray(c, dtype=np.float64)
+    Wt = np.matmul(W1, M)
+    bt = np.asarray(b1, dtype=np.float64) + c @ W1.T
+    if M.shape[-1] == M.shape[-2]:
+        jac = np.abs(np.linalg.det(M))
+    else:
+        jac = np.sqrt(np.abs(np.linalg.det(np.swapaxes(M, -1, -2) @ M)))
+    return Wt, bt, jac
+
+
+def slice_net(W1, b1, dims, values):
+    """Eq 2.15: fix inputs ``dims`` to ``values``; returns the reduced ``(W1~, b1~)``."""
+    W1 = np.asarray(W1, dtype=np.float64)
+    dims = [int(d) for d in np.atleast_1d(dims)]
+    values = np.asarray(values, dtype=np.float64).reshape(len(dims))
+    keep = [j for j in range(W1.shape[1]) if j not in dims]
+    return W1[:, keep], np.asarray(b1, dtype=np.float64) + W1[:, dims] @ values
+
+
+def _box_G(n, W, c, lo, hi, budget):
+    """integral over the box [lo, hi] of G_n(W . x + c) dx, per row.
+
+    W, lo, hi: (N, d); c: (N,).  Axes are integrated last-to-first; an axis
+    with |w L| >= _SERIES_WL by the exact antiderivative (eq 2.11, one level),
+    otherwise by the midpoint series, which stays exact as w -> 0."""
+    N, d = W.shape
+    if d == 0:
+        return G(n, c)
+    w = W[:, -1]
+    lo_j, hi_j = lo[:, -1], hi[:, -1]
+    L = hi_j - lo_j
+    x = w * L
+    Wr, lor, hir = W[:, :-1], lo[:, :-1], hi[:, :-1]
+    out = np.empty(N)
+    exact = np.abs(x) >= _SERIES_WL
+    ie = np.flatnonzero(exact)
+    if ie.size:
+        we = w[ie]
+        up = _box_G(n + 1, Wr[ie], c[ie] + we * hi_j[ie], lor[ie], hir[ie], budget)
+        dn = _box_G(n + 1, Wr[ie], c[ie] + we * lo_j[ie], lor[ie], hir[ie], budget)
+        out[ie] = (up - dn) / we
+    iS = np.flatnonzero(~exact)
+    if iS.size:
+        mid = c[iS] + w[iS] * (0.5 * (lo_j[iS] + hi_j[iS]))
+        h2 = (0.5 * x[iS]) ** 2
+        acc = np.zeros(iS.size)
+        for k in range(budget + 1):
+            coef = h2 ** k / math.factorial(2 * k + 1)
+            acc += coef * _box_G(n - 2 * k, Wr[iS], mid, lor[iS], hir[iS], budget - k)
+        out[iS] = L[iS] * acc
+    return out
+
+
+def box_sigmoid_integrals(W, c, lo, hi):
+    """integral over [lo, hi] of sigmoid(W . x + c) dx for each row (N, d).
+
+    Boxes whose centre has a positive pre-activation are integrated as
+    volume - integral of sigmoid(-(W . x + c)), which keeps every polylog
+    argument small relative to the result."""
+    W = np.atleast_2d(np.asarray(W, dtype=np.float64))
+    N, d = W.shape
+    c = np.broadcast_to(np.asarray(c, dtype=np.float64), (N,)).copy()
+    lo = np.broadcast_to(np.asarray(lo, dtype=np.float64), (N, d)).copy()
+    hi = np.broadcast_to(np.asarray(hi, dtype=np.float64), (N, d)).copy()
+    zc = c + np.einsum("nd,nd->n", W, 0.5 * (lo + hi))
+    flip = zc > 0
+    sign = np.where(flip, -1.0, 1.0)
+    v = _box_G(0, W * sign[:, None], c * sign, lo, hi, _SERIES_ORDER)
+    vol = np.prod(hi - lo, axis=1)
+    return np.where(flip, vol - v, v)
+
+
+def subdomain_integral(W1, b1, w2, b2, lo, hi):
+    """§2.4.3.3: integral of ``w2 . sigmoid(W1 u + b1) + b2`` over the box
+    [lo, hi] of the net's own input space (d = W1.shape[1] = 1, 2 or 3).
+
+    Eq 2.10-2.11 with the box vertices as S and prod(hi - lo) for 2^d."""
+    W1 = np.atleast_2d(np.asarray(W1, dtype=np.float64))
+    lo = np.asarray(lo, dtype=np.float64).reshape(W1.shape[1])
+    hi = np.asarray(hi, dtype=np.float64).reshape(W1.shape[1])
+    a = np.minimum(lo, hi)
+    b = np.maximum(lo, hi)
+    v = box_sigmoid_integrals(W1, np.asarray(b1, dtype=np.float64), a, b)
+    return float(np.asarray(w2, dtype=np.float64) @ v + float(b2) * np.prod(b - a))
+
+
+# --------------------------------------------------------------------------
+# The 1-D case: integrals along rays
+# --------------------------------------------------------------------------
+def mean_sigmoid(a0, delta):
+    """Mean of sigmoid over [a0, a0 + delta] = (softplus(a0+delta) - softplus(a0)) / delta,
+    accurate for every delta including 0 (limit sigmoid(a0)).  Arrays broadcast."""
+    a0 = np.asarray(a0, dtype=np.float64)
+    delta = np.asarray(delta, dtype=np.float64)
+    a0, delta = np.broadcast_arrays(a0, delta)
+    shape = a0.shape
+    a0 = a0.reshape(-1)
+    delta = delta.reshape(-1)
+    ad = np.abs(delta)
+    with np.errstate(over="ignore"):
+        # sigmoid(a_lo) expm1(|delta|) = expm1(|delta|) / (1 + exp(-a_lo)); exp may
+        # overflow to inf for a_lo < -709, giving the correct limit 0.
+        den = np.minimum(delta, 0.0)
+        den += a0
+        np.negative(den, out=den)
+        np.exp(den, out=den)
+        den += 1.0
+        ad_c = np.maximum(ad, _TINY_DELTA)
+        np.minimum(ad_c, _HUGE_DELTA, out=ad_c)
+        g = np.expm1(ad_c)
+        g /= den
+        np.log1p(g, out=g)
+        g /= ad_c
+    del den, ad_c
+    tiny = ad < _TINY_DELTA if ad.size and ad.min() < _TINY_DELTA else None
+    if tiny is not None:
+        m = a0[tiny] + 0.5 * delta[tiny]
+        d2 = delta[tiny] ** 2
+        s, p, t = _sig_parts(m)
+        g[tiny] = s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
+    huge = ad > _HUGE_DELTA if ad.size and ad.max() > _HUGE_DELTA else None
+    if huge is not None:
+        dd = ad[huge]
+        a = a0[huge] + np.minimum(delta[huge], 0.0)
+        ahi = a + dd
+        diff = (np.maximum(dd + np.minimum(a, 0.0), 0.0)
+                + np.log1p(np.exp(-np.abs(ahi))) - np.log1p(np.exp(-np.abs(a))))
+        g[huge] = diff / dd
+    return g.reshape(shape)
+
+
+def interval_sigmoid_integrals(w, b, t0, t1):
+    """Li_1 sub-domain integral: integral_{t0}^{t1} sigmoid(w t + b) dt (arrays broadcast)."""
+    w, b, t0, t1 = (np.asarray(v, dtype=np.float64) for v in (w, b, t0, t1))
+    L = t1 - t0
+    return L * mean_sigmoid(w * t0 + b, w * L)
+
+
+def clip_rays_to_box(xo, xd, lo, hi, closed_hi=True):
+    """Slab test of rays x(t) = xo + t xd (N, 3) against [lo, hi] for t >= 0.
+
+    Returns (t0, t1, hit); a direction component of 0 (either sign) keeps the
+    slab iff the origin is inside it (lo <= x <= hi, or lo <= x < hi on axes
+    where ``closed_hi`` is False: the brick convention of
+    :meth:`Proxy.density_index`), tiny components give huge finite or
+    infinite t, never NaN."""
+    xo = np.asarray(xo, dtype=np.float64)
+    xd = np.asarray(xd, dtype=np.float64)
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    zero = np.abs(xd) < 1e-300        # treated as exactly parallel to the slab
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv = 1.0 / np.where(zero, 1.0, xd)
+        ta = (lo - xo) * inv
+        tb = (hi - xo) * inv
+    tn = np.minimum(ta, tb)
+    tf = np.maximum(ta, tb)
+    closed = np.broadcast_to(np.asarray(closed_hi, dtype=bool), (3,))
+    inside = (xo >= lo) & np.where(closed, xo <= hi, xo < hi)
+    tn = np.where(zero, np.where(inside, -np.inf, np.inf), tn)
+    tf = np.where(zero, np.where(inside, np.inf, -np.inf), tf)
+    t0 = np.maximum(tn.max(axis=-1), 0.0)
+    t1 = tf.min(axis=-1)
+    hit = t1 > t0
+    return t0, t1, hit
+
+
+def net_ray_integrals(net, xo, xd, t0, t1):
+    """integral_{t0}^{t1} density_net(xo + t xd) dt for index-space rays (N, 3).
+
+    The rays are assumed clipped to the net's box.  Per ray and hidden unit:
+    eq 2.14 maps the net through u(t) = u_o + t u_d (a 1-D net in t with
+    weight s = W1 . u_d and bias W1 . u_o + b1), then the sub-domain
+    integral over [t0, t1] is L * mean_sigmoid(a0, s L)."""
+    scale = 2.0 / (net.hi - net.lo)
+    uo = (xo - net.lo) * scale - 1.0           # normalised origin
+    ud = xd * scale                             # normalised direction (per unit t)
+    L = t1 - t0
+    u0 = uo + t0[:, None] * ud                  # clip start: the sub-domain becomes [0, L]
+    n = xo.shape[0]
+    h = net.hidden
+    out = np.empty(n)
+    step = max(1, _CHUNK_ELEMENTS // h)
+    W1T = net.W1.T
+    for s in range(0, n, step):
+        e = min(n, s + step)
+        # eq 2.14 with M = u_d (3x1), c = u0: the 1-D net in t
+        slope = ud[s:e] @ W1T                   # (n, H)  W1~
+        a0 = u0[s:e] @ W1T                      # (n, H)  b1~ = b1 + W1 u0
+        a0 += net.b1
+        slope *= L[s:e, None]                   # delta = s L
+        g = mean_sigmoid(a0, slope)             # Li_1 sub-domain integral / L
+        out[s:e] = g @ net.w2
+    out += net.b2
+    return L * (net.y_shift + net.y_scale * out)
+
+
+def _rays_to_index(proxy, origins, directions):
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    o, d = np.broadcast_arrays(o, d)
+    if o.shape[-1] != 3:
+        from .proxy import ProxyError
+        raise ProxyError(f"Ray origins and directions must have a last axis of size 3, got shape {o.shape}.")
+    shape = o.shape[:-1]
+    o = o.reshape(-1, 3)
+    d = d.reshape(-1, 3)
+    # tau only depends on the direction of d (|d| dt is the world length), so
+    # rays are re-parametrised by world arc length s: d -> d / |d|.  Scaling by
+    # the largest component first keeps |d| from under/overflowing.
+    big = np.max(np.abs(d), axis=1)
+    ok = big > 0
+    dn = np.zeros_like(d)
+    dn[ok] = d[ok] / big[ok, None]
+    dn[ok] /= np.sqrt(np.einsum("ij,ij->i", dn[ok], dn[ok]))[:, None]
+    m = proxy.world_to_index
+    xo = o @ m[:3, :3].T + m[:3, 3]
+    xd = dn @ m[:3, :3].T
+    return shape, xo, xd, ok.astype(np.float64)
+
+
+def proxy_optical_depth(proxy, origins, directions, density_multiplier=1.0):
+    """tau = integral_{t>=0} density(o + t d) |d| dt in world units, per ray (float64).
+
+    Computed as integral_{s>=0} density(o + s d/|d|) ds (s = t |d| is the world
+    arc length); a zero direction gives tau = 0."""
+    shape, xo, xd, dlen = _rays_to_index(proxy, origins, directions)
+    tau = np.zeros(xo.shape[0])
+    lo, hi = proxy.bounds_index()
+    t0, t1, hit = clip_rays_to_box(xo, xd, lo, hi)
+    live = np.flatnonzero(hit & np.isfinite(t0) & np.isfinite(t1))
+    if live.size:
+        xo_l, xd_l = xo[live], xd[live]
+        acc = np.zeros(live.size)
+        single = len(proxy.nets) == 1
+        for net in proxy.nets:
+            if single:
+                b0, b1, bh = t0[live], t1[live], np.ones(live.size, bool)
+                if not (np.array_equal(net.lo, lo) and np.array_equal(net.hi, hi)):
+                    b0, b1, bh = clip_rays_to_box(xo_l, xd_l, net.lo, net.hi)
+            else:
+                b0, b1, bh = clip_rays_to_box(xo_l, xd_l, net.lo, net.hi, proxy.closed_hi(net))
+            sel = np.flatnonzero(bh)
+            if sel.size:
+                acc[sel] += net_ray_integrals(net, xo_l[sel], xd_l[sel], b0[sel], b1[sel])
+        tau[live] = acc * dlen[live]
+    if density_multiplier != 1.0:
+        tau *= float(density_multiplier)
+    return tau.reshape(shape)
+
+
+# --------------------------------------------------------------------------
+# Volume integrals of a proxy
+# --------------------------------------------------------------------------
+def net_box_integral(net, lo_idx, hi_idx):
+    """Exact integral of one net's density over index-space boxes (B, 3) (clipped to its box)."""
+    lo_idx = np.maximum(np.atleast_2d(np.asarray(lo_idx, dtype=np.float64)), net.lo)
+    hi_idx = np.minimum(np.atleast_2d(np.asarray(hi_idx, dtype=np.float64)), net.hi)
+    nb = lo_idx.shape[0]
+    out = np.zeros(nb)
+    ok = np.flatnonzero(np.all(hi_idx > lo_idx, axis=1))
+    if ok.size == 0:
+        return out
+    scale = 2.0 / (net.hi - net.lo)
+    ulo = (lo_idx[ok] - net.lo) * scale - 1.0
+    uhi = (hi_idx[ok] - net.lo) * scale - 1.0
+    vol_u = np.prod(uhi - ulo, axis=1)
+    h = net.hidden
+    step = max(1, _CHUNK_ELEMENTS // (4 * h))
+    raw = np.empty(ok.size)
+    for s in range(0, ok.size, step):
+        e = min(ok.size, s + step)
+        m = e - s
+        W = np.broadcast_to(net.W1, (m, h, 3)).reshape(-1, 3)
+        c = np.broadcast_to(net.b1, (m, h)).reshape(-1)
+        lo_b = np.repeat(ulo[s:e], h, axis=0)
+        hi_b = np.repeat(uhi[s:e], h, axis=0)
+        v = box_sigmoid_integrals(W, c, lo_b, hi_b).reshape(m, h)
+        raw[s:e] = v @ net.w2 + net.b2 * vol_u[s:e]
+    jac = 1.0 / np.prod(scale)                 # d x_idx = du / prod(scale)
+    out[ok] = jac * (net.y_scale * raw + net.y_shift * vol_u)
+    return out
+
+
+def proxy_total_mass(proxy):
+    """Exact integral of the proxy density over all boxes, in world units."""
+    det = abs(float(np.linalg.det(proxy.index_to_world[:3, :3])))
+    total = 0.0
+    for net in proxy.nets:
+        total += float(net_box_integral(net, net.lo[None], net.hi[None])[0])
+    return total * det
+
+
+def proxy_cell_averages(proxy, shape):
+    """Exact averages of the proxy density over the cells [i-0.5, i+0.5]^3 of a grid of ``shape``.
+
+    Cells are split at every net's box faces, so boxes need not align with cells."""
+    shape = tuple(int(v) for v in shape)
+    out = np.zeros(shape)
+    for net in proxy.nets:
+        axes = []
+        for j in range(3):
+            lo, hi = net.lo[j], net.hi[j]
+            first = max(0, int(math.floor(lo + 0.5)))
+            last = min(shape[j] - 1, int(math.ceil(hi - 0.5)))
+            if last < first:
+                axes = None
+                break
+            cells = np.arange(first, last + 1)
+            a = np.maximum(cells - 0.5, lo)
+            b = np.minimum(cells + 0.5, hi)
+            keep = b > a
+            axes.append((cells[keep], a[keep], b[keep]))
+        if axes is None or any(ax[0].size == 0 for ax in axes):
+            continue
+        ci, cj, ck = np.meshgrid(axes[0][0], axes[1][0], axes[2][0], indexing="ij")
+        lo_b = np.stack(np.meshgrid(axes[0][1], axes[1][1], axes[2][1], indexing="ij"), -1).reshape(-1, 3)
+        hi_b = np.stack(np.meshgrid(axes[0][2], axes[1][2], axes[2][2], indexing="ij"), -1).reshape(-1, 3)
+        vals = net_box_integral(net, lo_b, hi_b)
+        np.add.at(out, (ci.ravel(), cj.ravel(), ck.ravel()), vals)
+    return out    # cells have unit volume in index space

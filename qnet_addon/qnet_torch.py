@@ -1,0 +1,156 @@
+"""The closed-form ray integral of :mod:`.qnet`, batched in torch (CPU or CUDA).
+
+Same math as :func:`qnet.proxy_optical_depth` (see that module's docstring for
+the stability formulas): every ray goes to the device once, all of them are
+processed in chunks of rays x hidden units, and only the final tau comes back.
+torch is imported lazily so that the rest of the library works without it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .qnet import _CHUNK_ELEMENTS, _TINY_DELTA, _rays_to_index
+
+_HUGE = {"float64": 700.0, "float32": 80.0}
+
+
+def _torch():
+    try:
+        import torch
+    except Exception as exc:  # ImportError, or a broken CUDA build
+        from .proxy import ProxyError
+        raise ProxyError(f"The torch backend needs PyTorch, which could not be imported ({exc}); "
+                         "use backend='numpy' or install torch.") from None
+    return torch
+
+
+def mean_sigmoid_torch(a0, delta):
+    """(softplus(a0 + delta) - softplus(a0)) / delta for torch tensors, stable for every delta."""
+    torch = _torch()
+    huge_lim = _HUGE["float32" if a0.dtype in (torch.float32, torch.float16, torch.bfloat16) else "float64"]
+    ad = delta.abs()
+    alo = a0 + torch.clamp(delta, max=0.0)
+    ad_c = torch.clamp(ad, min=_TINY_DELTA, max=huge_lim)
+    g = torch.log1p(torch.sigmoid(alo) * torch.expm1(ad_c)) / ad_c
+    tiny = ad < _TINY_DELTA
+    if bool(tiny.any()):
+        m = a0 + 0.5 * delta
+        d2 = delta * delta
+        s = torch.sigmoid(m)
+        p = s * torch.sigmoid(-m)
+        t = torch.tanh(0.5 * m)
+        g = torch.where(tiny, s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0)), g)
+    huge = ad > huge_lim
+    if bool(huge.any()):
+        ahi = alo + ad
+        diff = (torch.clamp(ad + torch.clamp(alo, max=0.0), min=0.0)
+                + torch.log1p(torch.exp(-ahi.abs())) - torch.log1p(torch.exp(-alo.abs())))
+        g = torch.where(huge, diff / torch.clamp(ad, min=1.0), g)
+    return g
+
+
+def clip_rays_to_box_torch(xo, xd, lo, hi, closed_hi=None):
+    """Slab test (see :func:`qnet.clip_rays_to_box`) on torch tensors."""
+    torch = _torch()
+    zero = xd.abs() < (1e-300 if xd.dtype == torch.float64 else 1e-37)
+    inv = 1.0 / torch.where(zero, torch.ones_like(xd), xd)
+    ta = (lo - xo) * inv
+    tb = (hi - xo) * inv
+    tn = torch.minimum(ta, tb)
+    tf = torch.maximum(ta, tb)
+    upper = xo <= hi
+    if closed_hi is not None:
+        upper = torch.where(closed_hi, upper, xo < hi)
+    inside = (xo >= lo) & upper
+    inf = torch.full_like(tn, float("inf"))
+    tn = torch.where(zero, torch.where(inside, -inf, inf), tn)
+    tf = torch.where(zero, torch.where(inside, inf, -inf), tf)
+    t0 = torch.clamp(tn.amax(dim=-1), min=0.0)
+    t1 = tf.amin(dim=-1)
+    return t0, t1, t1 > t0
+
+
+class TorchNet:
+    """A net's parameters on a device (cache it to render many frames)."""
+
+    def __init__(self, net, device, dtype):
+        torch = _torch()
+        kw = dict(device=device, dtype=dtype)
+        self.W1T = torch.as_tensor(net.W1.T.copy(), **kw)
+        self.b1 = torch.as_tensor(net.b1, **kw)
+        self.w2 = torch.as_tensor(net.w2, **kw)
+        self.lo = torch.as_tensor(net.lo, **kw)
+        self.hi = torch.as_tensor(net.hi, **kw)
+        self.scale = 2.0 / (self.hi - self.lo)
+        self.b2, self.y_scale, self.y_shift = net.b2, net.y_scale, net.y_shift
+        self.hidden = net.hidden
+        self.closed_hi = None
+
+    def ray_integrals(self, xo, xd, t0, t1):
+        """integral_{t0}^{t1} density(xo + t xd) dt (index-space rays, clipped to the box)."""
+        torch = _torch()
+        uo = (xo - self.lo) * self.scale - 1.0
+        ud = xd * self.scale
+        L = t1 - t0
+        u0 = uo + t0[:, None] * ud
+        n = xo.shape[0]
+        out = torch.empty(n, dtype=xo.dtype, device=xo.device)
+        step = max(1, _CHUNK_ELEMENTS // self.hidden)
+        for s in range(0, n, step):
+            e = min(n, s + step)
+            slope = (ud[s:e] @ self.W1T) * L[s:e, None]       # eq 2.14: delta = (W1 u_d) L
+            a0 = torch.addmm(self.b1, u0[s:e], self.W1T)        # eq 2.14: b1 + W1 u0
+            out[s:e] = mean_sigmoid_torch(a0, slope) @ self.w2
+        return L * (self.y_shift + self.y_scale * (out + self.b2))
+
+
+def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0, device=None, dtype=None,
+                              return_tensor=False):
+    """tau per ray like :meth:`Proxy.optical_depth`, computed in torch.
+
+    ``origins``/``directions`` may be NumPy arrays or torch tensors (..., 3).
+    Returns a float64 NumPy array (or the tensor on the device with
+    ``return_tensor=True``)."""
+    torch = _torch()
+    dtype = torch.float64 if dtype is None else dtype
+    if isinstance(dtype, str):
+        dtype = getattr(torch, dtype)
+    if device is None:
+        device = "cpu"
+    if isinstance(origins, torch.Tensor):
+        origins = origins.detach().cpu().numpy()
+    if isinstance(directions, torch.Tensor):
+        directions = directions.detach().cpu().numpy()
+    shape, xo_np, xd_np, ok_np = _rays_to_index(proxy, origins, directions)
+    kw = dict(device=device, dtype=dtype)
+    xo = torch.as_tensor(xo_np, **kw)
+    xd = torch.as_tensor(xd_np, **kw)
+    ok = torch.as_tensor(ok_np, **kw)
+    lo, hi = proxy.bounds_index()
+    t0, t1, hit = clip_rays_to_box_torch(xo, xd, torch.as_tensor(lo, **kw), torch.as_tensor(hi, **kw))
+    live = torch.nonzero(hit & torch.isfinite(t0) & torch.isfinite(t1) & (ok > 0)).reshape(-1)
+    tau = torch.zeros(xo.shape[0], **kw)
+    if live.numel():
+        xo_l, xd_l = xo[live], xd[live]
+        acc = torch.zeros(live.numel(), **kw)
+        cache = getattr(proxy, "_torch_cache", None)
+        key = (str(device), str(dtype), tuple(id(n) for n in proxy.nets))
+        if cache is None or cache[0] != key:
+            cache = (key, [TorchNet(n, device, dtype) for n in proxy.nets])
+            for tn, n in zip(cache[1], proxy.nets):
+                tn.closed_hi = torch.as_tensor(proxy.closed_hi(n), device=device)
+            try:
+                proxy._torch_cache = cache
+            except AttributeError:
+                pass
+        for tn in cache[1]:
+            b0, b1, bh = clip_rays_to_box_torch(xo_l, xd_l, tn.lo, tn.hi, tn.closed_hi)
+            sel = torch.nonzero(bh).reshape(-1)
+            if sel.numel():
+                acc.index_add_(0, sel, tn.ray_integrals(xo_l[sel], xd_l[sel], b0[sel], b1[sel]))
+        tau[live] = acc
+    if density_multiplier != 1.0:
+        tau = tau * float(density_multiplier)
+    if return_tensor:
+        return tau.reshape(shape)
+    return tau.detach().cpu().numpy().astype(np.float64).reshape(shape)
