@@ -203,11 +203,7 @@ def test_fov_is_blenders_angle_for_the_fitted_sensor():
 
 
 # ============================================================ real Blender
-@pytest.fixture
-def blender():
-    import bpy
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    return bpy
+# (the ``blender`` fixture, an empty factory scene, comes from conftest.py)
 
 
 def make_camera(bpy, location=(0, 0, 0), rotation=(0, 0, 0), scale=(1, 1, 1),
