@@ -1,0 +1,173 @@
+"""``python -m qnet_addon``: the headless entry point, its outputs and its error sentences."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SAMPLES
+from qnet_addon.imageio import exr_bytes, png_bytes, write_exr
+from qnet_addon.vdb import _bundled_site_packages
+
+PLUME = os.path.join(SAMPLES, "plume", "plume.blend")
+FRAME = 40
+
+
+def cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "qnet_addon", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def read_image(path):
+    """Read an image with OpenImageIO (bundled with the bpy module): an independent reader."""
+    for p in _bundled_site_packages():
+        if p not in sys.path:
+            sys.path.append(p)
+    import OpenImageIO as oiio
+
+    buf = oiio.ImageBuf(str(path))
+    assert not buf.has_error, buf.geterror()
+    return buf.spec(), buf.get_pixels(oiio.FLOAT)
+
+
+def assert_one_sentence_error(proc, pattern):
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    err = proc.stderr.strip()
+    assert err.startswith("error: ") and "\n" not in err, err  # one line, no traceback
+    assert "Traceback" not in proc.stderr
+    import re
+    assert re.search(pattern, err), err
+
+
+@pytest.fixture(scope="module")
+def plume_render(tmp_path_factory):
+    out = tmp_path_factory.mktemp("render")
+    proc = cli("render", PLUME, "--frame", FRAME, "-o", out / "tau.exr", "--preview", out / "tau.png", "--json")
+    assert proc.returncode == 0, proc.stderr
+    return out, json.loads(proc.stdout)
+
+
+def test_render_blend_writes_exr_png_and_summary(plume_render):
+    out, summary = plume_render
+    spec, px = read_image(out / "tau.exr")
+    r = summary["render"]
+    assert (spec.width, spec.height) == (r["width"], r["height"])
+    assert list(spec.channelnames) == ["Y"]
+    tau = px[..., 0]
+    assert tau.max() == pytest.approx(r["tau_max"], rel=1e-6)
+    assert r["rays_hit"] > 0 and r["voxel_steps"] > r["rays_hit"]
+    assert summary["frame"] == FRAME and summary["volume"]["active_voxels"] > 0
+    for key in ("load_s", "render_s", "write_s", "total_s"):
+        assert summary["timings"][key] >= 0
+    pspec, prev = read_image(out / "tau.png")
+    assert (pspec.width, pspec.height) == (spec.width, spec.height)
+    # Preview = display-encoded transmittance: dark where tau is large, white where it is 0.
+    assert prev[..., 0][tau == 0].min() == pytest.approx(1.0)
+    assert prev[..., 0].flat[np.argmax(tau)] < 0.99
+
+
+def test_export_volume_and_camera_then_render_the_same_image(plume_render, tmp_path):
+    out, summary = plume_render
+    assert cli("export-volume", PLUME, "--frame", FRAME, "-o", tmp_path / "v.npz").returncode == 0
+    assert cli("export-camera", PLUME, "--frame", FRAME, "-o", tmp_path / "cam.json").returncode == 0
+    with np.load(tmp_path / "v.npz") as z:
+        assert sorted(z.files) == ["density", "index_to_world"]
+    proc = cli("render", tmp_path / "v.npz", "--camera-json", tmp_path / "cam.json", "-o", tmp_path / "tau.npy")
+    assert proc.returncode == 0, proc.stderr
+    a = np.load(tmp_path / "tau.npy")
+    _, px = read_image(out / "tau.exr")
+    np.testing.assert_array_equal(a, px[..., 0])
+
+
+def test_resolution_override_and_vdb_input(tmp_path):
+    vdb = os.path.join(SAMPLES, "plume", "plume_cache", "data", f"fluid_data_{FRAME:04d}.vdb")
+    assert cli("export-camera", PLUME, "-o", tmp_path / "cam.json").returncode == 0
+    proc = cli("render", vdb, "--grid", "density", "--camera-json", tmp_path / "cam.json", "--resolution", "40x30",
+               "--interpolation", "nearest", "-o", tmp_path / "t.npy", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert np.load(tmp_path / "t.npy").shape == (30, 40)
+    assert json.loads(proc.stdout)["render"]["interpolation"] == "nearest"
+
+
+@pytest.mark.parametrize("args,pattern", [
+    (["render", "missing.blend", "-o", "x.exr"], r"does not exist; check the path"),
+    (["render", PLUME, "--frame", 7, "-o", "x.exr"], r"Frame 7 is not in the cache .*cached frames: 36-40\); bake it or pick a cached frame"),
+    (["render", PLUME, "--frame", FRAME, "--resolution", "0x10", "-o", "x.exr"], r"resolution is 0x10; use at least 1x1 pixels"),
+    (["render", PLUME, "--frame", FRAME, "--domain", "Cube", "-o", "x.exr"], r"no object named 'Cube'"),
+    (["render", PLUME, "--frame", FRAME, "-o", "x.png"], r"must end in \.exr or \.npy"),
+    (["export-volume", PLUME, "--frame", FRAME, "-o", "x.vdb"], r"must end in \.npz"),
+])
+def test_bad_input_is_one_sentence_and_writes_nothing(tmp_path, args, pattern):
+    args = [str(tmp_path / a) if a in ("x.exr", "x.png", "x.vdb", "missing.blend") else a for a in args]
+    proc = cli(*args)
+    assert_one_sentence_error(proc, pattern)
+    assert os.listdir(tmp_path) == []
+
+
+def test_camera_inside_the_volume(tmp_path):
+    assert cli("export-volume", PLUME, "--frame", FRAME, "-o", tmp_path / "v.npz").returncode == 0
+    assert cli("export-camera", PLUME, "-o", tmp_path / "cam.json").returncode == 0
+    cam = json.loads((tmp_path / "cam.json").read_text())
+    with np.load(tmp_path / "v.npz") as z:
+        centre = z["index_to_world"] @ np.append((np.array(z["density"].shape) - 1) / 2, 1.0)
+    for row in range(3):
+        cam["matrix_world"][row][3] = float(centre[row])
+    (tmp_path / "inside.json").write_text(json.dumps(cam))
+    proc = cli("render", tmp_path / "v.npz", "--camera-json", tmp_path / "inside.json", "-o", tmp_path / "t.npy")
+    assert_one_sentence_error(proc, r"camera is inside the smoke volume's bounds; move it outside")
+    assert not (tmp_path / "t.npy").exists()
+    proc = cli("render", tmp_path / "v.npz", "--camera-json", tmp_path / "inside.json", "--allow-inside",
+               "--resolution", "16x12", "-o", tmp_path / "t.npy")
+    assert proc.returncode == 0 and np.load(tmp_path / "t.npy").max() > 0
+
+
+def test_no_camera_and_corrupt_inputs(tmp_path):
+    np.savez(tmp_path / "v.npz", density=np.ones((2, 2, 2), np.float32), index_to_world=np.eye(4))
+    assert_one_sentence_error(cli("render", tmp_path / "v.npz", "-o", tmp_path / "t.npy"),
+                              r"No camera: give --camera-json")
+    (tmp_path / "bad.npz").write_bytes(b"garbage")
+    assert_one_sentence_error(cli("render", tmp_path / "bad.npz", "-o", tmp_path / "t.npy"),
+                              r"could not be read as a volume \.npz")
+    cam = {"matrix_world": [[1, 0, 0, 0.5], [0, 1, 0, 0.5], [0, 0, 1, 10], [0, 0, 0, 1]],
+           "resolution_x": 0, "resolution_y": 20}
+    (tmp_path / "cam0.json").write_text(json.dumps(cam))
+    assert_one_sentence_error(cli("render", tmp_path / "v.npz", "--camera-json", tmp_path / "cam0.json",
+                                  "-o", tmp_path / "t.npy"), r"resolution is 0x20")
+    cam["resolution_x"] = 20
+    (tmp_path / "cam.json").write_text(json.dumps(cam))
+    np.savez(tmp_path / "zero.npz", density=np.zeros((2, 2, 2), np.float32), index_to_world=np.eye(4))
+    assert_one_sentence_error(cli("render", tmp_path / "zero.npz", "--camera-json", tmp_path / "cam.json",
+                                  "-o", tmp_path / "t.npy"), r"is empty \(no smoke\); pick a frame with smoke")
+    assert not (tmp_path / "t.npy").exists()
+
+
+# --------------------------------------------------------------------- image I/O
+
+def test_exr_round_trip_through_openimageio(tmp_path):
+    rng = np.random.default_rng(0)
+    a = rng.random((5, 7)).astype(np.float32) * 100
+    b = -a
+    write_exr(tmp_path / "x.exr", {"Y": a, "Z": b})
+    spec, px = read_image(tmp_path / "x.exr")
+    assert (spec.width, spec.height) == (7, 5)
+    got = {n: px[..., i] for i, n in enumerate(spec.channelnames)}
+    np.testing.assert_array_equal(got["Y"], a)  # bit exact: FLOAT pixels, no compression
+    np.testing.assert_array_equal(got["Z"], b)
+
+
+def test_png_round_trip_and_top_left_origin(tmp_path):
+    img = np.zeros((4, 6))
+    img[0, 0] = 1.0  # top-left pixel
+    (tmp_path / "x.png").write_bytes(png_bytes(img))
+    _, px = read_image(tmp_path / "x.png")
+    assert px[0, 0, 0] == 1.0 and px[..., 0].sum() == 1.0
+
+
+def test_image_writers_reject_bad_shapes():
+    from qnet_addon.errors import QNetError
+    with pytest.raises(QNetError):
+        exr_bytes({"Y": np.zeros((0, 3))})
+    with pytest.raises(QNetError):
+        png_bytes(np.zeros((2, 2, 5)))
