@@ -18,8 +18,9 @@ Stability (all real arguments, never NaN/inf):
   (exact identity, no cancellation for small delta, no overflow for
   |delta| <= 700); for |delta| < 1e-3 the mean value of the sigmoid over the
   interval is the midpoint series ``s(m) + s''(m) delta^2/24 + s''''(m) delta^4/1920``
-  (so s = 0 or 1e-300 is exact: L * sigmoid(a0)); for |delta| > 700 the
-  relu + log1p form of the softplus difference.
+  (so s = 0 or 1e-300 is exact: L * sigmoid(a0)); for |delta| > 700, or
+  a_lo < -668 where sigmoid(a_lo) leaves the normal range, the
+  relu + log1p form ``max(|delta| + min(a_lo, 0), 0) + log1p(e^-|a_hi|) - log1p(e^-|a_lo|)``.
 * Li_2, Li_3 of -e^a: Taylor series in a about 0 with Dirichlet-eta
   coefficients for |a| <= 1, the defining series in e^a for a < -1, and the
   inversion formulas for a > 1:
@@ -296,20 +297,27 @@ def mean_sigmoid(a0, delta):
         g /= den
         np.log1p(g, out=g)
         g /= ad_c
-    del den, ad_c
+    del ad_c
+    # Deep negative tail (sigmoid(a_lo) < 1e-290) or |delta| > 700: the
+    # relu + log1p form of the softplus difference, relatively accurate there.
+    far = None
+    if ad.size and (ad.max() > _HUGE_DELTA or den.max() > 1e290):
+        far = (ad > _HUGE_DELTA) | ((den > 1e290) & (ad >= _TINY_DELTA))
+    del den
     tiny = ad < _TINY_DELTA if ad.size and ad.min() < _TINY_DELTA else None
     if tiny is not None:
         m = a0[tiny] + 0.5 * delta[tiny]
         d2 = delta[tiny] ** 2
         s, p, t = _sig_parts(m)
         g[tiny] = s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
-    huge = ad > _HUGE_DELTA if ad.size and ad.max() > _HUGE_DELTA else None
+    huge = far
     if huge is not None:
         dd = ad[huge]
-        a = a0[huge] + np.minimum(delta[huge], 0.0)
-        ahi = a + dd
-        diff = (np.maximum(dd + np.minimum(a, 0.0), 0.0)
-                + np.log1p(np.exp(-np.abs(ahi))) - np.log1p(np.exp(-np.abs(a))))
+        a, dl = a0[huge], delta[huge]
+        alo = a + np.minimum(dl, 0.0)          # one of the two ends is a0 itself (exact)
+        ahi = a + np.maximum(dl, 0.0)
+        relu_diff = np.where(alo >= 0, dd, np.maximum(ahi, 0.0))   # relu(ahi) - relu(alo)
+        diff = relu_diff + np.log1p(np.exp(-np.abs(ahi))) - np.log1p(np.exp(-np.abs(alo)))
         g[huge] = diff / dd
     return g.reshape(shape)
 

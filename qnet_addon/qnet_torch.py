@@ -27,11 +27,13 @@ def _torch():
 def mean_sigmoid_torch(a0, delta):
     """(softplus(a0 + delta) - softplus(a0)) / delta for torch tensors, stable for every delta."""
     torch = _torch()
-    huge_lim = _HUGE["float32" if a0.dtype in (torch.float32, torch.float16, torch.bfloat16) else "float64"]
+    low = a0.dtype in (torch.float32, torch.float16, torch.bfloat16)
+    huge_lim = _HUGE["float32" if low else "float64"]
     ad = delta.abs()
     alo = a0 + torch.clamp(delta, max=0.0)
     ad_c = torch.clamp(ad, min=_TINY_DELTA, max=huge_lim)
-    g = torch.log1p(torch.sigmoid(alo) * torch.expm1(ad_c)) / ad_c
+    den = 1.0 + torch.exp(-alo)                      # inf for very negative a_lo: g -> 0
+    g = torch.log1p(torch.expm1(ad_c) / den) / ad_c
     tiny = ad < _TINY_DELTA
     if bool(tiny.any()):
         m = a0 + 0.5 * delta
@@ -40,12 +42,12 @@ def mean_sigmoid_torch(a0, delta):
         p = s * torch.sigmoid(-m)
         t = torch.tanh(0.5 * m)
         g = torch.where(tiny, s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0)), g)
-    huge = ad > huge_lim
+    huge = (ad > huge_lim) | ((den > (1e30 if low else 1e290)) & ~tiny)
     if bool(huge.any()):
-        ahi = alo + ad
-        diff = (torch.clamp(ad + torch.clamp(alo, max=0.0), min=0.0)
-                + torch.log1p(torch.exp(-ahi.abs())) - torch.log1p(torch.exp(-alo.abs())))
-        g = torch.where(huge, diff / torch.clamp(ad, min=1.0), g)
+        ahi = a0 + torch.clamp(delta, min=0.0)
+        relu_diff = torch.where(alo >= 0, ad, torch.clamp(ahi, min=0.0))
+        diff = relu_diff + torch.log1p(torch.exp(-ahi.abs())) - torch.log1p(torch.exp(-alo.abs()))
+        g = torch.where(huge, diff / torch.clamp(ad, min=_TINY_DELTA), g)
     return g
 
 
