@@ -18,6 +18,7 @@ File format (one ``.npz``, no pickle): ``qnet_format`` = "qnet-proxy",
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -289,7 +290,12 @@ def load_proxy(path) -> Proxy:
     if isinstance(path, (str, os.PathLike)) and not os.path.exists(name):
         raise ProxyError(f"Proxy file {name!r} does not exist; {_FIT_HINT}")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with contextlib.ExitStack() as stack:
+            f = path if isinstance(path, io.IOBase) else stack.enter_context(open(name, "rb"))
+            z = np.load(f, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ProxyError(f"{name!r} is not a Q-Net proxy file (not an .npz archive); {_FIT_HINT}")
+            stack.enter_context(z)
             files = set(z.files)
             if "qnet_format" not in files:
                 raise ProxyError(f"{name!r} is not a Q-Net proxy file (missing 'qnet_format'); {_FIT_HINT}")
