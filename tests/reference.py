@@ -85,7 +85,7 @@ def _plane_crossings(o, d, t0, t1, offset):
         x0 = o[a] + t0 * d[a]
         x1 = o[a] + t1 * d[a]
         lo, hi = (x0, x1) if x0 <= x1 else (x1, x0)
-        m = np.arange(np.floor(lo - offset) , np.ceil(hi - offset) + 1, dtype=np.float64).astype(LD)
+        m = np.arange(np.floor(lo - offset), np.ceil(hi - offset) + 1, dtype=np.float64).astype(LD)
         planes = m + LD(offset)
         t = (planes - o[a]) / d[a]
         ts.append(t[(t > t0) & (t < t1)])
@@ -196,9 +196,10 @@ def reference_tau(volume, origins, directions, interpolation="nearest", density_
 
 
 def box_chord(lo, hi, origins, directions, t_min=0.0, t_max=np.inf):
-    """Length (in units of |direction|, times |direction|) of each ray inside an axis box.
+    """Length ``(t1 - t0) * |direction|`` of each ray's part inside the axis box [lo, hi].
 
-    Plain float64 slab intersection used for analytic checks.
+    Slab intersection (extended precision) for analytic chord checks; ``t`` is
+    limited to ``max(t_min, 0) <= t <= t_max``.
     """
     o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
     d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)

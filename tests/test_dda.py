@@ -429,6 +429,25 @@ def test_very_long_rays(backend, interp):
                                    march(vol, o2, d2, interp, backend=backend), rtol=RTOL, atol=ATOL)
 
 
+@backend_p
+@interp_p
+@pytest.mark.parametrize("scale", [1e-170, 1e160])
+def test_extreme_direction_magnitudes(backend, interp, scale):
+    """'Any direction length': |d| whose square under- or overflows float64
+    still gives the tau of the unit direction (the integral does not depend on |d|)."""
+    vol = Volume(grid(), DYADIC)
+    rng = np.random.default_rng(35)
+    target = rng.uniform(0, 4, (10, 3)) @ DYADIC[:3, :3].T + DYADIC[:3, 3]
+    u = rng.normal(size=(10, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o = target - 20 * u
+    base = march(vol, o, u, interp, backend=backend)
+    assert np.all(base > 0)
+    with np.errstate(over="ignore", under="ignore"):
+        tau = march(vol, o, u * scale, interp, backend=backend)
+    np.testing.assert_allclose(tau, base, rtol=RTOL, atol=ATOL)
+
+
 # --------------------------------------------------------------------------
 # grid shapes and values
 # --------------------------------------------------------------------------
