@@ -44,7 +44,7 @@ from fractions import Fraction
 
 import numpy as np
 
-_CHUNK_ELEMENTS = 1 << 19   # rays x hidden units per chunk (4 MB per float64 temporary)
+_CHUNK_ELEMENTS = 1 << 15   # rays x hidden units per chunk (256 kB temporaries stay in cache)
 _TINY_DELTA = 1e-3          # below: midpoint series of the mean sigmoid
 _HUGE_DELTA = 700.0         # above: expm1 would overflow; relu + log1p form
 _SERIES_WL = 0.05           # box axes with |w L| below this use the midpoint series
@@ -459,7 +459,7 @@ def net_box_integral(net, lo_idx, hi_idx):
     uhi = (hi_idx[ok] - net.lo) * scale - 1.0
     vol_u = np.prod(uhi - ulo, axis=1)
     h = net.hidden
-    step = max(1, _CHUNK_ELEMENTS // (4 * h))
+    step = max(1, (1 << 18) // h)
     raw = np.empty(ok.size)
     for s in range(0, ok.size, step):
         e = min(ok.size, s + step)

@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .qnet import _CHUNK_ELEMENTS, _TINY_DELTA, _rays_to_index
+from .qnet import _TINY_DELTA, _rays_to_index
+
+# rays x hidden units per chunk: large on a GPU, cache-sized on a CPU
+_CHUNK_GPU = 1 << 22
+_CHUNK_CPU = 1 << 16
 
 _HUGE = {"float64": 700.0, "float32": 80.0}
 
@@ -35,19 +39,20 @@ def mean_sigmoid_torch(a0, delta):
     den = 1.0 + torch.exp(-alo)                      # inf for very negative a_lo: g -> 0
     g = torch.log1p(torch.expm1(ad_c) / den) / ad_c
     tiny = ad < _TINY_DELTA
-    if bool(tiny.any()):
-        m = a0 + 0.5 * delta
-        d2 = delta * delta
+    if bool(tiny.any()):                             # only the (rare) tiny-slope lanes
+        m = a0[tiny] + 0.5 * delta[tiny]
+        d2 = delta[tiny] ** 2
         s = torch.sigmoid(m)
         p = s * torch.sigmoid(-m)
         t = torch.tanh(0.5 * m)
-        g = torch.where(tiny, s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0)), g)
+        g[tiny] = s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
     huge = (ad > huge_lim) | ((den > (1e30 if low else 1e290)) & ~tiny)
     if bool(huge.any()):
-        ahi = a0 + torch.clamp(delta, min=0.0)
-        relu_diff = torch.where(alo >= 0, ad, torch.clamp(ahi, min=0.0))
-        diff = relu_diff + torch.log1p(torch.exp(-ahi.abs())) - torch.log1p(torch.exp(-alo.abs()))
-        g = torch.where(huge, diff / torch.clamp(ad, min=_TINY_DELTA), g)
+        a, dl, dd = a0[huge], delta[huge], ad[huge]
+        lo_ = a + torch.clamp(dl, max=0.0)
+        hi_ = a + torch.clamp(dl, min=0.0)
+        relu_diff = torch.where(lo_ >= 0, dd, torch.clamp(hi_, min=0.0))
+        g[huge] = (relu_diff + torch.log1p(torch.exp(-hi_.abs())) - torch.log1p(torch.exp(-lo_.abs()))) / dd
     return g
 
 
@@ -97,7 +102,8 @@ class TorchNet:
         u0 = uo + t0[:, None] * ud
         n = xo.shape[0]
         out = torch.empty(n, dtype=xo.dtype, device=xo.device)
-        step = max(1, _CHUNK_ELEMENTS // self.hidden)
+        chunk = _CHUNK_CPU if xo.device.type == "cpu" else _CHUNK_GPU
+        step = max(1, chunk // self.hidden)
         for s in range(0, n, step):
             e = min(n, s + step)
             slope = (ud[s:e] @ self.W1T) * L[s:e, None]       # eq 2.14: delta = (W1 u_d) L
