@@ -144,7 +144,12 @@ class Proxy:
             self.brick_grid = tuple(int(v) for v in self.brick_grid)
             if len(self.brick_grid) != 3 or int(np.prod(self.brick_grid)) != len(self.nets):
                 raise ProxyError(f"brick_grid {self.brick_grid} does not match the {len(self.nets)} nets of the proxy.")
-        self.meta = dict(self.meta or {})
+        # meta is kept JSON-pure (tuples -> lists, numpy scalars -> Python) so
+        # that a saved and re-loaded proxy has an equal meta.
+        try:
+            self.meta = json.loads(json.dumps(dict(self.meta or {}), sort_keys=True, default=_json_default))
+        except (TypeError, ValueError) as exc:
+            raise ProxyError(f"A proxy's meta must be JSON-serialisable ({exc}); store plain numbers, strings and lists.") from None
         self._w2i = np.linalg.inv(m)
 
     # ------------------------------------------------------------------ info

@@ -111,6 +111,12 @@ def test_meta_with_numpy_values_is_saved_as_json(tmp_path):
               meta={"rmse": np.float32(0.5), "sizes": np.array([2, 2, 2])})
     p.save(tmp_path / "p.npz")
     assert load_proxy(tmp_path / "p.npz").meta == {"rmse": 0.5, "sizes": [2, 2, 2]}
+    # tuples become lists at construction, so the in-memory meta equals the loaded one
+    p = Proxy(np.eye(4), (2, 2, 2), [_net(rng, 2, [-0.5] * 3, [1.5] * 3)], meta={"grid": (4, 4, 4), "nested": {"a": (1,)}})
+    p.save(tmp_path / "t.npz")
+    assert p.meta == {"grid": [4, 4, 4], "nested": {"a": [1]}} == load_proxy(tmp_path / "t.npz").meta
+    with pytest.raises(ProxyError, match="JSON"):
+        Proxy(np.eye(4), (2, 2, 2), [_net(rng, 2, [-0.5] * 3, [1.5] * 3)], meta={"bad": object()})
 
 
 def test_a_volume_npz_is_not_a_proxy(tmp_path):
