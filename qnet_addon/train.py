@@ -60,6 +60,10 @@ class FitError(QNetError):
     """A volume or a setting that cannot be fitted."""
 
 
+class _OutOfTime(Exception):
+    """Internal: the time budget ran out inside an optimiser step."""
+
+
 def _import_torch():
     try:
         import torch
@@ -175,6 +179,7 @@ class _Problem:
         self.y_shift = 0.0
         tmask = t != 0
         near = _dilate(tmask, DILATION)
+        grads = np.gradient(t / self.y_scale) if min(t.shape) > 1 else [np.zeros_like(t)] * 3
         self.grid = _normalise_bricks(bricks, self.shape)
         e = [_edges(n, b) for n, b in zip(self.shape, self.grid)]
         self.bricks = []   # dicts for the non-empty bricks
@@ -218,6 +223,12 @@ class _Problem:
                 b["u"], b["y"], b["w"] = u[sel], y[sel], w
             occ = np.flatnonzero(tmask[sl].reshape(-1))
             b["occ_u"] = u[occ]
+            g = np.stack([gr[sl].reshape(-1) for gr in grads], axis=1)
+            gn = np.linalg.norm(g, axis=1)
+            sel = np.flatnonzero(gn > 1e-3 * max(gn.max(), 1e-30))
+            b["grad_u"] = u[sel]
+            b["grad_v"] = g[sel] / gn[sel, None]         # unit normals in index space
+            b["grad_p"] = gn[sel] / gn[sel].sum() if len(sel) else gn[sel]
             b["extent"] = np.array(vals.shape, dtype=np.float64)
 
     # Brick-ray statistics for the auto search.
@@ -235,6 +246,10 @@ class _Problem:
 
 # ------------------------------------------------------------- the trainer
 class _Trainer:
+    edge_fraction = 0.8
+    ridge_override = None
+    edge_steep = (0.1, 1.0)
+
     def __init__(self, torch, prob, neurons, dtype, device, seed, clock):
         self.torch = torch
         self.prob = prob
@@ -265,14 +280,25 @@ class _Trainer:
             ext = b["extent"]
             p = occ[rng.integers(0, len(occ), H)] + rng.uniform(-1, 1, (H, 3)) / ext
             v = rng.normal(size=(H, 3))
-            v /= np.linalg.norm(v, axis=1, keepdims=True)
             L = float(ext.max())
             s = np.exp(rng.uniform(math.log(4.0 / L), math.log(4.0), H))   # per voxel
+            # Half of the units start on edges: a plane through a voxel picked
+            # with probability ~ |grad density|, normal along the gradient.
+            gu, gv = b["grad_u"], b["grad_v"]
+            m = int(round(self.edge_fraction * H)) if len(gu) else 0
+            if m:
+                pick = rng.choice(len(gu), m, p=b["grad_p"])
+                p[:m] = gu[pick] + rng.uniform(-0.5, 0.5, (m, 3)) / ext
+                v[:m] = gv[pick] + 0.15 * rng.normal(size=(m, 3))
+                s[:m] = np.exp(rng.uniform(math.log(self.edge_steep[0]), math.log(self.edge_steep[1]), m))
+            v /= np.linalg.norm(v, axis=1, keepdims=True)
             W1[i] = (s[:, None] * v) * (ext / 2.0)[None, :]
             b1[i] = -np.einsum("hd,hd->h", W1[i], p)
         self.W1, self.b1 = t(W1), t(b1)
-        self.ridge = 1e-9 if dtype == torch.float64 else 1e-6
-        self.w2, self.b2, _ = self.project(self.W1, self.b1)
+        self.ridge = self.ridge_override if self.ridge_override is not None else 1e-9
+        self.w2, self.b2, loss0 = self.project(self.W1, self.b1)
+        clock.loss = float(loss0.sum())
+        clock.rmse = math.sqrt(max(clock.loss, 0.0)) * prob.y_scale
         self.iterations = 0
         self.history = []
 
@@ -293,10 +319,14 @@ class _Trainer:
         with torch.no_grad():
             if S is None:
                 S = self.feats(W1, b1)
+            # The normal equations are formed in float64 whatever the training
+            # dtype: the sigmoid features are strongly collinear, and a float32
+            # Gram matrix would need a ridge large enough to spoil the fit.
             Phi = torch.cat([S, torch.ones_like(S[:, :, :1])], dim=2)
-            Pw = Phi * self.Wt[:, :, None]
-            G = torch.bmm(Pw.transpose(1, 2), Phi).double()
-            r = torch.bmm(Pw.transpose(1, 2), self.Y[:, :, None]).double()
+            Phi64 = Phi.double()
+            Pw = Phi64 * self.Wt[:, :, None].double()
+            G = torch.bmm(Pw.transpose(1, 2), Phi64)
+            r = torch.bmm(Pw.transpose(1, 2), self.Y[:, :, None].double())
             lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
             G = G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device)
             c = torch.linalg.solve(G, r)[:, :, 0]
@@ -319,12 +349,15 @@ class _Trainer:
 
     # ------------------------------------------------------ full-grid error
     def full_error(self, W1=None, b1=None, w2=None, b2=None, chunk_elems=1 << 22):
-        """(sse, max_abs) over every voxel of the tight bounds, ORIGINAL units."""
+        """(sse, max_abs) over every voxel of the tight bounds, ORIGINAL units.
+
+        Always in float64, like the proxy's own evaluation."""
         torch = self.torch
-        W1 = self.W1 if W1 is None else W1
-        b1 = self.b1 if b1 is None else b1
-        w2 = self.w2 if w2 is None else w2
-        b2 = self.b2 if b2 is None else b2
+        f64 = torch.float64
+        W1 = (self.W1 if W1 is None else W1).to(f64)
+        b1 = (self.b1 if b1 is None else b1).to(f64)
+        w2 = (self.w2 if w2 is None else w2).to(f64)
+        b2 = (self.b2 if b2 is None else b2).to(f64)
         sse = 0.0
         mx = 0.0
         step = max(1, chunk_elems // max(1, self.H))
@@ -333,7 +366,7 @@ class _Trainer:
                 u, y = b["u_full"], b["y_full"]
                 for s in range(0, len(y), step):
                     self.clock.tick()
-                    U = torch.as_tensor(u[s:s + step], dtype=self.dtype, device=self.dev)[None]
+                    U = torch.as_tensor(u[s:s + step], dtype=f64, device=self.dev)[None]
                     S = self.feats(W1[i:i + 1], b1[i:i + 1], U)
                     f = self.predict(S, w2[i:i + 1], b2[i:i + 1])[0].double().cpu().numpy()
                     err = (f - y[s:s + step]) * self.prob.y_scale
@@ -346,18 +379,25 @@ class _Trainer:
         return math.sqrt(sse / self.prob.n_total)
 
     # ------------------------------------------------------------- methods
-    def run(self, method, target_rmse):
+    def run(self, method, target_rmse, max_iter=None):
+        self.max_iter = max_iter
         fn = {"vp-lm": self._lm_vp, "lm": self._lm_full, "vp-lbfgs": self._lbfgs_vp,
               "lbfgs": self._lbfgs_full, "adam": self._adam}[method]
         self.target = target_rmse
         self._last_check = -1e9
         self.reached = False
         self.clock.stage = "training"
+        self.clock.iteration = 0
+        self.clock.tick(force=True)
+        if max_iter is not None and max_iter <= 0:
+            return
         fn()
 
     def _stop(self, loss_total):
-        """True when time is up or the target is met on the full grid."""
+        """True when time or iterations are up or the target is met on the full grid."""
         if self.clock.left() <= 0:
+            return True
+        if self.max_iter is not None and self.iterations >= self.max_iter:
             return True
         if self.target is not None:
             est = math.sqrt(max(float(loss_total), 0.0)) * self.prob.y_scale
@@ -401,6 +441,8 @@ class _Trainer:
                 g = torch.zeros((B, P), dtype=torch.float64, device=self.dev)
                 for s in range(0, N, chunk):
                     self.clock.tick()
+                    if self.clock.left() <= 0:
+                        return
                     sl = slice(s, s + chunk)
                     S = self.feats(self.W1, self.b1, self.U[:, sl])
                     r = (self.predict(S, self.w2, self.b2) - self.Y[:, sl]) * self.sw[:, sl]
@@ -462,24 +504,27 @@ class _Trainer:
         state = dict(w2=self.w2, b2=self.b2, loss=float("inf"))
         scale = 1.0 / max(float(self.project(self.W1, self.b1)[2].sum()), 1e-30)
         best = dict(loss=float("inf"))
-        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=10, history_size=50, tolerance_grad=0.0,
+        per = 10 if self.max_iter is None else max(1, min(10, self.max_iter))
+        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=per, history_size=50, tolerance_grad=0.0,
                                 tolerance_change=0.0, line_search_fn="strong_wolfe")
 
         def closure():
             self.clock.tick()
+            if "W1" in best and self.clock.left() <= 0:
+                raise _OutOfTime()
             opt.zero_grad()
             if vp:
-                with torch.no_grad():
-                    cw2, cb2, ploss = self.project(W1, b1)
+                S = self.feats(W1, b1)
+                cw2, cb2, ploss = self.project(W1, b1, S=S.detach())
                 state["w2"], state["b2"] = cw2, cb2
-                loss = self.data_loss(W1, b1, cw2, cb2).sum()
-                extra = float(ploss.sum()) - float(loss)    # the ridge term: constant in (W1, b1)
+                loss = ((self.predict(S, cw2, cb2) - self.Y) ** 2 * self.Wt).sum()
+                extra = float(ploss.sum()) - float(loss.detach())    # the ridge term: constant in (W1, b1)
                 total = (loss + extra) * scale
             else:
                 loss = self.data_loss(W1, b1, w2, b2).sum()
                 total = loss * scale
             total.backward()
-            val = float(total) / scale
+            val = float(total.detach()) / scale
             if math.isfinite(val) and val < best["loss"]:
                 best.update(loss=val, W1=W1.detach().clone(), b1=b1.detach().clone(),
                             w2=(state["w2"] if vp else w2.detach()).clone(),
@@ -489,8 +534,14 @@ class _Trainer:
         stalls = 0
         while True:
             before = best["loss"]
-            opt.step(closure)
-            self.iterations += 10
+            base = self.iterations
+            try:
+                opt.step(closure)
+            except _OutOfTime:
+                self.iterations = base + int(opt.state[params[0]].get("n_iter", 0))
+                self.W1, self.b1, self.w2, self.b2 = best["W1"], best["b1"], best["w2"], best["b2"]
+                return
+            self.iterations = base + per
             self.W1, self.b1, self.w2, self.b2 = best["W1"], best["b1"], best["w2"], best["b2"]
             self.report(best["loss"])
             if self._stop(best["loss"]):
@@ -506,7 +557,7 @@ class _Trainer:
                     if not vp:
                         w2.copy_(self.w2)
                         b2.copy_(self.b2)
-                opt = torch.optim.LBFGS(params, lr=1.0, max_iter=10, history_size=50, tolerance_grad=0.0,
+                opt = torch.optim.LBFGS(params, lr=1.0, max_iter=per, history_size=50, tolerance_grad=0.0,
                                         tolerance_change=0.0, line_search_fn="strong_wolfe")
             else:
                 stalls = 0
@@ -529,7 +580,7 @@ class _Trainer:
             opt.zero_grad()
             loss = self.data_loss(*params).sum()
             (loss * scale).backward()
-            val = float(loss)
+            val = float(loss.detach())
             if val < best:
                 best = val
                 self.W1, self.b1, self.w2, self.b2 = [p.detach().clone() for p in params]
@@ -537,7 +588,10 @@ class _Trainer:
             self.report(best)
             if self._stop(best):
                 return
-            frac = min(1.0, 1.0 - self.clock.left() / total_t)
+            if self.max_iter is not None:
+                frac = min(1.0, self.iterations / self.max_iter)
+            else:
+                frac = min(1.0, 1.0 - self.clock.left() / total_t)
             for gr in opt.param_groups:
                 gr["lr"] = lr0 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
             opt.step()
@@ -582,7 +636,7 @@ def _pick_method(method, neurons):
     return method
 
 
-def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, clock, method):
+def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, clock, method, max_iter=None):
     method = _pick_method(method, neurons)
     clock.stage = "init"
     clock.tick(force=True)
@@ -593,7 +647,7 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
     clock.deadline = min(outer, time.perf_counter() + seconds - reserve)
     try:
         tr = _Trainer(torch, prob, neurons, dt, dev, seed, clock)
-        tr.run(method, target_rmse)
+        tr.run(method, target_rmse, max_iter)
     finally:
         clock.deadline = outer
     clock.stage = "evaluating"
@@ -650,7 +704,7 @@ def _proxy_floats(n_bricks, neurons):
 
 
 def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, device="cpu", seed=0,
-        dtype=None, progress=None, cancel=None, method=None, max_samples=DEFAULT_MAX_SAMPLES):
+        dtype=None, progress=None, cancel=None, method=None, max_samples=DEFAULT_MAX_SAMPLES, max_iter=None):
     """Fit a neural density proxy to ``volume`` and return a ``Proxy``.
 
     neurons: hidden units per net (default 256 single / 24 per brick), or "auto".
@@ -661,6 +715,10 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
              evaluation).  target_rmse: stop as soon as the density RMSE over
              every voxel of the tight bounds (original units) is at most this.
     method:  None (the measured default) or one of METHODS.
+    max_iter: optional cap on optimiser iterations (with it, and no target, a
+             fit on CPU is bit-for-bit reproducible whatever the machine load;
+             a pure time budget is not, since it decides the iteration count).
+    max_samples: training-sample budget (see the module docstring).
     progress(dict(iteration, loss, rmse, elapsed, eta, stage)) is called at
     least every 0.1 s of work; ``cancel`` (callable or threading.Event) is
     polled at least once per optimiser step and raises FitCancelled.
@@ -702,7 +760,8 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
         if neurons is None:
             neurons = DEFAULT_NEURONS_SINGLE if prob.grid == (1, 1, 1) else DEFAULT_NEURONS_BRICK
         left = clock.left()
-        params, info = _fit_one(torch, volume, prob, int(neurons), left, target_rmse, dev, seed, dt, clock, method)
+        params, info = _fit_one(torch, volume, prob, int(neurons), left, target_rmse, dev, seed, dt, clock, method,
+                                max_iter)
         search = None
     else:
         prob, params, info, search = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples,

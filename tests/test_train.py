@@ -1,0 +1,308 @@
+"""Tests of qnet_addon.train: fitting sigmoid-MLP proxies with PyTorch.
+
+Tiny grids, short fits, fixed seeds; iteration caps (max_iter) wherever a
+result must not depend on the machine's speed.
+"""
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from qnet_addon import QNetError, Volume  # noqa: E402
+from qnet_addon import train  # noqa: E402
+from qnet_addon.train import FitCancelled, fit  # noqa: E402
+
+
+def _grid(n=16):
+    return np.stack(np.meshgrid(*[np.arange(n, dtype=np.float64)] * 3, indexing="ij"), axis=-1)
+
+
+def _blob(n=16, centre=(7.5, 7.0, 8.0), sigma=3.0, amp=0.8, cut=1e-3):
+    x = _grid(n)
+    r2 = ((x - np.array(centre)) ** 2).sum(-1)
+    d = amp * np.exp(-r2 / (2 * sigma ** 2))
+    d[d < cut * amp] = 0.0
+    return d.astype(np.float32)
+
+
+def _volume(d, scale=0.1):
+    m = np.diag([scale, scale * 1.5, scale, 1.0])
+    m[:3, 3] = [1.0, -2.0, 0.5]
+    return Volume(d, m)
+
+
+def _tight_voxels(vol):
+    """Index coords of every voxel centre of the tight bounds, and their values."""
+    d = vol.density
+    nz = np.argwhere(d != 0)
+    lo, hi = nz.min(0), nz.max(0) + 1
+    idx = np.indices(tuple(hi - lo)).reshape(3, -1).T + lo
+    return idx.astype(np.float64), d[tuple(idx.T)].astype(np.float64)
+
+
+def _rmse(proxy, vol):
+    idx, y = _tight_voxels(vol)
+    return float(np.sqrt(np.mean((proxy.density_index(idx) - y) ** 2)))
+
+
+# --------------------------------------------------------------- accuracy
+def test_smooth_blob_fits_to_low_rmse_and_meta_is_recorded():
+    vol = _volume(_blob())
+    peak = float(vol.density.max())
+    p = fit(vol, neurons=32, seconds=20, max_iter=60, seed=1, method="vp-lm")
+    rmse = _rmse(p, vol)
+    # measured 0.0077 (1.0 % of the 0.79 peak; 0.068 with the exact output
+    # layer on the initial hidden layer); 0.013 leaves a margin of ~1.7
+    assert rmse < 0.013
+    t = p.meta["training"]
+    assert t["rmse"] == pytest.approx(rmse, rel=1e-5)
+    assert t["mse"] == pytest.approx(rmse ** 2, rel=1e-5)
+    assert t["rmse_rel"] == pytest.approx(rmse / peak, rel=1e-5)
+    assert t["max_abs"] >= rmse
+    for key in ("neurons", "bricks", "method", "seconds", "iterations", "dtype", "device", "seed"):
+        assert key in p.meta
+    assert p.meta["neurons"] == 32 and p.meta["seed"] == 1 and p.meta["device"] == "cpu"
+    assert len(p.nets) == 1 and p.nets[0].hidden == 32
+    # world and index evaluation agree (the proxy carries the volume's matrix)
+    idx, _ = _tight_voxels(vol)
+    world = idx @ vol.index_to_world[:3, :3].T + vol.index_to_world[:3, 3]
+    np.testing.assert_allclose(p.density(world), p.density_index(idx), atol=1e-9)
+
+
+def test_single_net_box_is_tight_bounds_plus_half_voxel():
+    d = np.zeros((16, 16, 16), np.float32)
+    d[3:9, 5:12, 2:6] = 0.5
+    p = fit(_volume(d), neurons=6, seconds=10, max_iter=3)
+    net = p.nets[0]
+    np.testing.assert_array_equal(net.lo, [2.5, 4.5, 1.5])
+    np.testing.assert_array_equal(net.hi, [8.5, 11.5, 5.5])
+    assert p.density_index(np.array([[1.0, 6.0, 3.0], [9.0, 6.0, 3.0], [5.0, 6.0, 6.0]])).tolist() == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("method", train.METHODS)
+def test_every_method_lowers_the_error(method):
+    vol = _volume(_blob(12, centre=(5.5, 6.0, 5.0), sigma=2.5))
+    p0 = fit(vol, neurons=8, seconds=10, max_iter=0, method=method, seed=3)
+    p1 = fit(vol, neurons=8, seconds=10, max_iter=30, method=method, seed=3)
+    assert p1.meta["method"] == method and p1.meta["iterations"] >= 30
+    # first-order steps (Adam, plain L-BFGS) are slow here; the LM and VP ones are not
+    gain = 0.99 if method in ("adam", "lbfgs") else 0.7
+    assert p1.meta["training"]["rmse"] < gain * p0.meta["training"]["rmse"]
+
+
+# ------------------------------------------------------ variable projection
+def test_variable_projection_output_layer_is_exact_least_squares():
+    vol = _volume(_blob(12, centre=(5.0, 6.0, 5.5), sigma=2.0))
+    prob = train._Problem(vol, None, 1 << 20, np.random.default_rng(0))
+    clock = train._Clock(60, None, None)
+    tr = train._Trainer(torch, prob, 10, torch.float64, torch.device("cpu"), 0, clock)
+    tr.ridge = 0.0
+    w2, b2, loss = tr.project(tr.W1, tr.b1)
+    S = tr.feats(tr.W1, tr.b1)[0].numpy()
+    Phi = np.hstack([S, np.ones((S.shape[0], 1))])
+    sw = np.sqrt(tr.Wt[0].numpy())
+    c, *_ = np.linalg.lstsq(Phi * sw[:, None], tr.Y[0].numpy() * sw, rcond=None)
+    pred_vp = Phi @ np.append(w2[0].numpy(), b2[0].item())
+    np.testing.assert_allclose(pred_vp, Phi @ c, atol=1e-7)
+    sse = float(np.sum((Phi @ c - tr.Y[0].numpy()) ** 2 * sw ** 2))
+    assert loss[0].item() == pytest.approx(sse, rel=1e-6)
+
+
+def test_fitted_proxy_output_layer_is_least_squares_for_its_hidden_layer():
+    vol = _volume(_blob(12, centre=(5.0, 6.0, 5.5), sigma=2.0))
+    p = fit(vol, neurons=10, seconds=20, max_iter=10, method="vp-lm", dtype="float64")
+    net = p.nets[0]
+    idx, y = _tight_voxels(vol)
+    u = net.to_unit(idx)
+    S = 1.0 / (1.0 + np.exp(-(u @ net.W1.T + net.b1)))
+    Phi = np.hstack([S, np.ones((len(y), 1))])
+    c, *_ = np.linalg.lstsq(Phi, y / net.y_scale, rcond=None)
+    best = np.sqrt(np.mean((Phi @ c * net.y_scale - y) ** 2))
+    got = _rmse(p, vol)
+    assert got >= best * (1 - 1e-9)
+    assert got <= best * (1 + 1e-4) + 1e-9     # only the tiny ridge separates them
+
+
+# ------------------------------------------------------------------ bricks
+def _two_blobs():
+    d = _blob(16, centre=(3.0, 3.0, 3.0), sigma=1.2, cut=0.02) + _blob(16, centre=(12.0, 12.0, 12.0), sigma=1.2, cut=0.02)
+    return d
+
+
+def test_bricked_mode_skips_empty_bricks_and_partitions_the_bounds():
+    d = _two_blobs()
+    vol = _volume(d)
+    p = fit(vol, neurons=6, bricks=(2, 2, 2), seconds=20, max_iter=15)
+    nz = np.argwhere(d != 0)
+    lo, hi = nz.min(0) - 0.5, nz.max(0) + 0.5
+    # exactly the bricks holding smoke have nets: the two opposite corners
+    assert len(p.nets) == 2
+    assert p.meta["bricks"] == [2, 2, 2] and p.meta["bricks_empty"] == 6
+    boxes = [(n.lo, n.hi) for n in p.nets]
+    for blo, bhi in boxes:
+        assert np.all(blo >= lo) and np.all(bhi <= hi)
+        # faces on voxel boundaries (half-integers in index coordinates)
+        assert np.all(np.abs(np.concatenate([blo, bhi]) % 1.0 - 0.5) < 1e-12)
+    (alo, ahi), (blo, bhi) = boxes
+    overlap = np.clip(np.minimum(ahi, bhi) - np.maximum(alo, blo), 0, None)
+    assert np.prod(overlap) == 0.0
+    # every smoky voxel lies in exactly one box; the stored boxes and the empty
+    # ones tile the bounds: every brick face is one of the grid planes
+    inside = np.array([[np.all((v >= b[0]) & (v <= b[1])) for b in boxes] for v in nz])
+    assert np.all(inside.sum(1) == 1)
+    # 0 outside the bounds and inside the empty bricks
+    outside = np.array([[lo[0] - 1, 8.0, 8.0], [8.0, hi[1] + 0.7, 8.0], [3.0, 12.0, 3.0], [12.0, 3.0, 12.0]])
+    assert np.all(p.density_index(outside) == 0.0)
+    assert _rmse(p, vol) < 0.1 * d.max()
+    assert p.n_floats() < d.size
+
+
+def test_brick_partition_covers_the_tight_bounds_exactly():
+    d = np.zeros((16, 16, 16), np.float32)
+    d[1:15, 2:13, 3:9] = 1.0
+    prob = train._Problem(_volume(d), (3, 2, 4), 1 << 20, np.random.default_rng(0))
+    assert prob.empty == 0 and len(prob.bricks) == 24
+    vol_sum = sum(np.prod(b["hi"] - b["lo"]) for b in prob.bricks)
+    assert vol_sum == 14 * 11 * 6
+    cover = np.zeros(d.shape, int)
+    for b in prob.bricks:
+        sl = tuple(slice(int(a + 0.5), int(c + 0.5)) for a, c in zip(b["lo"], b["hi"]))
+        cover[sl] += 1
+    assert np.array_equal(cover, (d != 0).astype(int))
+
+
+# ------------------------------------------------------------ normalisation
+def test_proxy_is_in_original_units_scaling_by_7():
+    d = _blob(12, centre=(5.0, 6.0, 5.5), sigma=2.0)
+    idx, y = _tight_voxels(_volume(d))
+    p1 = fit(_volume(d), neurons=24, seconds=20, max_iter=30, seed=2)
+    p7 = fit(_volume(7 * d), neurons=24, seconds=20, max_iter=30, seed=2)
+    a, b = p1.density_index(idx), p7.density_index(idx)
+    r1 = np.sqrt(np.mean((a - y) ** 2))
+    r7 = np.sqrt(np.mean((b - 7 * y) ** 2))
+    # each proxy matches ITS grid in that grid's units (not a [-1, 1] rescaling)
+    assert r1 < 0.04 * d.max() and r7 < 0.04 * 7 * d.max()
+    assert 0.5 < r7 / (7 * r1) < 2.0
+    assert p7.nets[0].y_scale == pytest.approx(7 * p1.nets[0].y_scale)
+    assert p7.meta["training"]["rmse"] == pytest.approx(r7, rel=1e-6)
+    assert abs(b.mean() - 7 * y.mean()) < 0.01 * 7 * d.max()
+    assert abs(a.mean() - y.mean()) < 0.01 * d.max()
+
+
+def test_scaling_by_a_power_of_two_scales_the_proxy_exactly():
+    # x8 is exact in floating point, so the normalised problem is bit-identical:
+    # the same nets come out and only y_scale carries the factor
+    d = _blob(12, centre=(5.0, 6.0, 5.5), sigma=2.0)
+    p1 = fit(_volume(d), neurons=10, seconds=20, max_iter=10, seed=2)
+    p8 = fit(_volume(8 * d), neurons=10, seconds=20, max_iter=10, seed=2)
+    n1, n8 = p1.nets[0], p8.nets[0]
+    assert np.array_equal(n1.W1, n8.W1) and np.array_equal(n1.w2, n8.w2) and n1.b2 == n8.b2
+    assert n8.y_scale == 8 * n1.y_scale and n8.y_shift == n1.y_shift == 0.0
+    idx, _ = _tight_voxels(_volume(d))
+    np.testing.assert_allclose(p8.density_index(idx), 8 * p1.density_index(idx), rtol=1e-12, atol=1e-15)
+
+
+# ------------------------------------------------------ progress and cancel
+def test_progress_reports_documented_keys():
+    events = []
+    fit(_volume(_blob(12, centre=(5.0, 6.0, 5.5))), neurons=6, seconds=20, max_iter=8, progress=events.append)
+    assert len(events) >= 3
+    keys = {"iteration", "loss", "rmse", "elapsed", "eta", "stage"}
+    assert all(set(e) == keys for e in events)
+    assert [e["elapsed"] for e in events] == sorted(e["elapsed"] for e in events)
+    assert {"training", "done"} <= {e["stage"] for e in events}
+    assert max(e["iteration"] for e in events) >= 1
+
+
+@pytest.mark.parametrize("kind", ["event", "callable"])
+def test_cancel_stops_and_raises(kind):
+    ev = threading.Event()
+    seen = []
+
+    def progress(d):
+        seen.append(d)
+        if d["stage"] == "training" and d["iteration"] >= 2:
+            ev.set()
+
+    cancel = ev if kind == "event" else ev.is_set
+    with pytest.raises(FitCancelled):
+        fit(_volume(_blob()), neurons=16, seconds=300, progress=progress, cancel=cancel)
+    at = next(i for i, d in enumerate(seen) if d["stage"] == "training" and d["iteration"] >= 2)
+    # nothing is reported after the cancel was noticed
+    assert len(seen) == at + 1
+    assert issubclass(FitCancelled, QNetError)
+
+
+def test_cancel_during_lbfgs_line_search():
+    calls = {"n": 0}
+
+    def cancel():
+        calls["n"] += 1
+        return calls["n"] > 40
+
+    with pytest.raises(FitCancelled):
+        fit(_volume(_blob()), neurons=16, seconds=300, method="vp-lbfgs", cancel=cancel)
+    assert calls["n"] == 41
+
+
+# ------------------------------------------------------------- determinism
+def test_same_seed_gives_identical_parameters():
+    vol = _volume(_two_blobs())
+    a = fit(vol, neurons=6, bricks=2, seconds=30, max_iter=6, seed=5)
+    b = fit(vol, neurons=6, bricks=2, seconds=30, max_iter=6, seed=5)
+    c = fit(vol, neurons=6, bricks=2, seconds=30, max_iter=6, seed=6)
+    for na, nb in zip(a.nets, b.nets):
+        for k in ("W1", "b1", "w2"):
+            assert np.array_equal(getattr(na, k), getattr(nb, k))
+        assert na.b2 == nb.b2
+    assert not np.array_equal(a.nets[0].W1, c.nets[0].W1)
+
+
+# ---------------------------------------------------------------- auto mode
+def test_auto_mode_meets_target_and_uses_fewer_neurons_for_easier_volume():
+    easy = _volume(_blob(12, centre=(5.5, 5.5, 5.5), sigma=2.5, amp=1.0, cut=1e-2))
+    d = np.zeros((12, 12, 12), np.float32)
+    d[2:10, 3:9, 2:11] = 1.0
+    d[5:8, 5:7, 4:8] = 0.3
+    hard = _volume(d)
+    target = 0.03
+    pe = fit(easy, neurons="auto", seconds=20, target_rmse=target, seed=0)
+    ph = fit(hard, neurons="auto", seconds=20, target_rmse=target, seed=0)
+    assert pe.meta["target_met"] is True
+    assert _rmse(pe, easy) <= target
+    assert pe.meta["neurons"] < ph.meta["neurons"]
+    tried = pe.meta["auto_search"]["tried"]
+    assert tried[-1]["met"] and not any(t["met"] for t in tried[:-1])
+
+
+def test_target_rmse_stops_early():
+    vol = _volume(_blob())
+    p = fit(vol, neurons=32, seconds=60, target_rmse=0.015)
+    assert p.meta["target_met"] is True
+    assert _rmse(p, vol) <= 0.015
+    assert p.meta["iterations"] < 60
+
+
+# --------------------------------------------------------------- bad input
+def test_bad_inputs_give_clear_errors():
+    d = _blob()
+    d[3, 4, 5] = np.nan
+    with pytest.raises(QNetError, match="NaN"):
+        fit(_volume(d), neurons=4, seconds=5)
+    with pytest.raises(QNetError, match="all zero"):
+        fit(_volume(np.zeros((8, 8, 8), np.float32)), neurons=4, seconds=5)
+    with pytest.raises(QNetError, match="empty"):
+        fit(_volume(np.zeros((0, 4, 4), np.float32)), neurons=4, seconds=5)
+    with pytest.raises(QNetError, match="method"):
+        fit(_volume(_blob()), neurons=4, seconds=5, method="sgd")
+    with pytest.raises(QNetError, match="neurons"):
+        fit(_volume(_blob()), neurons=0, seconds=5)
+
+
+def test_missing_torch_gives_install_sentence(monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)
+    with pytest.raises(QNetError, match=r"pip install torch==2\.13\.0"):
+        fit(_volume(_blob()), neurons=4, seconds=5)
