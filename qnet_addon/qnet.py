@@ -113,18 +113,29 @@ def _g_nonpos_arg(n, x):
         c = _COEFFS[n]
         acc = np.full_like(xs, c[-1])
         for ck in c[-2::-1]:
-            acc = acc * xs + ck
+            acc *= xs
+            acc += ck
         out[near] = acc
-    far = ~near
-    if np.any(far):
-        y = np.exp(x[far])                 # <= e^-1: sum (-1)^{k+1} y^k / k^n converges fast
-        acc = np.zeros_like(y)
-        yk = np.ones_like(y)
-        for k in range(1, 40):
-            yk = yk * y
-            acc += (1.0 if k % 2 else -1.0) * yk / float(k) ** n
-        out[far] = acc
+    # x < -1: y = e^x <= e^-1 and G_n = sum_k (-1)^{k+1} y^k / k^n; the number
+    # of terms for 1e-17 relative accuracy falls with |x| (y^K <= e^-39).
+    for i, (m, terms) in enumerate(_FAR_BINS):
+        upper = _FAR_BINS[i + 1][0] if i + 1 < len(_FAR_BINS) else np.inf
+        sel = np.flatnonzero((x < -m) & (x >= -upper))
+        if sel.size == 0:
+            continue
+        y = np.exp(x[sel])
+        acc = y.copy()
+        yk = y.copy()
+        tmp = np.empty_like(y)
+        for k in range(2, terms + 1):
+            yk *= y
+            np.multiply(yk, (1.0 if k % 2 else -1.0) / float(k) ** n, out=tmp)
+            acc += tmp
+        out[sel] = acc
     return out
+
+
+_FAR_BINS = ((1.0, 40), (2.0, 21), (4.0, 11), (8.0, 6), (16.0, 4), (40.0, 1))
 
 
 def G(n, a):
@@ -136,7 +147,7 @@ def G(n, a):
         return softplus(a)
     if n in (2, 3):
         x = -np.abs(a)
-        g = _g_nonpos_arg(n, x)
+        g = _g_nonpos_arg(n, x.reshape(-1)).reshape(a.shape)
         pos = a > 0
         if n == 2:
             return np.where(pos, _PI2_6 + 0.5 * a * a - g, g)
@@ -484,10 +495,115 @@ def proxy_total_mass(proxy):
     return total * det
 
 
+def _lattice_box_integrals(W1, b1, edges):
+    """Per hidden unit, integral of sigmoid(W1 u + b1) over every cell of the
+    rectilinear lattice with per-axis edges ``edges`` (3 sorted arrays, u coords).
+
+    Returns (H, m0, m1, m2).  The same formula as :func:`box_sigmoid_integrals`
+    (exact antiderivative along axes with |w L| >= 0.05, midpoint series
+    otherwise, reflection where the cell centre's pre-activation is > 0), but
+    neighbouring cells share the polylog values at their common vertices.
+    Units whose |w L| straddles 0.05 across one axis's intervals take the
+    per-cell path."""
+    W1 = np.asarray(W1, dtype=np.float64)
+    b1 = np.asarray(b1, dtype=np.float64)
+    h = W1.shape[0]
+    L = [np.diff(e) for e in edges]
+    mids = [0.5 * (e[1:] + e[:-1]) for e in edges]
+    m = tuple(len(x) for x in L)
+    out = np.empty((h,) + m)
+    absw = np.abs(W1)
+    exact = np.stack([absw[:, j] * L[j].min() >= _SERIES_WL for j in range(3)], 1)
+    series = np.stack([absw[:, j] * L[j].max() < _SERIES_WL for j in range(3)], 1)
+    ok = np.all(exact | series, axis=1)
+    vol = L[0][:, None, None] * L[1][None, :, None] * L[2][None, None, :]
+    # unusual units: per-cell path
+    for i in np.flatnonzero(~ok):
+        lo = np.stack(np.meshgrid(*[e[:-1] for e in edges], indexing="ij"), -1).reshape(-1, 3)
+        hi = np.stack(np.meshgrid(*[e[1:] for e in edges], indexing="ij"), -1).reshape(-1, 3)
+        out[i] = box_sigmoid_integrals(np.broadcast_to(W1[i], lo.shape), b1[i], lo, hi).reshape(m)
+    codes = exact[:, 0] * 4 + exact[:, 1] * 2 + exact[:, 2] * 1
+    for code in np.unique(codes[ok]):
+        pat = [bool(code & 4), bool(code & 2), bool(code & 1)]
+        units = np.flatnonzero(ok & (codes == code))
+        pts = [edges[j] if pat[j] else mids[j] for j in range(3)]
+        n_pts = len(pts[0]) * len(pts[1]) * len(pts[2])
+        step = max(1, (1 << 21) // max(1, n_pts))
+        ser_axes = [j for j in range(3) if not pat[j]]
+        combos = [ks for ks in np.ndindex(*([_SERIES_ORDER + 1] * len(ser_axes))) if sum(ks) <= _SERIES_ORDER]
+        n_exact = sum(pat)
+        for s0 in range(0, units.size, step):
+            u = units[s0:s0 + step]
+            w = W1[u]
+            zc = (w[:, 0, None, None, None] * mids[0][None, :, None, None]
+                  + w[:, 1, None, None, None] * mids[1][None, None, :, None]
+                  + w[:, 2, None, None, None] * mids[2][None, None, None, :] + b1[u, None, None, None])
+            res = {}
+            for sign in (1.0, -1.0):
+                z = sign * (w[:, 0, None, None, None] * pts[0][None, :, None, None]
+                            + w[:, 1, None, None, None] * pts[1][None, None, :, None]
+                            + w[:, 2, None, None, None] * pts[2][None, None, None, :] + b1[u, None, None, None])
+                cache = {}
+                acc = 0.0
+                for ks in combos:
+                    n = n_exact - 2 * sum(ks)
+                    if n not in cache:
+                        cache[n] = G(n, z)
+                    t = cache[n]
+                    kmap = dict(zip(ser_axes, ks))
+                    for j in range(3):
+                        shape_j = [1, 1, 1, 1]
+                        shape_j[j + 1] = -1
+                        wj = (sign * w[:, j]).reshape(-1, 1, 1, 1)
+                        if pat[j]:
+                            t = np.diff(t, axis=j + 1) / wj
+                        else:
+                            k = kmap[j]
+                            x = wj * L[j].reshape(shape_j)
+                            t = t * (L[j].reshape(shape_j) * (0.5 * x) ** (2 * k) / math.factorial(2 * k + 1))
+                    acc = acc + t
+                res[sign] = acc
+            out[u] = np.where(zc > 0, vol - res[-1.0], res[1.0])
+    return out
+
+
 def proxy_cell_averages(proxy, shape):
     """Exact averages of the proxy density over the cells [i-0.5, i+0.5]^3 of a grid of ``shape``.
 
     Cells are split at every net's box faces, so boxes need not align with cells."""
+    shape = tuple(int(v) for v in shape)
+    out = np.zeros(shape)
+    for net in proxy.nets:
+        axes = []
+        for j in range(3):
+            lo, hi = net.lo[j], net.hi[j]
+            first = max(0, int(math.floor(lo + 0.5)))
+            last = min(shape[j] - 1, int(math.ceil(hi - 0.5)))
+            if last < first:
+                axes = None
+                break
+            cells = np.arange(first, last + 1)
+            a = np.maximum(cells - 0.5, lo)
+            b = np.minimum(cells + 0.5, hi)
+            keep = b > a
+            axes.append((cells[keep], a[keep], b[keep]))
+        if axes is None or any(ax[0].size == 0 for ax in axes):
+            continue
+        scale = 2.0 / (net.hi - net.lo)
+        # consecutive kept cells share faces: the edges of a rectilinear lattice (u coords)
+        edges = [(np.append(ax[1], ax[2][-1]) - net.lo[j]) * scale[j] - 1.0 for j, ax in enumerate(axes)]
+        v = _lattice_box_integrals(net.W1, net.b1, edges)                      # (H, m0, m1, m2)
+        Lu = [np.diff(e) for e in edges]
+        vol_u = Lu[0][:, None, None] * Lu[1][None, :, None] * Lu[2][None, None, :]
+        raw = np.tensordot(net.w2, v, axes=(0, 0)) + net.b2 * vol_u
+        vals = (net.y_scale * raw + net.y_shift * vol_u) / np.prod(scale)
+        sl = tuple(slice(int(ax[0][0]), int(ax[0][-1]) + 1) for ax in axes)
+        out[sl] += vals
+    return out    # cells have unit volume in index space
+
+
+def _proxy_cell_averages_per_cell(proxy, shape):
+    """The same as :func:`proxy_cell_averages`, one box integral per cell (reference path)."""
     shape = tuple(int(v) for v in shape)
     out = np.zeros(shape)
     for net in proxy.nets:

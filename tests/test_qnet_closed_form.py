@@ -600,3 +600,22 @@ def test_torch_backend_float32_within_1e_5():
     assert np.max(np.abs(got - ref)) <= 3e-5 * scale
     big = np.abs(ref) > 0.1 * scale
     assert np.max(np.abs(got[big] - ref[big]) / np.abs(ref[big])) < 3e-5
+
+
+def test_cell_averages_lattice_equals_per_cell_box_integrals_for_every_weight_regime():
+    """Shared-vertex lattice path vs one box integral per cell: tiny (series), zero, huge and
+    straddling (|w L| across 0.05 on unaligned boundary cells) row weights."""
+    rng = np.random.default_rng(30)
+    h = 24
+    W = rng.normal(size=(h, 3)) * 3
+    W[:4] *= 1e-3            # series on every axis
+    W[4:7, 0] = 0.0          # exactly zero weight
+    W[7:9] *= 40             # steep
+    W[9, 1] = 0.33           # |w L| straddles 0.05 between full and cut cells -> per-cell path
+    net = Net(W, rng.normal(size=h) * 3, rng.normal(size=h), 0.1, [-0.5, -0.2, -0.5], [6.2, 5.5, 4.5],
+              y_scale=0.7, y_shift=0.05)
+    p = Proxy(np.eye(4), (7, 6, 5), [net])
+    fast = qnet.proxy_cell_averages(p, (7, 6, 5))
+    slow = qnet._proxy_cell_averages_per_cell(p, (7, 6, 5))
+    np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-13)
+    assert np.all(np.isfinite(fast))
