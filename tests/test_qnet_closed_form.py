@@ -374,6 +374,30 @@ def test_interval_integral_is_softplus_difference_over_slope():
         float(np.sum((qnet.softplus(w + b) - qnet.softplus(b)) / w)), rel=1e-13)
 
 
+def test_ray_integral_is_affine_transform_then_1d_subdomain_integral():
+    """The paper's recipe spelled out: eq 2.14 with M = u_d (3x1), c = u(t0), then the Li_1
+    sub-domain integral over [0, L], times the world length per unit t."""
+    rng = np.random.default_rng(31)
+    M = np.diag([0.3, 0.2, 0.4, 1.0])
+    M[:3, 3] = [0.5, -0.5, 1.0]
+    p = make_proxy(rng.normal(size=(7, 3)) * 3, rng.normal(size=7), rng.normal(size=7), b2=0.2,
+                   lo=[-0.5, -0.5, -0.5], hi=[4.5, 5.5, 3.5], M=M, y_scale=0.9, y_shift=0.03)
+    net = p.nets[0]
+    o, d = np.array([-1.0, 0.0, 1.5]), np.array([2.0, 0.3, 0.1])
+    xo = p.world_to_index[:3, :3] @ o + p.world_to_index[:3, 3]
+    xd = p.world_to_index[:3, :3] @ d
+    t0, t1, hit = qnet.clip_rays_to_box(xo[None], xd[None], net.lo, net.hi)
+    assert hit[0]
+    scale = 2.0 / (net.hi - net.lo)
+    u0 = (xo + t0[0] * xd - net.lo) * scale - 1.0
+    Wt, bt, jac = qnet.affine_transform(net.W1, net.b1, (xd * scale)[:, None], u0)
+    assert Wt.shape == (7, 1)
+    L = t1[0] - t0[0]
+    raw = qnet.subdomain_integral(Wt, bt, net.w2, net.b2, [0.0], [L])
+    tau = np.linalg.norm(d) * (net.y_scale * raw + net.y_shift * L)
+    assert p.optical_depth(o, d) == pytest.approx(tau, rel=1e-13)
+
+
 # ---------------------------------------------------------------- polylogs
 def test_li2_li3_match_mpmath_including_pm700():
     mp.mp.dps = 40
