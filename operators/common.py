@@ -1,0 +1,139 @@
+"""What every job operator shares: run a task in the background (modal + timer)
+or synchronously (batch), show progress, cancel with Esc, report one sentence."""
+from __future__ import annotations
+
+import threading
+
+import bpy
+
+from . import jobs
+from .state import tag_redraw
+
+
+def sentence(exc):
+    """One sentence for the user from an exception."""
+    from ..qnet_addon.errors import QNetError
+
+    if isinstance(exc, (QNetError, ValueError)) and str(exc):
+        text = str(exc)
+    else:
+        text = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    text = text.strip()
+    if text and text[-1] not in ".!?":
+        text += "."
+    return text
+
+
+def is_batch(context):
+    return bpy.app.background or context.window is None
+
+
+def no_job_running(cls):
+    job = jobs.active()
+    if job is not None:
+        cls.poll_message_set(f"A {job.kind} is running; wait for it or cancel it (Esc)")
+        return False
+    return True
+
+
+class JobOperatorMixin:
+    """Mixin for operators whose work is ``self.task(progress, cancel)``.
+
+    Subclasses define ``prepare(context)`` (read Blender state, return the
+    task callable or None after reporting), ``finish(context, result)``
+    (write results back on the main thread) and ``job_kind``.  ``execute``
+    runs synchronously (batch mode, scripts); ``invoke`` runs the task in a
+    :class:`~.jobs.BackgroundJob` and polls it from a window timer.
+    """
+
+    job_kind = "job"
+    _job = None
+    _timer = None
+
+    # -- to override
+    def prepare(self, context):
+        raise NotImplementedError
+
+    def finish(self, context, result):
+        raise NotImplementedError
+
+    def describe(self, job):
+        p = job.progress
+        stage = p.get("stage") or "working"
+        return f"Q-Net {self.job_kind}: {stage} (Esc to cancel)"
+
+    def cleanup(self, context):
+        """Called after success, error and cancel alike (restore state)."""
+
+    # -- synchronous
+    def execute(self, context):
+        task = self.prepare(context)
+        if task is None:
+            self.cleanup(context)
+            return {'CANCELLED'}
+        try:
+            result = task(lambda info: None, threading.Event())
+        except Exception as exc:  # noqa: BLE001 -- every failure becomes one report
+            self.cleanup(context)
+            if jobs._is_cancel_error(exc):
+                self.report({'WARNING'}, f"The {self.job_kind} was cancelled; previous results are unchanged.")
+            else:
+                self.report({'ERROR'}, sentence(exc))
+            return {'CANCELLED'}
+        try:
+            return self.finish(context, result)
+        finally:
+            self.cleanup(context)
+
+    # -- background
+    def invoke(self, context, event):
+        if is_batch(context):
+            return self.execute(context)
+        task = self.prepare(context)
+        if task is None:
+            self.cleanup(context)
+            return {'CANCELLED'}
+        self._job = jobs.BackgroundJob(self.job_kind, task).start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 1000)
+        return {'RUNNING_MODAL'}
+
+    def _end_modal(self, context):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        tag_redraw(context)
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == 'ESC' and event.value == 'PRESS':
+            job.cancel()
+            return {'RUNNING_MODAL'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        state = job.poll()
+        if state == jobs.RUNNING:
+            context.window_manager.progress_update(int(1000 * job.fraction()))
+            if context.workspace is not None:
+                context.workspace.status_text_set(self.describe(job))
+            tag_redraw(context)
+            return {'PASS_THROUGH'}
+        self._end_modal(context)
+        self._job = None
+        if state == jobs.DONE:
+            try:
+                return self.finish(context, job.result)
+            finally:
+                self.cleanup(context)
+        self.cleanup(context)
+        if state == jobs.CANCELLED:
+            self.report({'WARNING'}, f"The {self.job_kind} was cancelled; previous results are unchanged.")
+        else:
+            self.report({'ERROR'}, sentence(job.error))
+        return {'CANCELLED'}

@@ -1,0 +1,134 @@
+"""Optional dependency: PyTorch (for fitting), installed on request into the
+extension's own user directory, never into Blender's Python."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import bpy
+from bpy.types import Operator
+
+from . import jobs, state
+from .common import JobOperatorMixin, no_job_running
+
+TORCH_SPEC = "torch==2.13.0"
+TORCH_INDEX = "https://download.pytorch.org/whl/cpu"
+TORCH_SIZE = "about 200 MB to download (CPU build; about 1 GB once installed)"
+
+_ADDED = []
+
+
+def _root_package():
+    return __package__.rpartition(".")[0]
+
+
+def site_packages(create=False):
+    """The extension's user site-packages folder, or None outside an installed extension."""
+    try:
+        return bpy.utils.extension_path_user(_root_package(), path="site-packages", create=create)
+    except (ValueError, RuntimeError, AttributeError, TypeError):
+        return None
+
+
+def add_site_packages():
+    path = site_packages(create=False)
+    if path and os.path.isdir(path) and path not in sys.path:
+        sys.path.append(path)
+        _ADDED.append(path)
+        state.torch_available(refresh=True)
+
+
+def remove_site_packages():
+    while _ADDED:
+        path = _ADDED.pop()
+        while path in sys.path:
+            sys.path.remove(path)
+
+
+def _pip_task(target):
+    def task(progress, cancel):
+        env = dict(os.environ, PYTHONNOUSERSITE="1")
+        progress({"stage": "checking pip"})
+        if subprocess.run([sys.executable, "-m", "pip", "--version"], capture_output=True, env=env).returncode:
+            subprocess.run([sys.executable, "-m", "ensurepip", "--upgrade"], capture_output=True, env=env, check=True)
+        progress({"stage": f"downloading {TORCH_SPEC} ({TORCH_SIZE})"})
+        cmd = [sys.executable, "-m", "pip", "install", "--no-input", "--disable-pip-version-check",
+               "--target", target, "--index-url", TORCH_INDEX, TORCH_SPEC]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True)
+        try:
+            while proc.poll() is None:
+                if cancel.wait(0.2):
+                    proc.terminate()
+                    proc.wait(10)
+                    raise jobs.JobCancelled("cancelled")
+            err = proc.stderr.read() if proc.stderr else ""
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            if proc.stderr:
+                proc.stderr.close()
+        if proc.returncode:
+            last = (err.strip().splitlines() or ["pip failed"])[-1]
+            raise RuntimeError(f"pip could not install {TORCH_SPEC} ({last})")
+        return target
+    return task
+
+
+class QNET_OT_install_torch(JobOperatorMixin, Operator):
+    bl_idname = "qnet.install_torch"
+    bl_label = "Install PyTorch"
+    bl_description = "Download PyTorch (needed for fitting) into this extension's user folder"
+    bl_options = {'REGISTER'}
+    job_kind = "installation"
+
+    @classmethod
+    def poll(cls, context):
+        if state.torch_available():
+            cls.poll_message_set("PyTorch is already installed")
+            return False
+        if not bpy.app.online_access:
+            cls.poll_message_set("Online access is off; allow it in Preferences > System > Network")
+            return False
+        return no_job_running(cls)
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        return context.window_manager.invoke_props_dialog(self, width=420, title="Install PyTorch?",
+                                                          confirm_text="Download and Install")
+
+    def draw(self, context):
+        col = self.layout.column(align=True)
+        col.label(text=f"Fitting needs PyTorch: {TORCH_SIZE}.")
+        col.label(text=f"From {TORCH_INDEX}")
+        col.label(text="Into this extension's user folder (removed with it).")
+
+    def execute(self, context):
+        # Called on confirming the dialog (or in batch mode): run the download in the background.
+        if not bpy.app.background and context.window is not None:
+            return JobOperatorMixin.invoke(self, context, None)
+        return JobOperatorMixin.execute(self, context)
+
+    def prepare(self, context):
+        if not bpy.app.online_access:
+            self.report({'ERROR'}, "Online access is off; allow it in Preferences > System > Network and try again.")
+            return None
+        target = site_packages(create=True)
+        if target is None:
+            self.report({'ERROR'}, "PyTorch can only be installed into an installed extension; install the "
+                                   "extension from its .zip first.")
+            return None
+        return _pip_task(target)
+
+    def finish(self, context, result):
+        add_site_packages()
+        if state.torch_available(refresh=True):
+            self.report({'INFO'}, "PyTorch is installed; fitting is available.")
+            return {'FINISHED'}
+        self.report({'ERROR'}, "PyTorch was downloaded but cannot be imported; restart Blender and try again.")
+        return {'CANCELLED'}
+
+
+CLASSES = (QNET_OT_install_torch,)

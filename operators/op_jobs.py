@@ -1,0 +1,240 @@
+"""Fit, render, read and cancel: the operators that run core jobs."""
+from __future__ import annotations
+
+import json
+import os
+
+import bpy
+from bpy.props import EnumProperty, IntProperty, StringProperty
+from bpy.types import Operator
+
+from . import jobs, state, work
+from .common import JobOperatorMixin, no_job_running, sentence
+
+
+def _fmt_s(v):
+    return f"{v:.1f} s" if v is not None else "?"
+
+
+class QNET_OT_read_source(Operator):
+    bl_idname = "qnet.read_source"
+    bl_label = "Read Smoke Cache"
+    bl_description = "Read the smoke domain's cached frame and show its resolution, bounds, active voxels and memory"
+    bl_options = {'REGISTER'}
+
+    @classmethod
+    def poll(cls, context):
+        msg = state.domain_problem(context)
+        if msg:
+            cls.poll_message_set(msg)
+            return False
+        return True
+
+    def execute(self, context):
+        obj = state.resolve_domain(context)
+        frame = state.current_frame(context)
+        try:
+            vol = work.load_volume(state.domain_spec(obj), frame)
+        except Exception as exc:  # noqa: BLE001
+            self.report({'ERROR'}, sentence(exc))
+            return {'CANCELLED'}
+        info = work.source_info(vol)
+        obj.qnet.source = json.dumps(info)
+        state.tag_redraw(context)
+        self.report({'INFO'}, f"Read frame {frame} of '{obj.name}': grid {'x'.join(map(str, info['shape']))}, "
+                              f"{info['active_voxels']} active voxels.")
+        return {'FINISHED'}
+
+
+class QNET_OT_fit(JobOperatorMixin, Operator):
+    bl_idname = "qnet.fit"
+    bl_label = "Fit Model"
+    bl_description = "Train a Q-Net model of the smoke domain's density at the current frame, in the background"
+    bl_options = {'REGISTER', 'UNDO'}
+    job_kind = "fit"
+
+    seconds: bpy.props.FloatProperty(
+        name="Time Budget", default=0.0, min=0.0, options={'SKIP_SAVE'},
+        description="Seconds for the fit (0: the panel's setting)")
+
+    @classmethod
+    def poll(cls, context):
+        msg = state.domain_problem(context)
+        if msg:
+            cls.poll_message_set(msg)
+            return False
+        if not state.torch_available():
+            cls.poll_message_set("Fitting needs PyTorch; install it from the Q-Net panel")
+            return False
+        return no_job_running(cls)
+
+    def prepare(self, context):
+        obj = state.resolve_domain(context)
+        try:
+            spec = state.domain_spec(obj)
+        except ValueError as exc:
+            self.report({'ERROR'}, sentence(exc))
+            return None
+        frame = state.current_frame(context)
+        kwargs = state.fit_kwargs(state.settings(context))
+        if self.seconds > 0:
+            kwargs["seconds"] = float(self.seconds)
+        self._target = obj.name
+        self._budget = kwargs["seconds"]
+
+        def task(progress, cancel):
+            return work.fit_task(spec, frame, kwargs, progress, cancel)
+        return task
+
+    def describe(self, job):
+        p = job.progress
+        if p.get("stage") == "reading":
+            return f"Q-Net fit of '{self._target}': reading the cache (Esc to cancel)"
+        rmse = p.get("rmse")
+        err = f", RMSE {rmse:.4g}" if isinstance(rmse, (int, float)) else ""
+        return (f"Q-Net fit of '{self._target}': {_fmt_s(p.get('elapsed'))} of {self._budget:.0f} s, "
+                f"iteration {p.get('iteration', 0)}{err} (Esc to cancel)")
+
+    def finish(self, context, result):
+        obj = bpy.data.objects.get(self._target)
+        if obj is None:
+            self.report({'ERROR'}, f"The domain '{self._target}' was deleted during the fit; nothing was stored.")
+            return {'CANCELLED'}
+        obj.qnet.data = result["model"]
+        obj.qnet.summary = json.dumps(result["summary"])
+        obj.qnet.source = json.dumps(result["source"])
+        s = result["summary"]
+        rel = s.get("rmse_rel")
+        rel_txt = f" ({100 * rel:.2f} % of the maximum)" if isinstance(rel, (int, float)) else ""
+        self.report({'INFO'}, f"Fitted '{obj.name}' frame {s.get('frame')}: density RMSE {s.get('rmse', 0):.4g}"
+                              f"{rel_txt}, {s['floats']} floats for {s['voxel_floats']} voxels.")
+        state.tag_redraw(context)
+        return {'FINISHED'}
+
+
+def _path_options():
+    opts = {'SKIP_SAVE', 'PATH_SUPPORTS_BLEND_RELATIVE'}
+    try:  # Blender 4.5+ knows this flag; 4.2 raises TypeError for it.
+        StringProperty(options=opts)
+    except TypeError:
+        opts = {'SKIP_SAVE'}
+    return opts
+
+
+_PATH_OPTIONS = _path_options()
+_METHODS = {'QNET': ("qnet",), 'DDA': ("dda",), 'BOTH': ("qnet", "dda")}
+
+
+class QNET_OT_render(JobOperatorMixin, Operator):
+    bl_idname = "qnet.render"
+    bl_label = "Render Optical Depth"
+    bl_description = "Render optical depth from the active camera with Q-Net, DDA or both, in the background"
+    bl_options = {'REGISTER', 'UNDO'}
+    job_kind = "render"
+
+    method: EnumProperty(
+        name="Method", default='SETTINGS', options={'SKIP_SAVE'},
+        items=[('SETTINGS', "Panel Setting", "Use the method chosen in the panel"),
+               ('QNET', "Q-Net", "Closed-form optical depth of the fitted model"),
+               ('DDA', "DDA", "Exact optical depth through the voxel grid"),
+               ('BOTH', "Both", "Both methods, and their error overlay")])
+    filepath: StringProperty(
+        name="File Path", default="", subtype='FILE_PATH', options=_PATH_OPTIONS,
+        description="Also save the results as OpenEXR here ('//' = the .blend's folder, '#' = frame digits)")
+    width: IntProperty(name="Width", default=0, min=0, options={'SKIP_SAVE'},
+                       description="Image width in pixels (0: scene size x the panel's percentage)")
+    height: IntProperty(name="Height", default=0, min=0, options={'SKIP_SAVE'},
+                        description="Image height in pixels (0: scene size x the panel's percentage)")
+
+    @classmethod
+    def poll(cls, context):
+        for msg in (state.domain_problem(context), state.camera_problem(context)):
+            if msg:
+                cls.poll_message_set(msg)
+                return False
+        return no_job_running(cls)
+
+    def prepare(self, context):
+        s = state.settings(context)
+        method = s.method if self.method == 'SETTINGS' else self.method
+        methods = _METHODS[method]
+        obj = state.resolve_domain(context)
+        try:
+            spec = state.domain_spec(obj)
+            cam = state.camera_spec(context)
+        except ValueError as exc:
+            self.report({'ERROR'}, sentence(exc))
+            return None
+        if "qnet" in methods and not obj.qnet.data:
+            self.report({'ERROR'}, f"'{obj.name}' has no Q-Net model yet; fit one (Fit Model) or import one, "
+                                   "or render with DDA.")
+            return None
+        frame = state.current_frame(context)
+        settings = state.render_settings(context, methods, self.width, self.height)
+        model = obj.qnet.data
+        self._target = obj.name
+        self._transmittance = s.output == 'TRANSMITTANCE'
+        self._frame = frame
+
+        def task(progress, cancel):
+            return work.render_task(spec, frame, cam, model, settings, progress, cancel)
+        return task
+
+    def describe(self, job):
+        return f"Q-Net render of '{self._target}': {job.progress.get('stage', 'rendering')} (Esc to cancel)"
+
+    def finish(self, context, result):
+        images = result["images"]
+        # Write the file first: a bad path must leave the previous images intact too.
+        if self.filepath:
+            from ..qnet_addon.imageio import write_exr
+            path = work.expand_frame_path(self.filepath, self._frame, state.blend_dir())
+            try:
+                os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+                write_exr(path, work.exr_channels(images, result.get("overlay"), result.get("rel_error"),
+                                                  self._transmittance))
+            except Exception as exc:  # noqa: BLE001
+                self.report({'ERROR'}, f"Could not write {path!r}: {sentence(exc)}")
+                return {'CANCELLED'}
+        import numpy as np
+        for m, tau in images.items():
+            state.write_image(state.IMAGE_NAMES[m], np.exp(-tau) if self._transmittance else tau)
+        if "overlay" in result:
+            state.write_image(state.IMAGE_NAMES["error"], result["overlay"])
+        summary = work.render_summary(result)
+        summary["values"] = "transmittance" if self._transmittance else "tau"
+        context.scene.qnet.last_render = json.dumps(summary)
+        t = ", ".join(f"{work.METHOD_NAMES[m]} {v:.3f} s" for m, v in summary["timings"].items())
+        msg = f"Rendered '{self._target}' frame {self._frame} at {summary['size'][0]}x{summary['size'][1]}: {t}"
+        if "metrics" in summary:
+            k = f"{summary['slack']:g}"
+            mre = summary["metrics"].get(f"mre_{k}")
+            if mre is not None:
+                msg += f"; MRE {mre:.4f} (slack {k})"
+        self.report({'INFO'}, msg + ".")
+        state.tag_redraw(context)
+        return {'FINISHED'}
+
+
+class QNET_OT_cancel(Operator):
+    bl_idname = "qnet.cancel"
+    bl_label = "Cancel Q-Net Job"
+    bl_description = "Cancel the running fit, render or turntable; previous results stay as they were"
+    bl_options = {'REGISTER'}
+
+    @classmethod
+    def poll(cls, context):
+        if jobs.active() is None:
+            cls.poll_message_set("No Q-Net job is running")
+            return False
+        return True
+
+    def execute(self, context):
+        job = jobs.active()
+        if job is not None:
+            job.cancel()
+            self.report({'INFO'}, f"Cancelling the {job.kind}.")
+        return {'FINISHED'}
+
+
+CLASSES = (QNET_OT_read_source, QNET_OT_fit, QNET_OT_render, QNET_OT_cancel)

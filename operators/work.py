@@ -1,0 +1,289 @@
+"""The jobs behind the operators, as plain functions of plain data (no bpy).
+
+Each ``*_task`` takes what the operator read off Blender (dicts from
+``domain_state`` / ``scene_state``, settings as Python values, a model as
+bytes) and returns plain data (arrays, dicts, bytes) for the operator to
+write back into Blender.  The math is the core's (``qnet_addon``); this file
+only sequences calls and words the errors.  Every task takes
+``progress(dict)`` and ``cancel`` (a ``threading.Event``) so it runs the same
+in a :class:`~.jobs.BackgroundJob` thread and synchronously in batch mode.
+"""
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import threading
+import time
+
+import numpy as np
+
+from ..qnet_addon.errors import QNetError
+from .jobs import JobCancelled
+
+# One cached volume: re-reading the same frame for fit, render and turntable is
+# the common case.  Guarded because jobs run in threads.
+_VOLUME_CACHE = {}
+_CACHE_LOCK = threading.Lock()
+
+METHOD_NAMES = {"qnet": "Q-Net", "dda": "DDA"}
+
+
+def clear_cache():
+    with _CACHE_LOCK:
+        _VOLUME_CACHE.clear()
+
+
+def load_volume(spec_dict, frame):
+    """The cropped density volume of ``frame`` (cached by domain settings + frame)."""
+    from ..qnet_addon.mantaflow import DomainSpec, load_domain_volume
+
+    key = json.dumps(spec_dict, sort_keys=True) + f"#{int(frame)}"
+    with _CACHE_LOCK:
+        vol = _VOLUME_CACHE.get(key)
+    if vol is not None:
+        return vol
+    spec = DomainSpec.from_dict(spec_dict)
+    vol = load_domain_volume(spec, int(frame))
+    with _CACHE_LOCK:
+        _VOLUME_CACHE.clear()
+        _VOLUME_CACHE[key] = vol
+    return vol
+
+
+def source_info(vol):
+    """What was read: the figures the panel's Source box shows."""
+    d = vol.density
+    corners = vol.world_corners()
+    return {
+        "domain": vol.meta.get("domain", ""),
+        "frame": vol.meta.get("frame"),
+        "grid": vol.meta.get("grid", "density"),
+        "resolution": list(vol.meta.get("resolution", d.shape)),
+        "shape": [int(v) for v in d.shape],
+        "voxels": int(d.size),
+        "active_voxels": int(np.count_nonzero(d)),
+        "bytes": int(d.nbytes),
+        "max_density": float(d.max()) if d.size else 0.0,
+        "bounds_world": [corners.min(axis=0).tolist(), corners.max(axis=0).tolist()],
+    }
+
+
+# ----------------------------------------------------------------- models
+def model_to_text(proxy):
+    """A proxy as base64 text (what the .blend stores)."""
+    return base64.b64encode(proxy.to_bytes()).decode("ascii")
+
+
+def model_from_text(text):
+    from ..qnet_addon.proxy import ProxyError, load_proxy
+
+    try:
+        raw = base64.b64decode(text.encode("ascii"), validate=True)
+    except Exception:  # noqa: BLE001
+        raise ProxyError("The model stored with this object is damaged; fit again or import a model (.npz).") from None
+    return load_proxy(io.BytesIO(raw))
+
+
+def model_summary(proxy):
+    """The figures the panel shows for a model (JSON-able)."""
+    m = proxy.meta
+    tr = m.get("training", {}) or {}
+    voxels = int(m.get("voxel_floats") or int(np.prod(proxy.shape)))
+    floats = int(proxy.n_floats())
+    return {
+        "domain": m.get("domain", ""), "frame": m.get("frame"), "shape": [int(v) for v in proxy.shape],
+        "neurons": m.get("neurons"), "bricks": m.get("bricks"), "nets": len(proxy.nets),
+        "method": m.get("method"), "iterations": m.get("iterations"),
+        "rmse": tr.get("rmse"), "rmse_rel": tr.get("rmse_rel"), "max_abs": tr.get("max_abs"),
+        "max_density": tr.get("max_density"), "target_met": m.get("target_met"),
+        "seconds": m.get("seconds"), "floats": floats, "voxel_floats": voxels,
+        "compression": (voxels / floats) if floats else 0.0,
+    }
+
+
+def check_model_matches(proxy, vol, domain_name, frame):
+    """Refuse a model fitted to another domain, frame or grid (one sentence)."""
+    m = proxy.meta
+    fitted_name = m.get("domain", "?")
+    fitted_frame = m.get("frame", "?")
+    same = (fitted_name == domain_name and fitted_frame == int(frame)
+            and tuple(proxy.shape) == tuple(vol.density.shape)
+            and np.allclose(proxy.index_to_world, vol.index_to_world, rtol=1e-9, atol=1e-9))
+    if not same:
+        shape = "x".join(str(v) for v in proxy.shape)
+        here = "x".join(str(v) for v in vol.density.shape)
+        raise QNetError(f"The model was fitted to '{fitted_name}' (frame {fitted_frame}, grid shape {shape}); "
+                        f"fit again for '{domain_name}' (frame {int(frame)}, grid shape {here}).")
+
+
+# -------------------------------------------------------------------- fit
+def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
+    """Read the frame and fit a proxy; returns model text + summary + source info."""
+    from ..qnet_addon.train import fit
+
+    progress({"stage": "reading", "fraction": 0.0})
+    vol = load_volume(spec_dict, frame)
+    info = source_info(vol)
+    if info["active_voxels"] == 0:
+        raise QNetError(f"Frame {int(frame)} of '{spec_dict.get('name')}' has no smoke (every voxel is 0); "
+                        "pick a frame with smoke.")
+    if cancel.is_set():
+        raise JobCancelled("cancelled")
+    kwargs = dict(fit_kwargs)
+    frac = kwargs.pop("target_fraction", None)
+    if frac:
+        kwargs["target_rmse"] = float(frac) * max(info["max_density"], 1e-30)
+    threads = _leave_a_core()
+    try:
+        proxy = fit(vol, progress=progress, cancel=cancel, **kwargs)
+    finally:
+        _restore_threads(threads)
+    return {"model": model_to_text(proxy), "summary": model_summary(proxy), "source": info}
+
+
+def _leave_a_core():
+    """Train on all cores but one, so Blender's UI thread keeps a core."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    old = torch.get_num_threads()
+    want = max(1, (os.cpu_count() or 2) - 1)
+    if want < old:
+        torch.set_num_threads(want)
+    return old
+
+
+def _restore_threads(old):
+    if old is None:
+        return
+    import torch
+    if torch.get_num_threads() != old:
+        torch.set_num_threads(old)
+
+
+# ----------------------------------------------------------------- render
+def render_images(camera, methods, volume=None, proxy=None, interpolation="trilinear", density_multiplier=1.0,
+                  resolution=None, workers=None, schedule="dynamic", chunk=4096, cancel=None, progress=None):
+    """{method: (H, W) tau} (row 0 = top), timings {method: seconds}, stats.
+
+    The one place that chooses the renderer: the core's process pool when it
+    is there, else the core's single-process DDA and closed-form Q-Net.
+    """
+    try:
+        from ..qnet_addon import pool
+    except ImportError:
+        pool = None
+    if pool is not None:
+        def pool_progress(done, total):
+            if progress:
+                progress({"stage": "rendering", "fraction": done / max(total, 1), "pixels": done})
+        r = pool.render(camera, list(methods), volume=volume, proxy=proxy, interpolation=interpolation,
+                        density_multiplier=density_multiplier, resolution=resolution, workers=workers or None,
+                        schedule=schedule, chunk=chunk, cancel=cancel, progress=pool_progress)
+        t = dict(r.timings)
+        per_method = t.get("method_s") or {}
+        timings = {m: float(per_method.get(m, t.get("render_s", 0.0))) for m in methods}
+        stats = dict(r.stats or {})
+        stats.update(renderer="pool", workers=r.workers, schedule=r.schedule, chunk=r.chunk,
+                     wall_s=t.get("wall_s"), setup_s=t.get("setup_s"), render_s=t.get("render_s"))
+        return dict(r.images), timings, stats
+    from ..qnet_addon.render import camera_rays, check_renderable, render_dda
+
+    images, timings = {}, {}
+    for i, m in enumerate(methods):
+        if cancel is not None and cancel.is_set():
+            raise JobCancelled("cancelled")
+        if progress:
+            progress({"stage": f"rendering {METHOD_NAMES[m]}", "fraction": i / len(methods)})
+        t0 = time.perf_counter()
+        if m == "dda":
+            tau, _ = render_dda(volume, camera, interpolation, density_multiplier, resolution)
+        else:
+            if volume is not None:
+                check_renderable(volume, camera=camera)
+            o, d, _, _ = camera_rays(camera, resolution)
+            tau = proxy.optical_depth(o, d, density_multiplier=density_multiplier)
+        timings[m] = time.perf_counter() - t0
+        images[m] = np.asarray(tau, dtype=np.float64)
+    return images, timings, {"renderer": "single-process"}
+
+
+def error_overlay(tau, tau_ref, slack=0.1, vmax=0.1, alpha=0.65, colormap="magma"):
+    """Colour-mapped relative error blended over the reference transmittance: (H, W, 3)."""
+    from ..qnet_addon import metrics
+
+    rel = metrics.error_maps(tau, tau_ref, slack)["relative_error"]
+    rgb = metrics.colormap(rel, 0.0, vmax, colormap)
+    return metrics.overlay(np.exp(-np.asarray(tau_ref, dtype=np.float64)), rgb, alpha), rel
+
+
+def render_task(spec_dict, frame, camera_dict, model_text, settings, progress, cancel):
+    """Read the frame, check the model, render the chosen methods, compare them."""
+    from ..qnet_addon import metrics
+    from ..qnet_addon.camera import CameraSpec
+
+    methods = settings["methods"]
+    progress({"stage": "reading", "fraction": 0.0})
+    camera = CameraSpec.from_dict(camera_dict)
+    vol = load_volume(spec_dict, frame)
+    proxy = None
+    if "qnet" in methods:
+        if not model_text:
+            raise QNetError(f"'{spec_dict.get('name')}' has no Q-Net model yet; fit one (Fit Model) or import one.")
+        proxy = model_from_text(model_text)
+        check_model_matches(proxy, vol, spec_dict.get("name"), frame)
+    images, timings, stats = render_images(
+        camera, methods, volume=vol, proxy=proxy, interpolation=settings.get("interpolation", "trilinear"),
+        density_multiplier=settings.get("density_multiplier", 1.0), resolution=settings.get("resolution"),
+        workers=settings.get("workers"), schedule=settings.get("schedule", "dynamic"),
+        chunk=settings.get("chunk", 4096), cancel=cancel, progress=progress)
+    out = {"images": images, "timings": timings, "stats": stats, "source": source_info(vol),
+           "frame": int(frame), "domain": spec_dict.get("name")}
+    if "qnet" in images and "dda" in images:
+        slack = float(settings.get("slack", 0.1))
+        out["summary"] = metrics.summary(images["qnet"], images["dda"])
+        out["overlay"], out["rel_error"] = error_overlay(images["qnet"], images["dda"], slack,
+                                                         vmax=float(settings.get("error_max", 0.1)))
+        out["slack"] = slack
+    return out
+
+
+def render_summary(result):
+    """The JSON-able figures of a render for the panel (no arrays)."""
+    st = result.get("stats", {})
+    s = {"timings": {k: float(v) for k, v in result["timings"].items()},
+         "wall_s": st.get("wall_s"), "renderer": st.get("renderer"), "workers": st.get("workers"),
+         "frame": result.get("frame"), "domain": result.get("domain"),
+         "size": list(next(iter(result["images"].values())).shape[::-1])}
+    if "summary" in result:
+        s["metrics"] = result["summary"]
+        s["slack"] = result.get("slack", 0.1)
+    return s
+
+
+# ------------------------------------------------------------- output paths
+def expand_frame_path(path, frame, blend_dir=""):
+    """Blender-style output path: ``//`` relative to the .blend, ``#`` runs -> zero-padded frame."""
+    import re
+
+    if path.startswith("//"):
+        path = os.path.join(blend_dir or os.getcwd(), path[2:])
+    path = re.sub(r"#+", lambda m: f"{int(frame):0{len(m.group(0))}d}", path)
+    return os.path.abspath(os.path.expanduser(path))
+
+
+def exr_channels(images, overlay=None, rel_error=None, transmittance=False):
+    """EXR channels for a result set: one per method (+ the error overlay's RGB)."""
+    ch = {}
+    for m, tau in images.items():
+        v = np.exp(-tau) if transmittance else tau
+        ch[METHOD_NAMES[m].replace("-", "")] = np.asarray(v, dtype=np.float32)
+    if rel_error is not None:
+        ch["RelError"] = np.asarray(rel_error, dtype=np.float32)
+    if overlay is not None:
+        for i, c in enumerate("RGB"):
+            ch[f"Error.{c}"] = np.asarray(overlay[..., i], dtype=np.float32)
+    return ch
