@@ -97,8 +97,10 @@ def clip_to_box(o, d, lo, hi, t_min=None, t_max=None):
             tb = (hi[a] - oa) * inv
             near = np.where(moving, np.minimum(ta, tb), -np.inf)
             far = np.where(moving, np.maximum(ta, tb), np.inf)
-            # A ray parallel to the slab is inside it or misses it entirely.
-            outside = ~moving & ((oa < lo[a]) | (oa > hi[a]))
+            # A ray parallel to the slab is inside it or misses it entirely; the
+            # slab is half-open [lo, hi) like the cells, so a ray lying in the
+            # upper face sees nothing.
+            outside = ~moving & ((oa < lo[a]) | (oa >= hi[a]))
             far = np.where(outside, -np.inf, far)
             t0 = np.maximum(t0, near)
             t1 = np.minimum(t1, far)
@@ -220,7 +222,6 @@ if _numba is not None:
     njit = _numba.njit
     prange = _numba.prange
 
-
     @njit(cache=True, inline="always")
     def _next_t(c, p, dd, inv):
         if dd > 0.0:
@@ -229,61 +230,24 @@ if _numba is not None:
             return (c - p) * inv
         return np.inf
 
-    @njit(parallel=True, cache=True, fastmath=False)
-    def _nb_nearest(grid, p0, d, length, cell, acc, steps):
-        nx, ny, nz = grid.shape
-        for r in prange(p0.shape[0]):
-            px, py, pz = p0[r, 0], p0[r, 1], p0[r, 2]
-            dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
-            ix, iy, iz = cell[r, 0], cell[r, 1], cell[r, 2]
-            invx = 1.0 / dx if dx != 0.0 else 0.0
-            invy = 1.0 / dy if dy != 0.0 else 0.0
-            invz = 1.0 / dz if dz != 0.0 else 0.0
-            sx = 1 if dx > 0.0 else -1
-            sy = 1 if dy > 0.0 else -1
-            sz = 1 if dz > 0.0 else -1
-            tx = _next_t(ix, px, dx, invx)
-            ty = _next_t(iy, py, dy, invy)
-            tz = _next_t(iz, pz, dz, invz)
-            L = length[r]
-            t = 0.0
-            s = 0.0
-            n = 0
-            while True:
-                if tx <= ty and tx <= tz:
-                    tn = tx
-                    axis = 0
-                elif ty <= tz:
-                    tn = ty
-                    axis = 1
-                else:
-                    tn = tz
-                    axis = 2
-                end = tn if tn < L else L
-                seg = end - t
-                if seg > 0.0:
-                    s += grid[ix, iy, iz] * seg
-                n += 1
-                t = end
-                if end >= L:
-                    break
-                if axis == 0:
-                    ix += sx
-                    if ix < 0 or ix >= nx:
-                        break
-                    tx = _next_t(ix, px, dx, invx)
-                elif axis == 1:
-                    iy += sy
-                    if iy < 0 or iy >= ny:
-                        break
-                    ty = _next_t(iy, py, dy, invy)
-                else:
-                    iz += sz
-                    if iz < 0 or iz >= nz:
-                        break
-                    tz = _next_t(iz, pz, dz, invz)
-            acc[r] = s
-            steps[r] = n
+    @njit(cache=True, inline="always")
+    def _slab(o, dd, lo, hi, t0, t1):
+        """One axis of the slab test (same arithmetic as :func:`clip_to_box`)."""
+        if dd == 0.0:
+            if o < lo or o >= hi:
+                return 1.0, 0.0
+            return t0, t1
+        inv = 1.0 / dd
+        ta = (lo - o) * inv
+        tb = (hi - o) * inv
+        if ta > tb:
+            ta, tb = tb, ta
+        return max(t0, ta), min(t1, tb)
+
+    @njit(cache=True, inline="always")
+    def _start(p, dd, lo, hi):
+        c = np.ceil(p) - 1.0 if dd < 0.0 else np.floor(p)
+        return int(min(max(c, lo), hi))
 
     @njit(cache=True, inline="always")
     def _corner(grid, i, j, k):
@@ -297,14 +261,38 @@ if _numba is not None:
         return 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
 
     @njit(parallel=True, cache=True, fastmath=False)
-    def _nb_trilinear(grid, p0, d, length, cell, acc, steps):
+    def _nb_march(grid, o, d, tmin, tmax, trilinear, acc, steps):
+        """Slab test, start cell and traversal of every ray, rays in parallel.
+
+        ``o`` is in cell coordinates (cell c spans [c, c+1)); the nearest
+        field's cells are 0..n-1, the trilinear field's -1..n-1.
+        """
         nx, ny, nz = grid.shape
+        cmin = -1 if trilinear else 0
+        blo = -1.0 if trilinear else 0.0
         g0 = 0.5 - 0.5 / np.sqrt(3.0)
         g1 = 0.5 + 0.5 / np.sqrt(3.0)
-        for r in prange(p0.shape[0]):
-            px, py, pz = p0[r, 0], p0[r, 1], p0[r, 2]
+        for r in prange(o.shape[0]):
             dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
-            ix, iy, iz = cell[r, 0], cell[r, 1], cell[r, 2]
+            acc[r] = 0.0
+            steps[r] = 0
+            if dx == 0.0 and dy == 0.0 and dz == 0.0:
+                continue
+            t0 = max(tmin[r], 0.0)
+            t1 = tmax[r]
+            t0, t1 = _slab(o[r, 0], dx, blo, nx, t0, t1)
+            t0, t1 = _slab(o[r, 1], dy, blo, ny, t0, t1)
+            t0, t1 = _slab(o[r, 2], dz, blo, nz, t0, t1)
+            if not (t1 > t0):
+                continue
+            # Entry point: t is measured from here on.
+            px = o[r, 0] + t0 * dx
+            py = o[r, 1] + t0 * dy
+            pz = o[r, 2] + t0 * dz
+            L = t1 - t0
+            ix = _start(px, dx, cmin, nx - 1)
+            iy = _start(py, dy, cmin, ny - 1)
+            iz = _start(pz, dz, cmin, nz - 1)
             invx = 1.0 / dx if dx != 0.0 else 0.0
             invy = 1.0 / dy if dy != 0.0 else 0.0
             invz = 1.0 / dz if dz != 0.0 else 0.0
@@ -314,7 +302,6 @@ if _numba is not None:
             tx = _next_t(ix, px, dx, invx)
             ty = _next_t(iy, py, dy, invy)
             tz = _next_t(iz, pz, dz, invz)
-            L = length[r]
             t = 0.0
             s = 0.0
             n = 0
@@ -331,56 +318,59 @@ if _numba is not None:
                 end = tn if tn < L else L
                 seg = end - t
                 if seg > 0.0:
-                    c000 = _corner(grid, ix, iy, iz)
-                    c001 = _corner(grid, ix, iy, iz + 1)
-                    c010 = _corner(grid, ix, iy + 1, iz)
-                    c011 = _corner(grid, ix, iy + 1, iz + 1)
-                    c100 = _corner(grid, ix + 1, iy, iz)
-                    c101 = _corner(grid, ix + 1, iy, iz + 1)
-                    c110 = _corner(grid, ix + 1, iy + 1, iz)
-                    c111 = _corner(grid, ix + 1, iy + 1, iz + 1)
-                    tot = 0.0
-                    for gi in range(2):
-                        tg = t + (g0 if gi == 0 else g1) * seg
-                        fx = _clip01(px + tg * dx - ix)
-                        fy = _clip01(py + tg * dy - iy)
-                        fz = _clip01(pz + tg * dz - iz)
-                        a00 = c000 + (c001 - c000) * fz
-                        a01 = c010 + (c011 - c010) * fz
-                        a10 = c100 + (c101 - c100) * fz
-                        a11 = c110 + (c111 - c110) * fz
-                        b0 = a00 + (a01 - a00) * fy
-                        b1 = a10 + (a11 - a10) * fy
-                        tot += b0 + (b1 - b0) * fx
-                    s += 0.5 * seg * tot
+                    if not trilinear:
+                        s += grid[ix, iy, iz] * seg
+                    else:
+                        c000 = _corner(grid, ix, iy, iz)
+                        c001 = _corner(grid, ix, iy, iz + 1)
+                        c010 = _corner(grid, ix, iy + 1, iz)
+                        c011 = _corner(grid, ix, iy + 1, iz + 1)
+                        c100 = _corner(grid, ix + 1, iy, iz)
+                        c101 = _corner(grid, ix + 1, iy, iz + 1)
+                        c110 = _corner(grid, ix + 1, iy + 1, iz)
+                        c111 = _corner(grid, ix + 1, iy + 1, iz + 1)
+                        tot = 0.0
+                        for gi in range(2):
+                            tg = t + (g0 if gi == 0 else g1) * seg
+                            fx = _clip01(px + tg * dx - ix)
+                            fy = _clip01(py + tg * dy - iy)
+                            fz = _clip01(pz + tg * dz - iz)
+                            a00 = c000 + (c001 - c000) * fz
+                            a01 = c010 + (c011 - c010) * fz
+                            a10 = c100 + (c101 - c100) * fz
+                            a11 = c110 + (c111 - c110) * fz
+                            b0 = a00 + (a01 - a00) * fy
+                            b1 = a10 + (a11 - a10) * fy
+                            tot += b0 + (b1 - b0) * fx
+                        s += 0.5 * seg * tot
                 n += 1
                 t = end
                 if end >= L:
                     break
                 if axis == 0:
                     ix += sx
-                    if ix < -1 or ix >= nx:
+                    if ix < cmin or ix >= nx:
                         break
                     tx = _next_t(ix, px, dx, invx)
                 elif axis == 1:
                     iy += sy
-                    if iy < -1 or iy >= ny:
+                    if iy < cmin or iy >= ny:
                         break
                     ty = _next_t(iy, py, dy, invy)
                 else:
                     iz += sz
-                    if iz < -1 or iz >= nz:
+                    if iz < cmin or iz >= nz:
                         break
                     tz = _next_t(iz, pz, dz, invz)
             acc[r] = s
             steps[r] = n
 
 
-
-
-
-def _numba_kernel(interpolation):
-    return _nb_nearest if interpolation == "nearest" else _nb_trilinear
+def _lengths(v):
+    """Euclidean row norms without over- or underflow for any finite magnitude."""
+    m = np.max(np.abs(v), axis=1)
+    safe = np.where(m > 0.0, m, 1.0)
+    return m * np.sqrt(np.sum((v / safe[:, None]) ** 2, axis=1))
 
 
 # --------------------------------------------------------------------------
@@ -443,25 +433,30 @@ def march(volume, origins, directions, interpolation="nearest", density_multipli
         lo, hi = np.full(3, -1.0), n
         cell_lo = -1
     o = o + shift
-    t0, t1 = clip_to_box(o, d, lo, hi, t_min, t_max)
-    # A zero direction is a zero-length ray: tau = 0.
-    hit = np.flatnonzero((t1 > t0) & np.any(d != 0.0, axis=1))
-    if hit.size:
-        dh = d[hit]
-        th = t0[hit]
-        p0 = o[hit] + th[:, None] * dh  # entry point: t is measured from here on
-        length = t1[hit] - th
-        cell = _start_cells(p0, dh, cell_lo, n - 1)
-        acc = np.zeros(hit.size)
-        st = np.zeros(hit.size, dtype=np.int64)
-        if backend == "numba":
-            _numba_kernel(interpolation)(grid, np.ascontiguousarray(p0), np.ascontiguousarray(dh),
-                                         np.ascontiguousarray(length), np.ascontiguousarray(cell), acc, st)
-        elif interpolation == "nearest":
-            acc, st = _np_nearest(grid, p0, dh, length, cell)
-        else:
-            acc, st = _np_trilinear(grid, p0, dh, length, cell)
-        tau[hit] = acc * np.linalg.norm(d_w[hit], axis=1) * float(density_multiplier)
-        steps[hit] = st
+    scale = _lengths(d_w) * float(density_multiplier)
+    if backend == "numba":
+        n_rays = o.shape[0]
+        tmin = np.zeros(n_rays) if t_min is None else np.ascontiguousarray(np.broadcast_to(np.asarray(t_min, np.float64).reshape(-1), (n_rays,)))
+        tmax = np.full(n_rays, np.inf) if t_max is None else np.ascontiguousarray(np.broadcast_to(np.asarray(t_max, np.float64).reshape(-1), (n_rays,)))
+        acc = np.empty(n_rays)
+        _nb_march(grid, np.ascontiguousarray(o), np.ascontiguousarray(d), tmin, tmax,
+                  interpolation == "trilinear", acc, steps)
+        tau = acc * scale
+    else:
+        t0, t1 = clip_to_box(o, d, lo, hi, t_min, t_max)
+        # A zero direction is a zero-length ray: tau = 0.
+        hit = np.flatnonzero((t1 > t0) & np.any(d != 0.0, axis=1))
+        if hit.size:
+            dh = d[hit]
+            th = t0[hit]
+            p0 = o[hit] + th[:, None] * dh  # entry point: t is measured from here on
+            length = t1[hit] - th
+            cell = _start_cells(p0, dh, cell_lo, n - 1)
+            if interpolation == "nearest":
+                acc, st = _np_nearest(grid, p0, dh, length, cell)
+            else:
+                acc, st = _np_trilinear(grid, p0, dh, length, cell)
+            tau[hit] = acc * scale[hit]
+            steps[hit] = st
     tau = tau.reshape(shape)
     return (tau, steps.reshape(shape)) if return_steps else tau

@@ -19,7 +19,7 @@ from qnet_addon.errors import CacheError, QNetError, VolumeError
 from qnet_addon.mantaflow import DomainSpec, MantaConfig, domain_box, load_domain_volume
 from qnet_addon.vdb import openvdb_module
 
-from conftest import SAMPLES
+from conftest import SAMPLES, bpy_layer_module
 
 SAMPLE_NAMES = ["plume", "cloud", "adaptive"]
 
@@ -296,7 +296,7 @@ def test_volume_npz_round_trip_and_foreign_files(tmp_path):
 
 def test_domain_settings_collected_in_blender_match_the_extractor(blender):
     """The operators' in-process path and the CLI's child-process path agree."""
-    from operators.domain_state import domain_spec_dict
+    domain_spec_dict = bpy_layer_module("domain_state").domain_spec_dict
     from qnet_addon.blend import extract
 
     bpy = blender
@@ -319,7 +319,7 @@ def test_domain_settings_collected_in_blender_match_the_extractor(blender):
 
 
 def test_not_a_domain_and_no_domain(blender):
-    from operators.domain_state import domain_spec_dict
+    domain_spec_dict = bpy_layer_module("domain_state").domain_spec_dict
 
     bpy = blender
     mesh = bpy.data.meshes.new("m")
