@@ -87,7 +87,8 @@ def main(argv=None):
     def add(method, backend, n, rays, world_size, fn, chord):
         med, times = timed(fn, args.repeats)
         rows.append(dict(method=method, backend=backend, grid=n, rays=rays, world_size=world_size,
-                         n_rays=args.rays, median_s=med, times_s=times, rays_per_s=args.rays / med,
+                         n_rays=args.rays, median_s=med, min_s=min(times), times_s=times,
+                         rays_per_s=args.rays / med, rays_per_s_best=args.rays / min(times),
                          mean_chord_world=chord))
 
     for n in res:
@@ -170,7 +171,8 @@ def main(argv=None):
     report = dict(benchmark="qnet_cost", hidden=args.hidden, n_rays=args.rays, repeats=args.repeats,
                   grids=res, rows=rows, ratios=ratios, torch=torch_info,
                   machine=dict(platform=platform.platform(), python=platform.python_version(),
-                               cpus=os.cpu_count(), numpy=np.__version__))
+                               cpus=os.cpu_count(), numpy=np.__version__,
+                               load_average=list(os.getloadavg()) if hasattr(os, "getloadavg") else None))
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:
@@ -181,7 +183,7 @@ def main(argv=None):
 
 def chord_lengths(proxy, o, d):
     from qnet_addon.qnet import _rays_to_index, clip_rays_to_box
-    _, xo, xd, _ = _rays_to_index(proxy, o, d)
+    _, xo, xd, _, _, _ = _rays_to_index(proxy, o, d)
     lo, hi = proxy.bounds_index()
     t0, t1, hit = clip_rays_to_box(xo, xd, lo, hi)
     return np.where(hit, t1 - t0, 0.0)         # unit world directions: t is world length

@@ -205,22 +205,24 @@ class Proxy:
 
     # ------------------------------------------------------- closed forms
     def optical_depth(self, origins, directions, density_multiplier=1.0, backend="numpy", device=None,
-                      dtype=None) -> np.ndarray:
+                      dtype=None, t_min=None, t_max=None) -> np.ndarray:
         """Optical depth tau = integral of density ds (world units) along
         ``origins + t * directions`` for t >= 0, in closed form.
 
         ``origins``/``directions``: (..., 3) world space, any direction length
         (broadcast against each other).  Returns float64 (...).
-        ``backend="torch"`` runs the same math batched in torch (``device``
-        e.g. "cuda"; ``dtype`` torch.float32 or torch.float64, default float64).
+        ``t_min``/``t_max`` (broadcast to the rays, in units of t like
+        ``march``) clip the range further.  ``backend="torch"`` runs the same
+        math batched in torch (``device`` e.g. "cuda"; ``dtype`` torch.float32
+        or torch.float64, default float64).
         """
         if backend == "numpy":
             from .qnet import proxy_optical_depth
-            return proxy_optical_depth(self, origins, directions, density_multiplier)
+            return proxy_optical_depth(self, origins, directions, density_multiplier, t_min=t_min, t_max=t_max)
         if backend == "torch":
             from .qnet_torch import proxy_optical_depth_torch
             return proxy_optical_depth_torch(self, origins, directions, density_multiplier,
-                                             device=device, dtype=dtype)
+                                             device=device, dtype=dtype, t_min=t_min, t_max=t_max)
         raise ProxyError(f"Unknown optical-depth backend {backend!r}; use 'numpy' or 'torch'.")
 
     def total_mass(self) -> float:

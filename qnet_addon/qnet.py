@@ -399,7 +399,10 @@ def net_ray_integrals(net, xo, xd, t0, t1):
     return L * (net.y_shift + net.y_scale * out)
 
 
-def _rays_to_index(proxy, origins, directions):
+def _rays_to_index(proxy, origins, directions, t_min=None, t_max=None):
+    """World rays -> (shape, xo, xd, ok, s_min, s_max): index-space origins and
+    unit-WORLD-length directions (N, 3), ok = non-zero direction, and the
+    integration range in world arc length s = t |d| (s_min >= 0)."""
     o = np.asarray(origins, dtype=np.float64)
     d = np.asarray(directions, dtype=np.float64)
     o, d = np.broadcast_arrays(o, d)
@@ -412,42 +415,58 @@ def _rays_to_index(proxy, origins, directions):
     # tau only depends on the direction of d (|d| dt is the world length), so
     # rays are re-parametrised by world arc length s: d -> d / |d|.  Scaling by
     # the largest component first keeps |d| from under/overflowing.
-    big = np.max(np.abs(d), axis=1)
+    big = np.max(np.abs(d), axis=1) if d.size else np.zeros(0)
     ok = big > 0
     dn = np.zeros_like(d)
     dn[ok] = d[ok] / big[ok, None]
-    dn[ok] /= np.sqrt(np.einsum("ij,ij->i", dn[ok], dn[ok]))[:, None]
+    nrm = np.sqrt(np.einsum("ij,ij->i", dn[ok], dn[ok]))
+    dn[ok] /= nrm[:, None]
+    dlen = np.zeros(d.shape[0])
+    dlen[ok] = big[ok] * nrm
     m = proxy.world_to_index
     xo = o @ m[:3, :3].T + m[:3, 3]
     xd = dn @ m[:3, :3].T
-    return shape, xo, xd, ok.astype(np.float64)
+    s_min = np.zeros(d.shape[0])
+    s_max = np.full(d.shape[0], np.inf)
+    with np.errstate(invalid="ignore", over="ignore"):
+        if t_min is not None:
+            s_min = np.maximum(np.broadcast_to(np.asarray(t_min, dtype=np.float64), shape).reshape(-1) * dlen, 0.0)
+        if t_max is not None:
+            s_max = np.broadcast_to(np.asarray(t_max, dtype=np.float64), shape).reshape(-1) * dlen
+    s_min = np.where(np.isnan(s_min), 0.0, s_min)
+    s_max = np.where(np.isnan(s_max), np.inf, s_max)
+    return shape, xo, xd, ok, s_min, s_max
 
 
-def proxy_optical_depth(proxy, origins, directions, density_multiplier=1.0):
-    """tau = integral_{t>=0} density(o + t d) |d| dt in world units, per ray (float64).
+def proxy_optical_depth(proxy, origins, directions, density_multiplier=1.0, t_min=None, t_max=None):
+    """tau = integral density(o + t d) |d| dt over t >= 0 (and t_min <= t <= t_max
+    when given), in world units, per ray (float64).
 
-    Computed as integral_{s>=0} density(o + s d/|d|) ds (s = t |d| is the world
-    arc length); a zero direction gives tau = 0."""
-    shape, xo, xd, dlen = _rays_to_index(proxy, origins, directions)
+    Computed as integral density(o + s d/|d|) ds (s = t |d| is the world arc
+    length); a zero direction gives tau = 0."""
+    shape, xo, xd, ok, s_min, s_max = _rays_to_index(proxy, origins, directions, t_min, t_max)
     tau = np.zeros(xo.shape[0])
     lo, hi = proxy.bounds_index()
     t0, t1, hit = clip_rays_to_box(xo, xd, lo, hi)
-    live = np.flatnonzero(hit & np.isfinite(t0) & np.isfinite(t1))
+    t0 = np.maximum(t0, s_min)
+    t1 = np.minimum(t1, s_max)
+    live = np.flatnonzero(ok & (t1 > t0) & np.isfinite(t0) & np.isfinite(t1))
     if live.size:
         xo_l, xd_l = xo[live], xd[live]
+        lo_l, hi_l = s_min[live], s_max[live]
         acc = np.zeros(live.size)
         single = len(proxy.nets) == 1
         for net in proxy.nets:
-            if single:
-                b0, b1, bh = t0[live], t1[live], np.ones(live.size, bool)
-                if not (np.array_equal(net.lo, lo) and np.array_equal(net.hi, hi)):
-                    b0, b1, bh = clip_rays_to_box(xo_l, xd_l, net.lo, net.hi)
+            if single and np.array_equal(net.lo, lo) and np.array_equal(net.hi, hi):
+                b0, b1 = t0[live], t1[live]
             else:
-                b0, b1, bh = clip_rays_to_box(xo_l, xd_l, net.lo, net.hi, proxy.closed_hi(net))
-            sel = np.flatnonzero(bh)
+                b0, b1, _ = clip_rays_to_box(xo_l, xd_l, net.lo, net.hi, proxy.closed_hi(net))
+                b0 = np.maximum(b0, lo_l)
+                b1 = np.minimum(b1, hi_l)
+            sel = np.flatnonzero(b1 > b0)
             if sel.size:
                 acc[sel] += net_ray_integrals(net, xo_l[sel], xd_l[sel], b0[sel], b1[sel])
-        tau[live] = acc * dlen[live]
+        tau[live] = acc
     if density_multiplier != 1.0:
         tau *= float(density_multiplier)
     return tau.reshape(shape)

@@ -113,7 +113,7 @@ class TorchNet:
 
 
 def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0, device=None, dtype=None,
-                              return_tensor=False):
+                              return_tensor=False, t_min=None, t_max=None):
     """tau per ray like :meth:`Proxy.optical_depth`, computed in torch.
 
     ``origins``/``directions`` may be NumPy arrays or torch tensors (..., 3).
@@ -129,17 +129,22 @@ def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0
         origins = origins.detach().cpu().numpy()
     if isinstance(directions, torch.Tensor):
         directions = directions.detach().cpu().numpy()
-    shape, xo_np, xd_np, ok_np = _rays_to_index(proxy, origins, directions)
+    shape, xo_np, xd_np, ok_np, smin_np, smax_np = _rays_to_index(proxy, origins, directions, t_min, t_max)
     kw = dict(device=device, dtype=dtype)
     xo = torch.as_tensor(xo_np, **kw)
     xd = torch.as_tensor(xd_np, **kw)
-    ok = torch.as_tensor(ok_np, **kw)
+    ok = torch.as_tensor(ok_np, device=device)
+    s_min = torch.as_tensor(smin_np, **kw)
+    s_max = torch.as_tensor(smax_np, **kw)
     lo, hi = proxy.bounds_index()
     t0, t1, hit = clip_rays_to_box_torch(xo, xd, torch.as_tensor(lo, **kw), torch.as_tensor(hi, **kw))
-    live = torch.nonzero(hit & torch.isfinite(t0) & torch.isfinite(t1) & (ok > 0)).reshape(-1)
+    t0 = torch.maximum(t0, s_min)
+    t1 = torch.minimum(t1, s_max)
+    live = torch.nonzero((t1 > t0) & torch.isfinite(t0) & torch.isfinite(t1) & ok).reshape(-1)
     tau = torch.zeros(xo.shape[0], **kw)
     if live.numel():
         xo_l, xd_l = xo[live], xd[live]
+        lo_l, hi_l = s_min[live], s_max[live]
         acc = torch.zeros(live.numel(), **kw)
         cache = getattr(proxy, "_torch_cache", None)
         key = (str(device), str(dtype), tuple(id(n) for n in proxy.nets))
@@ -152,8 +157,10 @@ def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0
             except AttributeError:
                 pass
         for tn in cache[1]:
-            b0, b1, bh = clip_rays_to_box_torch(xo_l, xd_l, tn.lo, tn.hi, tn.closed_hi)
-            sel = torch.nonzero(bh).reshape(-1)
+            b0, b1, _ = clip_rays_to_box_torch(xo_l, xd_l, tn.lo, tn.hi, tn.closed_hi)
+            b0 = torch.maximum(b0, lo_l)
+            b1 = torch.minimum(b1, hi_l)
+            sel = torch.nonzero(b1 > b0).reshape(-1)
             if sel.numel():
                 acc.index_add_(0, sel, tn.ray_integrals(xo_l[sel], xd_l[sel], b0[sel], b1[sel]))
         tau[live] = acc

@@ -643,3 +643,24 @@ def test_cell_averages_lattice_equals_per_cell_box_integrals_for_every_weight_re
     slow = qnet._proxy_cell_averages_per_cell(p, (7, 6, 5))
     np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-13)
     assert np.all(np.isfinite(fast))
+
+
+def test_t_min_t_max_clip_in_units_of_t_like_march():
+    rng = np.random.default_rng(32)
+    p = along_x_proxy(rng.normal(size=6) * 2, rng)
+    o = np.array([[-3.0, 0.2, -0.4], [-3.0, 0.1, 0.3]])
+    d = np.array([[0.5, 0.0, 0.0], [4.0, 0.0, 0.0]])       # |d| = 0.5 and 4: t_max in units of t
+    full = p.optical_depth(o, d)
+    # x(t) = -3 + |d| t crosses -1 .. 1; stop at x = 0.25
+    t_stop = (0.25 + 3.0) / d[:, 0]
+    got = p.optical_depth(o, d, t_max=t_stop)
+    assert_tau(full, [quad_tau(p, oi, di) for oi, di in zip(o, d)])
+    for i in range(2):   # world arc length s from 2 (x = -1) to 3.25 (x = 0.25)
+        want = integrate.quad(lambda s: float(p.density(o[i] + s * np.array([1.0, 0, 0]))), 2.0, 3.25,
+                              epsabs=1e-13, epsrel=1e-12)[0]
+        assert got[i] == pytest.approx(want, rel=1e-9)
+    t_start = (0.5 + 3.0) / d[:, 0]
+    both = p.optical_depth(o, d, t_min=t_start, t_max=t_stop)
+    assert np.all(both == 0)
+    np.testing.assert_allclose(p.optical_depth(o, d, t_min=t_stop) + got, full, rtol=1e-12)
+    np.testing.assert_allclose(p.optical_depth(o, d, t_max=t_stop, backend="torch"), got, rtol=1e-10)
