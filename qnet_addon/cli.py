@@ -5,6 +5,8 @@ Sub-commands::
     export-volume  INPUT -o volume.npz      (.blend + domain + frame, or .vdb + grid)
     export-camera  FILE.blend -o camera.json
     render         INPUT -o tau.exr|tau.npy  (camera from the .blend or --camera-json)
+                   --method dda|qnet|both [--model model.npz]
+    fit            INPUT -o model.npz [--neurons N|auto] [--bricks B|auto] [--seconds S]
 
 Errors are reported as one sentence on stderr with exit status 2; nothing is
 written unless the command succeeds.
@@ -98,6 +100,59 @@ def cmd_export_camera(args):
     return {"output": args.output, "camera": cam.to_dict()}
 
 
+def _bricks(text):
+    if text is None or text == "auto":
+        return text
+    parts = [int(v) for v in text.lower().split("x")]
+    if len(parts) == 1:
+        return parts[0]
+    if len(parts) == 3:
+        return tuple(parts)
+    raise argparse.ArgumentTypeError(f"--bricks must be N, NxNxN or auto, got {text!r}")
+
+
+def _neurons(text):
+    return text if text == "auto" else int(text)
+
+
+def cmd_fit(args):
+    from .train import fit
+
+    t0 = time.perf_counter()
+    vol, _, info = load_input(args.input, args.frame, args.domain, args.grid)
+    from .render import check_renderable
+    check_renderable(vol)
+    if not args.output.lower().endswith(".npz"):
+        raise QNetError(f"Output {args.output!r} must end in .npz.")
+    last = [0.0]
+
+    def progress(p):
+        now = time.perf_counter()
+        if not args.quiet and now - last[0] > 1.0:
+            last[0] = now
+            rmse = p.get("rmse")
+            shown = f"{rmse:.4g}" if isinstance(rmse, (int, float)) else "-"
+            print(f"fit: {p.get('stage', '')} it {p.get('iteration', 0)} rmse {shown} "
+                  f"elapsed {p.get('elapsed', 0):.1f}s eta {p.get('eta', 0) or 0:.1f}s", file=sys.stderr, flush=True)
+
+    vol.meta.setdefault("source", os.path.abspath(args.input))
+    proxy = fit(vol, neurons=args.neurons, bricks=args.bricks, seconds=args.seconds, target_rmse=args.target_rmse,
+                device=args.device, seed=args.seed, progress=progress)
+    proxy.meta.update({"source": os.path.abspath(args.input), "frame": info.get("frame", vol.meta.get("frame")),
+                       "grid": vol.meta.get("grid", args.grid)})
+    proxy.save(args.output)
+    return {"output": args.output, "volume": volume_summary(vol), **info, "model": {
+        "floats": int(proxy.n_floats()), "voxels": int(vol.density.size), "nets": len(proxy.nets),
+        "training": proxy.meta.get("training"), "neurons": proxy.meta.get("neurons"),
+        "bricks": proxy.meta.get("bricks"), "method": proxy.meta.get("method")},
+        "seconds": time.perf_counter() - t0}
+
+
+def _suffixed(path, tag):
+    stem, ext = os.path.splitext(path)
+    return f"{stem}_{tag}{ext}"
+
+
 def cmd_render(args):
     from .camera import CameraSpec
     from .imageio import transmittance_preview, write_png
@@ -115,17 +170,51 @@ def cmd_render(args):
     if resolution is None and args.percentage is not None:
         w, h = camera.image_size()
         resolution = (max(1, round(w * args.percentage / 100)), max(1, round(h * args.percentage / 100)))
+    proxy = None
+    if args.method in ("qnet", "both"):
+        if not args.model:
+            raise QNetError(f"--method {args.method} needs --model MODEL.npz; fit one with `python -m qnet_addon fit`.")
+        from .proxy import load_proxy
+        proxy = load_proxy(args.model)
+    elif args.model:
+        raise QNetError("--model is only used with --method qnet or both.")
     t1 = time.perf_counter()
-    if args.method != "dda":
-        raise QNetError(f"Method {args.method!r} is not available in this version; use --method dda.")
-    tau, rinfo = render_dda(vol, camera, args.interpolation, args.density_multiplier, resolution,
-                            allow_inside=args.allow_inside)
+    images = {}
+    if args.method == "dda":
+        tau, rinfo = render_dda(vol, camera, args.interpolation, args.density_multiplier, resolution,
+                                allow_inside=args.allow_inside)
+        images[args.output] = tau
+        shown = tau
+    elif args.method == "qnet":
+        from .render import check_model_matches, check_renderable, render_qnet
+        check_renderable(vol, args.allow_inside, camera)
+        check_model_matches(proxy, vol)
+        tau, rinfo = render_qnet(proxy, camera, args.density_multiplier, resolution)
+        images[args.output] = tau
+        shown = tau
+    else:
+        from .render import render_both
+        taus, maps, rinfo = render_both(vol, proxy, camera, args.interpolation, args.density_multiplier, resolution,
+                                        allow_inside=args.allow_inside, slack=args.slack)
+        images[_suffixed(args.output, "qnet")] = taus["qnet"]
+        images[_suffixed(args.output, "dda")] = taus["dda"]
+        images[_suffixed(args.output, "relerr")] = maps["relative_error"]
+        images[_suffixed(args.output, "Terr")] = maps["T_error"]
+        shown = taus["qnet"]
     t2 = time.perf_counter()
-    _write_image(args.output, tau)
-    outputs = [args.output]
+    for path, img in images.items():
+        _write_image(path, img)
+    outputs = list(images)
     if args.preview:
-        write_png(args.preview, transmittance_preview(tau))
+        write_png(args.preview, transmittance_preview(shown))
         outputs.append(args.preview)
+        if args.method == "both":
+            from .metrics import colormap, overlay
+            rel = maps["relative_error"]
+            heat = overlay(transmittance_preview(taus["dda"]), colormap(rel, 0.0, max(float(rel.max()), 1e-6), "magma"),
+                           alpha=np.clip(rel / max(float(rel.max()), 1e-6), 0.0, 1.0) * 0.8)
+            write_png(_suffixed(args.preview, "error"), heat)
+            outputs.append(_suffixed(args.preview, "error"))
     t3 = time.perf_counter()
     return {"input": args.input, **info, "volume": volume_summary(vol), "render": rinfo, "outputs": outputs,
             "timings": {"load_s": t1 - t0, "render_s": t2 - t1, "write_s": t3 - t2, "total_s": t3 - t0}}
@@ -169,7 +258,21 @@ def build_parser():
     sp.add_argument("--density-multiplier", type=float, default=1.0)
     sp.add_argument("--preview", help="also write a PNG preview of the transmittance exp(-tau)")
     sp.add_argument("--allow-inside", action="store_true", help="allow a camera inside the volume's bounds")
+    sp.add_argument("--model", help="Q-Net proxy .npz (from `fit`) for --method qnet|both")
+    sp.add_argument("--slack", type=float, default=0.1, help="slack of the relative-error map (default 0.1)")
     sp.set_defaults(func=cmd_render)
+
+    sp = sub.add_parser("fit", help="fit a Q-Net density proxy to a volume and save it as .npz")
+    common(sp)
+    sp.add_argument("-o", "--output", required=True, help="model .npz")
+    sp.add_argument("--neurons", type=_neurons, default=None, help="hidden units per net, or auto")
+    sp.add_argument("--bricks", type=_bricks, default=None, help="N, NxNxN or auto (default: one net)")
+    sp.add_argument("--seconds", type=float, default=60.0, help="time budget (default 60)")
+    sp.add_argument("--target-rmse", type=float, default=None, help="stop when the density RMSE reaches this")
+    sp.add_argument("--device", default="cpu", help="cpu or cuda")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    sp.set_defaults(func=cmd_fit)
     return p
 
 

@@ -57,3 +57,46 @@ def render_dda(volume, camera: CameraSpec, interpolation="nearest", density_mult
         "density_multiplier": float(density_multiplier),
     }
     return tau, info
+
+
+def check_model_matches(proxy, volume):
+    """Refuse a proxy fitted to another domain, frame layout or placement."""
+    same_shape = tuple(proxy.shape) == tuple(volume.density.shape)
+    same_place = np.allclose(proxy.index_to_world, volume.index_to_world, rtol=1e-6, atol=1e-9)
+    if not (same_shape and same_place):
+        src = proxy.meta.get("domain") or proxy.meta.get("source") or "another volume"
+        frame = proxy.meta.get("frame")
+        at = f" frame {frame}," if frame is not None else ""
+        here = volume.meta.get("domain") or volume.meta.get("source") or "this volume"
+        raise QNetError(f"The model was fitted to {src}{at} grid {list(proxy.shape)}, not to {here} "
+                        f"(grid {list(volume.density.shape)}); fit again for this volume.")
+
+
+def render_qnet(proxy, camera: CameraSpec, density_multiplier=1.0, resolution=None, backend="numpy", device=None):
+    """Optical depth image (H, W) from the proxy's closed form, plus timings."""
+    t0 = time.perf_counter()
+    o, d, t_near, t_far = camera_rays(camera, resolution)
+    t1 = time.perf_counter()
+    tau = proxy.optical_depth(o, d, density_multiplier=density_multiplier, backend=backend, device=device,
+                              t_min=t_near, t_max=t_far)
+    t2 = time.perf_counter()
+    h, w = tau.shape
+    info = {"method": "qnet", "width": w, "height": h, "rays": int(h * w), "ray_setup_s": t1 - t0,
+            "qnet_s": t2 - t1, "tau_max": float(tau.max()), "tau_mean": float(tau.mean()),
+            "proxy_floats": int(proxy.n_floats()), "density_multiplier": float(density_multiplier)}
+    return tau, info
+
+
+def render_both(volume, proxy, camera: CameraSpec, interpolation="trilinear", density_multiplier=1.0,
+                resolution=None, allow_inside=False, slack=0.1):
+    """Q-Net and exact DDA images of the same view, with the error maps and figures."""
+    from . import metrics
+
+    check_model_matches(proxy, volume)
+    tau_dda, dinfo = render_dda(volume, camera, interpolation, density_multiplier, resolution, allow_inside)
+    tau_q, qinfo = render_qnet(proxy, camera, density_multiplier, resolution)
+    info = {"method": "both", "dda": dinfo, "qnet": qinfo,
+            "speedup_qnet_vs_dda": dinfo["march_s"] / max(qinfo["qnet_s"], 1e-12),
+            "metrics": metrics.summary(tau_q, tau_dda)}
+    maps = metrics.error_maps(tau_q, tau_dda, slack=slack)
+    return {"dda": tau_dda, "qnet": tau_q}, maps, info
