@@ -53,7 +53,7 @@ from .errors import QNetError
 from .metrics import SLACKS, relative_error_map, summary as metrics_summary
 
 __all__ = ["AXES", "ORBIT_PLANES", "orbit_angles", "orbit_position", "orbit_cameras", "look_at",
-           "run_turntable", "TurntableResult", "CSV_COLUMNS", "read_csv", "view_stem", "ZSIN_AMPLITUDE_DEG"]
+           "run_turntable", "TurntableRun", "TurntableResult", "fit_distance", "CSV_COLUMNS", "read_csv", "view_stem", "ZSIN_AMPLITUDE_DEG"]
 
 AXES = ("X", "Y", "Z", "ZSIN")
 _E = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]), "Z": np.array([0.0, 0.0, 1.0])}
@@ -346,6 +346,105 @@ def _error_image(dda, qnet, slack, vmax):
     return img
 
 
+class TurntableRun:
+    """A turntable experiment driven one view at a time (for a modal Blender operator).
+
+    Same arguments as :func:`run_turntable` (less ``cancel``/``progress``).
+    Creating it validates everything, makes ``out_dir`` and writes the CSV
+    header.  Then call :meth:`step` until it returns None (or :attr:`done` is
+    True) and finally :meth:`finish` to write the plots and get the
+    :class:`TurntableResult`.  :func:`run_turntable` is exactly that loop.
+
+    ``views``: the ``[(angle_deg, CameraSpec)]`` still to render and already
+    rendered (``next_index`` is the next one).
+    """
+
+    def __init__(self, base, centre, distance, axis, render_view, out_dir, step_deg=2.5, slack_for_image=0.1,
+                 write_images=True, start_deg=0.0, stop_deg=360.0, error_vmax=None, plot_size=(800, 480)):
+        axis = _axis(axis)
+        if not callable(render_view):
+            raise QNetError("The turntable needs a render_view(camera) function that returns the two tau images.")
+        self.render_view = render_view
+        self.slack_for_image = _finite_number("slack_for_image", slack_for_image, positive=True)
+        self.error_vmax = None if error_vmax is None else _finite_number("error_vmax", error_vmax, positive=True)
+        self.write_images = bool(write_images)
+        self.plot_size = plot_size
+        self.views = orbit_cameras(base, centre, distance, axis, step_deg, start_deg, stop_deg)
+        self.centre = _centre(centre)
+        out_dir = os.fspath(out_dir)
+        os.makedirs(out_dir, exist_ok=True)
+        self.img_dir = os.path.join(out_dir, f"views_{axis}")
+        self._decimals = _decimals([a for a, _ in self.views])
+        self.result = TurntableResult(
+            axis=axis, distance=float(distance), centre=tuple(float(v) for v in self.centre),
+            step_deg=float(step_deg), out_dir=out_dir, total_views=len(self.views),
+            csv_path=os.path.join(out_dir, f"turntable_{axis}.csv"), error_vmax=self.error_vmax)
+        self.next_index = 0
+        self._t0 = time.perf_counter()
+        self._finished = False
+        _write_csv(self.result.csv_path, self.result.records)
+
+    @property
+    def done(self):
+        return self.next_index >= len(self.views)
+
+    def step(self):
+        """Render, score and write the next view; returns its record, or None when all are done."""
+        if self._finished:
+            raise QNetError("This turntable run has finished; start a new one to render more views.")
+        if self.done:
+            return None
+        res = self.result
+        i = self.next_index
+        ang, cam = self.views[i]
+        w, h = cam.image_size()
+        dda, qnet, q_s, d_s = _check_view(self.render_view(cam), (h, w), ang)
+        m = metrics_summary(qnet, dda)
+        pos = cam.matrix_world[:3, 3]
+        off = pos - self.centre
+        el = math.degrees(math.asin(max(-1.0, min(1.0, float(off[2] / np.linalg.norm(off))))))
+        rec = {"view": i, "angle_deg": float(ang), "elevation_deg": el,
+               "camera_x": float(pos[0]), "camera_y": float(pos[1]), "camera_z": float(pos[2]),
+               "qnet_s": q_s, "dda_s": d_s, "speedup": d_s / q_s if q_s > 0 else math.inf}
+        for k in CSV_COLUMNS[9:]:
+            rec[k] = m[k]
+        if self.write_images:
+            from .imageio import write_exr, write_png
+            stem = os.path.join(self.img_dir, view_stem(ang, self._decimals))
+            paths = {"angle_deg": float(ang), "dda": stem + "_dda.exr", "qnet": stem + "_qnet.exr",
+                     "error": stem + "_error.png"}
+            write_exr(paths["dda"], dda.astype(np.float32))
+            write_exr(paths["qnet"], qnet.astype(np.float32))
+            if self.error_vmax is None:
+                self.error_vmax = res.error_vmax = _auto_vmax(dda, qnet, self.slack_for_image)
+            write_png(paths["error"], _error_image(dda, qnet, self.slack_for_image, self.error_vmax))
+            res.image_paths.append(paths)
+        res.records.append(rec)
+        self.next_index += 1
+        _write_csv(res.csv_path, res.records)
+        return rec
+
+    def finish(self, cancelled=False, _raise=True):
+        """Write the plots of the finished views (none if no view finished) and return the result.
+
+        ``cancelled`` marks a run stopped before its last view.  Calling it
+        again returns the same result.
+        """
+        res = self.result
+        if self._finished:
+            return res
+        self._finished = True
+        res.cancelled = bool(cancelled) and not self.done
+        res.elapsed_s = time.perf_counter() - self._t0
+        if res.records:
+            try:
+                res.plot_paths = _write_plots(res.out_dir, res.axis, res.records, self.plot_size)
+            except Exception:
+                if _raise:
+                    raise
+        return res
+
+
 def run_turntable(base, centre, distance, axis, render_view, out_dir, step_deg=2.5, slack_for_image=0.1,
                   write_images=True, cancel=None, progress=None, start_deg=0.0, stop_deg=360.0,
                   error_vmax=None, plot_size=(800, 480)):
@@ -378,67 +477,55 @@ def run_turntable(base, centre, distance, axis, render_view, out_dir, step_deg=2
     (``threading.Event``), checked before each view; when set the run stops
     and returns with ``cancelled = True``.  ``progress(done, total, record)``
     is called after each view.  Errors from ``render_view`` propagate after
-    the CSV and plots of the finished views are written.
+    the CSV and plots of the finished views are written.  For one view per
+    call (a modal operator) use :class:`TurntableRun`.
     """
-    axis = _axis(axis)
-    if not callable(render_view):
-        raise QNetError("The turntable needs a render_view(camera) function that returns the two tau images.")
-    slack_img = _finite_number("slack_for_image", slack_for_image, positive=True)
-    vmax = None if error_vmax is None else _finite_number("error_vmax", error_vmax, positive=True)
-    views = orbit_cameras(base, centre, distance, axis, step_deg, start_deg, stop_deg)
-    out_dir = os.fspath(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
-    img_dir = os.path.join(out_dir, f"views_{axis}")
-    dec = _decimals([a for a, _ in views])
-    c = _centre(centre)
-    res = TurntableResult(axis=axis, distance=float(distance), centre=tuple(float(v) for v in c),
-                          step_deg=float(step_deg), out_dir=out_dir, total_views=len(views),
-                          csv_path=os.path.join(out_dir, f"turntable_{axis}.csv"), error_vmax=vmax)
-    t_start = time.perf_counter()
-    _write_csv(res.csv_path, res.records)
-    failed = True
+    run = TurntableRun(base, centre, distance, axis, render_view, out_dir, step_deg=step_deg,
+                       slack_for_image=slack_for_image, write_images=write_images, start_deg=start_deg,
+                       stop_deg=stop_deg, error_vmax=error_vmax, plot_size=plot_size)
+    cancelled = False
     try:
-        for i, (ang, cam) in enumerate(views):
+        while not run.done:
             if _cancelled(cancel):
-                res.cancelled = True
+                cancelled = True
                 break
-            w, h = cam.image_size()
-            dda, qnet, q_s, d_s = _check_view(render_view(cam), (h, w), ang)
-            m = metrics_summary(qnet, dda)
-            pos = cam.matrix_world[:3, 3]
-            off = pos - c
-            el = math.degrees(math.asin(max(-1.0, min(1.0, float(np.dot(off, _E["Z"]) / np.linalg.norm(off))))))
-            rec = {"view": i, "angle_deg": float(ang), "elevation_deg": el,
-                   "camera_x": float(pos[0]), "camera_y": float(pos[1]), "camera_z": float(pos[2]),
-                   "qnet_s": q_s, "dda_s": d_s, "speedup": d_s / q_s if q_s > 0 else math.inf}
-            for k in CSV_COLUMNS[9:]:
-                rec[k] = m[k]
-            if write_images:
-                from .imageio import write_exr, write_png
-                stem = os.path.join(img_dir, view_stem(ang, dec))
-                paths = {"angle_deg": float(ang), "dda": stem + "_dda.exr", "qnet": stem + "_qnet.exr",
-                         "error": stem + "_error.png"}
-                write_exr(paths["dda"], dda.astype(np.float32))
-                write_exr(paths["qnet"], qnet.astype(np.float32))
-                if vmax is None:
-                    vmax = _auto_vmax(dda, qnet, slack_img)
-                    res.error_vmax = vmax
-                write_png(paths["error"], _error_image(dda, qnet, slack_img, vmax))
-                res.image_paths.append(paths)
-            res.records.append(rec)
-            _write_csv(res.csv_path, res.records)
+            rec = run.step()
             if progress is not None:
-                progress(len(res.records), len(views), rec)
-        failed = False
-    finally:
-        res.elapsed_s = time.perf_counter() - t_start
-        if res.records:
-            try:
-                res.plot_paths = _write_plots(out_dir, axis, res.records, plot_size)
-            except Exception:
-                if not failed:
-                    raise          # otherwise keep the error that stopped the run
-    return res
+                progress(len(run.result.records), run.result.total_views, rec)
+    except BaseException:
+        run.finish(_raise=False)      # keep the error that stopped the run
+        raise
+    return run.finish(cancelled=cancelled)
+
+
+def fit_distance(corners, camera, margin=1.1):
+    """``(centre, distance)`` at which ``camera`` sees the whole box from every orbit angle.
+
+    ``corners``: world points of the volume (e.g. ``Volume.world_corners()``,
+    (N, 3)).  The box's bounding sphere (about the corners' mean) must fit in
+    the narrower half field of view, times ``margin``; for an orthographic
+    camera the distance is just outside the sphere (its ortho_scale, not the
+    distance, sets the framing).
+    """
+    if not isinstance(camera, CameraSpec):
+        raise QNetError(f"The fit_distance function needs a CameraSpec, got {type(camera).__name__}.")
+    try:
+        p = np.asarray(corners, dtype=np.float64).reshape(-1, 3)
+    except (TypeError, ValueError):
+        raise QNetError("The volume corners are not an (N, 3) array of points.") from None
+    if p.shape[0] == 0 or not np.all(np.isfinite(p)):
+        raise QNetError("The volume corners are empty or not finite; give the volume's world corners.")
+    m = _finite_number("margin", margin, positive=True)
+    centre = p.mean(axis=0)
+    r = float(np.max(np.linalg.norm(p - centre, axis=1)))
+    r = max(r, 1e-9)
+    if camera.type == "ORTHO":
+        return centre, max(r * m, r) + camera.clip_start
+    xmin, xmax, ymin, ymax = camera.view_plane()
+    half = min(math.atan(min(abs(xmin), abs(xmax))), math.atan(min(abs(ymin), abs(ymax))))
+    if not half > 0:
+        raise QNetError("The camera's lens shift leaves the image centre outside the image; reset shift_x/shift_y.")
+    return centre, max(r * m / math.sin(half), r + camera.clip_start)
 
 
 def read_csv(path):

@@ -313,3 +313,65 @@ def test_bad_render_view_results(tmp_path, bad, match):
     assert "\n" not in msg and msg.endswith(".")
     with pytest.raises(QNetError, match="render_view"):
         tt.run_turntable(small_base(), CENTRE, 4.0, "Z", None, tmp_path, step_deg=90)
+
+
+# --------------------------------------------------------------------------
+# one view at a time, and framing
+# --------------------------------------------------------------------------
+
+def test_stepwise_run_matches_run_turntable(tmp_path):
+    run = tt.TurntableRun(small_base(), CENTRE, 4.0, "X", render_view, tmp_path / "s", step_deg=120)
+    assert run.result.total_views == 3 and not run.done
+    assert read_rows(run.result.csv_path)[1] == []               # header written up front
+    recs = []
+    while True:
+        rec = run.step()
+        if rec is None:
+            break
+        recs.append(rec)
+        assert len(read_rows(run.result.csv_path)[1]) == len(recs)
+    assert run.done and [r["angle_deg"] for r in recs] == [0.0, 120.0, 240.0]
+    res = run.finish(cancelled=True)                              # nothing left: not a cancellation
+    assert not res.cancelled and set(res.plot_paths) == {"error_vs_angle", "time_vs_angle"}
+    assert run.finish() is res
+    with pytest.raises(QNetError, match="finished"):
+        run.step()
+    ref = tt.run_turntable(small_base(), CENTRE, 4.0, "X", render_view, tmp_path / "r", step_deg=120)
+    for a, b in zip(ref.records, res.records):
+        for k in tt.CSV_COLUMNS:
+            if not k.endswith("_s") and k != "speedup":
+                assert a[k] == b[k]
+
+
+def test_stepwise_cancel(tmp_path):
+    run = tt.TurntableRun(small_base(), CENTRE, 4.0, "Z", render_view, tmp_path, step_deg=90, write_images=False)
+    run.step()
+    res = run.finish(cancelled=True)
+    assert res.cancelled and len(res.records) == 1 and os.path.exists(res.plot_paths["time_vs_angle"])
+
+
+def test_fit_distance_frames_the_volume_from_every_angle():
+    cam = base_camera(24, 18, lens=35.0)
+    corners = REF.world_corners()
+    centre, dist = tt.fit_distance(corners, cam, margin=1.0)
+    assert np.allclose(centre, CENTRE)
+    r = np.max(np.linalg.norm(corners - CENTRE, axis=1))
+    for axis in tt.AXES:
+        for _, c in tt.orbit_cameras(cam, centre, dist, axis, step_deg=30):
+            # every corner projects inside the image
+            xmin, xmax, ymin, ymax = c.view_plane()
+            for p in corners:
+                q = project(c, p)
+                assert q[2] < 0
+                x, y = q[0] / -q[2], q[1] / -q[2]
+                assert xmin - 1e-9 <= x <= xmax + 1e-9 and ymin - 1e-9 <= y <= ymax + 1e-9
+    # the bounding sphere touches the narrower (vertical) half field of view at margin 1
+    xmin, xmax, ymin, ymax = cam.view_plane()
+    assert dist == pytest.approx(r / math.sin(math.atan(ymax)))
+    assert tt.fit_distance(corners, cam, margin=1.5)[1] == pytest.approx(1.5 * dist)
+    ortho = base_camera(type="ORTHO", ortho_scale=4.0, clip_start=0.1)
+    assert tt.fit_distance(corners, ortho)[1] > r
+    with pytest.raises(QNetError, match="CameraSpec"):
+        tt.fit_distance(corners, None)
+    with pytest.raises(QNetError, match="corners"):
+        tt.fit_distance(np.full((8, 3), np.nan), cam)
