@@ -390,6 +390,62 @@ class CameraSpec:
             t_far = np.full((h, w), spec.clip_end - spec.clip_start)
         return origins, directions, t_near, t_far
 
+    def rays_for_pixels(self, start, stop, width=None, height=None):
+        """The rays of the flat pixel indices ``start <= i < stop`` (row-major, row 0 at the top).
+
+        Pixel ``i`` is ``[row, col] = divmod(i, W)`` of :meth:`rays` with the same
+        ``width``/``height``; every value is computed with the same floating-point
+        operations in the same order, so the result equals the matching slice of
+        ``rays()`` (reshaped to ``(H*W, ...)``) bit for bit.  Render workers use it
+        to make the rays of their own pixels only.
+
+        Returns ``(origins, directions, t_near, t_far)`` of shapes (n, 3), (n, 3),
+        (n,), (n,), float64, with ``n = stop - start``.
+        """
+        w, h = self._size(width, height)
+        total = w * h
+        for name, v in (("start", start), ("stop", stop)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise CameraError(f"Pixel range {name} is {v!r}; give a whole number.")
+        start, stop = int(start), int(stop)
+        if not 0 <= start <= stop <= total:
+            raise CameraError(
+                f"Pixel range [{start}, {stop}) is not inside the {w}x{h} image's {total} "
+                f"pixels; give 0 <= start <= stop <= {total}.")
+        spec = self if (w, h) == self.image_size() else self.with_resolution(w, h)
+        xmin, xmax, ymin, ymax = spec.view_plane()
+        # Same per-axis coordinates as rays(): computed for the whole axis, then picked.
+        u = (np.arange(w, dtype=np.float64) + 0.5) / w
+        v = (np.arange(h, dtype=np.float64) + 0.5) / h
+        x = xmin + u * (xmax - xmin)
+        y = ymax - v * (ymax - ymin)
+        rows, cols = np.divmod(np.arange(start, stop, dtype=np.int64), w)
+        xs = x[cols]
+        ys = y[rows]
+        rot, pos = spec._rotation_position()
+        z = -1.0 if spec.type == "PERSP" else -spec.clip_start
+        n = stop - start
+        world = np.empty((n, 3), dtype=np.float64)
+        for k in range(3):
+            world[:, k] = (xs * rot[k, 0] + ys * rot[k, 1]) + z * rot[k, 2]
+        if spec.type == "PERSP":
+            norm = np.sqrt(np.einsum("nk,nk->n", world, world))
+            directions = world
+            directions /= norm[:, None]
+            origins = np.empty_like(directions)
+            origins[...] = pos
+            t_near = spec.clip_start * norm
+            t_far = spec.clip_end * norm
+        else:
+            origins = world
+            origins += pos
+            axis = -rot[:, 2] / np.linalg.norm(rot[:, 2])
+            directions = np.empty_like(origins)
+            directions[...] = axis
+            t_near = np.zeros(n)
+            t_far = np.full(n, spec.clip_end - spec.clip_start)
+        return origins, directions, t_near, t_far
+
     def frame_corners(self, depth=1.0):
         """World-space corners of the image frame at camera depth ``depth``.
 

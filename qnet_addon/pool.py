@@ -1,0 +1,714 @@
+"""Render optical depth images with a pool of worker processes (dissertation §3.5).
+
+:func:`render` splits an image's pixels over worker processes that each
+compute their own pixels' rays from the camera description
+(:meth:`CameraSpec.rays_for_pixels`) and write optical depth straight into an
+image that lives in shared memory; the volume's density lives in shared memory
+too, so nothing per pixel is ever sent between processes.
+
+Schedules
+    ``"static"``: worker ``w`` of ``n`` owns the contiguous flat pixel range
+    ``[w N / n, (w + 1) N / n)`` (row-major, row 0 at the top) and works
+    through it ``chunk`` pixels at a time.
+    ``"dynamic"``: workers take the next chunk ``[k chunk, (k + 1) chunk)``
+    from a shared, lock-protected counter until none are left, so a worker
+    whose pixels miss the volume (which costs almost nothing) simply takes
+    more chunks.
+
+Results do not depend on the schedule, the chunk size or the number of
+workers, bit for bit: the DDA (:func:`dda.march`) treats every ray on its own
+(its per-ray set-up is row-independent; tested), so its image equals
+:func:`render.render_dda`'s.  The Q-Net closed form is NOT row-independent
+(``proxy.optical_depth`` reduces over hidden units with a BLAS ``gemv`` whose
+rounding depends on a ray's position in the batch), so the pool always
+evaluates it on the same fixed, globally aligned blocks of
+:data:`QNET_BLOCK` pixels (``[k QNET_BLOCK, (k + 1) QNET_BLOCK)``), whatever
+the chunking; :func:`qnet_reference` is the single-process equivalent.
+
+Processes start with ``spawn`` by default everywhere (Blender is
+multithreaded, so ``fork`` is unsafe there); ``fork`` works too.  Workers
+never import bpy: the process target is this module imported as top-level
+``qnet_addon.pool`` (not as a subpackage of the Blender extension, whose
+``__init__`` imports bpy), and while spawn processes start the parent's
+``__main__`` is hidden so that multiprocessing does not re-run a user script
+in the workers.
+
+Everything is cleaned up in ``finally``: workers are stopped, joined and if
+need be terminated (never left running), and the shared memory segments
+(named ``qnet_...``) are unlinked, on success, error, cancel and worker death.
+"""
+from __future__ import annotations
+
+import contextlib
+import importlib
+import io
+import math
+import numbers
+import os
+import secrets
+import sys
+import time
+import types
+from dataclasses import dataclass, field
+
+from .errors import QNetError
+
+__all__ = ["render", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
+           "METHODS", "QNET_BLOCK", "SHM_PREFIX"]
+
+METHODS = ("dda", "qnet")
+#: Pixels per Q-Net evaluation block; blocks are aligned to multiples of this flat index.
+QNET_BLOCK = 256
+#: Every shared memory segment this module creates is named with this prefix.
+SHM_PREFIX = "qnet_"
+START_METHODS = ("spawn", "fork")
+SCHEDULES = ("dynamic", "static")
+
+# How long stopped workers get to finish their chunk before they are terminated.
+_STOP_GRACE_S = 3.0
+# Parent poll period: cancel checks, progress calls and death detection.
+_POLL_S = 0.05
+_PROGRESS_EVERY_S = 0.1
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+class RenderCancelled(QNetError):
+    """The render was cancelled by the caller; no image was produced."""
+
+
+class WorkerDied(QNetError):
+    """A worker process ended without finishing (killed, crashed, out of memory)."""
+
+
+@dataclass
+class RenderResult:
+    """What :func:`render` returns.
+
+    ``images``: ``{"dda": (H, W) float64, "qnet": (H, W) float64}`` for the
+    methods asked for.  ``timings`` (seconds): ``wall_s`` (the whole call),
+    ``setup_s`` (call start until every worker was ready: checks, shared
+    memory, process start, imports), ``render_s`` (``wall_s - setup_s``),
+    ``method_s`` ``{"dda": ..., "qnet": ...}`` and ``rays_s`` summed over
+    workers, ``worker_busy_s`` and ``worker_startup_s`` per worker.
+    ``stats``: ``rays``, ``rays_hit`` and ``voxel_steps`` (DDA; None without
+    it), ``chunks_per_worker``, ``pixels_per_worker``, ``chunks``.
+    """
+
+    images: dict
+    timings: dict
+    stats: dict
+    width: int
+    height: int
+    methods: tuple
+    workers: int
+    schedule: str
+    chunk: int
+    start_method: str
+    meta: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------
+# Argument checks (parent)
+# --------------------------------------------------------------------------
+
+def _parse_methods(methods):
+    if isinstance(methods, str):
+        items = ["dda", "qnet"] if methods == "both" else [methods]
+    else:
+        try:
+            items = list(methods)
+        except TypeError:
+            items = [methods]
+    out = []
+    for m in items:
+        if m == "both":
+            out.extend(METHODS)
+        elif m in METHODS:
+            out.append(m)
+        else:
+            raise QNetError(f"Unknown render method {m!r}; use 'dda', 'qnet' or 'both'.")
+    out = tuple(m for m in METHODS if m in out)
+    if not out:
+        raise QNetError("No render method was given; use 'dda', 'qnet' or 'both'.")
+    return out
+
+
+def _whole(name, value, minimum=1):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise QNetError(f"The render {name} is {value!r}; give a whole number of at least {minimum}.")
+    return int(value)
+
+
+def _as_camera(camera, resolution):
+    from .camera import CameraSpec
+
+    if isinstance(camera, dict):
+        camera = CameraSpec.from_dict(camera)
+    elif not isinstance(camera, CameraSpec):
+        raise QNetError(f"The camera is a {type(camera).__name__}; pass a CameraSpec or its dict.")
+    if resolution is not None:
+        try:
+            w, h = (int(v) for v in resolution)
+        except (TypeError, ValueError):
+            raise QNetError(f"The render resolution is {resolution!r}; give (width, height) in pixels.") from None
+        if w < 1 or h < 1:
+            raise QNetError(f"The render resolution is {w}x{h}; use at least 1x1 pixels.")
+        camera = camera.with_resolution(w, h)
+    return camera
+
+
+def _cancel_test(cancel):
+    if cancel is None:
+        return lambda: False
+    if hasattr(cancel, "is_set"):
+        return lambda: bool(cancel.is_set())
+    if callable(cancel):
+        return lambda: bool(cancel())
+    raise QNetError(f"cancel is a {type(cancel).__name__}; pass a callable or a threading.Event.")
+
+
+# --------------------------------------------------------------------------
+# Shared memory and process start (parent)
+# --------------------------------------------------------------------------
+
+class _Segments:
+    """Shared memory segments created by the parent; ``free()`` closes and unlinks all."""
+
+    def __init__(self):
+        self.segs = []
+
+    def create(self, tag, nbytes):
+        from multiprocessing import shared_memory
+
+        for _ in range(16):
+            name = f"{SHM_PREFIX}{os.getpid():x}_{secrets.token_hex(4)}_{tag}"
+            try:
+                shm = shared_memory.SharedMemory(name=name, create=True, size=max(1, int(nbytes)))
+            except FileExistsError:
+                continue
+            self.segs.append(shm)
+            return shm
+        raise QNetError("Could not create a shared memory segment for the render; free some memory and try again.")
+
+    def free(self):
+        while self.segs:
+            shm = self.segs.pop()
+            try:
+                shm.close()
+            except BufferError:  # a view is still alive somewhere; unlinking still frees the name
+                pass
+            except OSError:
+                pass
+            try:
+                shm.unlink()
+            except (FileNotFoundError, OSError):
+                pass
+
+
+def _core_root():
+    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _worker_target():
+    """``_worker_main`` from the module importable as top-level ``qnet_addon.pool``.
+
+    Inside Blender this module is ``bl_ext.<repo>.qnet_optical_depth.qnet_addon.pool``;
+    a spawned worker unpickling a reference to *that* would import the extension's
+    ``__init__`` and so bpy.  The top-level import needs the directory above the core
+    on ``sys.path``; it is kept there only while workers start (they copy the
+    parent's ``sys.path``), see :func:`_start_guard`.
+    """
+    if __package__ == "qnet_addon":
+        return _worker_main
+    root = _core_root()
+    added = root not in sys.path
+    if added:
+        sys.path.insert(0, root)
+    try:
+        mod = importlib.import_module("qnet_addon.pool")
+    finally:
+        if added:
+            with contextlib.suppress(ValueError):
+                sys.path.remove(root)
+    return mod._worker_main
+
+
+@contextlib.contextmanager
+def _start_guard(start_method):
+    """While spawn workers start: hide ``__main__`` (no re-import of a user script),
+    put the core's parent directory on ``sys.path`` (workers import the top-level
+    ``qnet_addon``), ask BLAS/OpenMP for one thread, and use a Python interpreter
+    rather than the Blender binary.  Everything is restored afterwards."""
+    if start_method != "spawn":
+        yield
+        return
+    import multiprocessing.spawn as mp_spawn
+
+    saved_main = sys.modules.get("__main__")
+    stub = types.ModuleType("__main__")
+    stub.__spec__ = None
+    root = _core_root() if __package__ != "qnet_addon" else None
+    added_path = root is not None and root not in sys.path
+    saved_env = {k: os.environ.get(k) for k in _THREAD_ENV}
+    saved_exe = mp_spawn.get_executable()
+    exe = _python_executable()
+    try:
+        sys.modules["__main__"] = stub
+        if added_path:
+            sys.path.insert(0, root)
+        for k, v in saved_env.items():
+            if v is None:
+                os.environ[k] = "1"
+        if exe is not None:
+            mp_spawn.set_executable(exe)
+        yield
+    finally:
+        if saved_main is not None:
+            sys.modules["__main__"] = saved_main
+        else:
+            sys.modules.pop("__main__", None)
+        if added_path:
+            with contextlib.suppress(ValueError):
+                sys.path.remove(root)
+        for k, v in saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+        if exe is not None:
+            mp_spawn.set_executable(saved_exe)
+
+
+def _python_executable():
+    """A Python interpreter to spawn when ``sys.executable`` is the Blender binary, else None."""
+    exe = sys.executable or ""
+    if "blender" not in os.path.basename(exe).lower():
+        return None
+    ver = f"{sys.version_info[0]}.{sys.version_info[1]}"
+    for cand in (os.path.join(sys.prefix, "bin", f"python{ver}"), os.path.join(sys.prefix, "bin", "python3"),
+                 os.path.join(sys.prefix, "bin", "python.exe"), os.path.join(sys.prefix, "python.exe")):
+        if os.path.isfile(cand):
+            return cand
+    return None
+
+
+def _stop_processes(procs, stop, grace):
+    """Ask workers to stop, wait ``grace`` seconds, then terminate and kill what is left."""
+    if stop is not None:
+        stop.value = 1
+    deadline = time.monotonic() + grace
+    for p in procs:
+        if p.pid is None:
+            continue
+        p.join(max(0.0, deadline - time.monotonic()))
+    for p in procs:
+        if p.pid is not None and p.is_alive():
+            p.terminate()
+    for p in procs:
+        if p.pid is not None:
+            p.join(1.0)
+    for p in procs:
+        if p.pid is not None and p.is_alive():
+            p.kill()
+            p.join()
+    for p in procs:
+        if p.pid is not None:
+            with contextlib.suppress(Exception):
+                p.close()
+
+
+def _error_from_worker(kind, message):
+    from . import errors
+
+    cls = getattr(errors, kind, None)
+    if kind == "CameraError":
+        from .camera import CameraError as cls
+    elif kind == "ProxyError":
+        from .proxy import ProxyError as cls
+    if not (isinstance(cls, type) and issubclass(cls, QNetError)):
+        cls = QNetError
+    return cls(message)
+
+
+# --------------------------------------------------------------------------
+# The public entry point (parent)
+# --------------------------------------------------------------------------
+
+def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", density_multiplier=1.0,
+           resolution=None, workers=None, schedule="dynamic", chunk=4096, start_method=None,
+           cancel=None, progress=None, allow_inside=False, _test_hook=None) -> RenderResult:
+    """Optical depth images of ``camera`` by DDA and/or Q-Net in worker processes.
+
+    camera : CameraSpec or its dict; ``resolution=(W, H)`` overrides its size.
+    methods : "dda", "qnet", "both" or a collection of "dda"/"qnet" (one pass).
+    volume : Volume (needed for "dda"); proxy : Proxy (needed for "qnet").
+    interpolation : "nearest" | "trilinear" (DDA); density_multiplier : float (both).
+    workers : processes to use (default ``os.cpu_count()``; never more than chunks).
+    schedule : "dynamic" (shared chunk counter) or "static" (one contiguous block each).
+    chunk : pixels per unit of work (cancel, progress and dynamic scheduling granularity).
+    start_method : "spawn" (default, everywhere) or "fork".
+    cancel : callable or threading.Event-like; polled by the parent, raises
+        :class:`RenderCancelled`.  progress : ``progress(done_pixels, total_pixels)``,
+        called by the parent about every 0.1 s and once at the end.
+    allow_inside : as :func:`render.render_dda` (the camera may sit inside the volume).
+
+    The DDA image equals ``render_dda(volume, camera, ...)`` bit for bit; the Q-Net
+    image equals :func:`qnet_reference`.  Q-Net ignores the camera clip range (the
+    closed form integrates t >= 0), as ``Proxy.optical_depth`` does.
+    Raises :class:`QNetError` (one sentence) for bad arguments and worker errors,
+    :class:`WorkerDied` when a worker process dies, :class:`RenderCancelled`.
+    """
+    t_call = time.perf_counter()
+    methods = _parse_methods(methods)
+    camera = _as_camera(camera, resolution)
+    width, height = camera.image_size()
+    n_pix = width * height
+    from .dda import INTERPOLATIONS
+
+    if interpolation not in INTERPOLATIONS:
+        raise QNetError(f"Unknown interpolation {interpolation!r}; use 'nearest' or 'trilinear'.")
+    if isinstance(density_multiplier, bool) or not isinstance(density_multiplier, numbers.Real) or \
+            not math.isfinite(float(density_multiplier)):
+        raise QNetError(f"The density multiplier is {density_multiplier!r}; give a finite number.")
+    density_multiplier = float(density_multiplier)
+    if schedule not in SCHEDULES:
+        raise QNetError(f"Unknown schedule {schedule!r}; use 'dynamic' or 'static'.")
+    chunk = _whole("chunk size", chunk)
+    workers = _whole("worker count", (os.cpu_count() or 1) if workers is None else workers)
+    start_method = "spawn" if start_method is None else start_method
+    if start_method not in START_METHODS:
+        raise QNetError(f"Unknown start method {start_method!r}; use 'spawn' or 'fork'.")
+    import multiprocessing
+    import multiprocessing.connection
+
+    try:
+        ctx = multiprocessing.get_context(start_method)
+    except ValueError:
+        raise QNetError(f"The {start_method!r} start method is not available on this system; use 'spawn'.") from None
+    if "dda" in methods:
+        if volume is None:
+            raise QNetError("The DDA render needs a volume; pass volume= (or render only 'qnet').")
+        from .render import check_renderable
+
+        check_renderable(volume, allow_inside, camera)
+    proxy_bytes = None
+    if "qnet" in methods:
+        from .proxy import Proxy
+
+        if not isinstance(proxy, Proxy):
+            raise QNetError("The Q-Net render needs a fitted proxy; pass proxy= (a Proxy), or render only 'dda'.")
+        proxy_bytes = proxy.to_bytes()
+    is_cancelled = _cancel_test(cancel)
+    if is_cancelled():
+        raise RenderCancelled("The render was cancelled; no image was produced.")
+
+    import numpy as np
+
+    n_chunks = -(-n_pix // chunk)
+    nw = min(workers, n_chunks)
+    segs = _Segments()
+    procs, readers = [], []
+    stop = None
+    img_view = None
+    try:
+        img_shm = segs.create("img", len(methods) * n_pix * 8)
+        cfg = {
+            "camera": camera.to_dict(), "width": width, "height": height, "n_pix": n_pix,
+            "methods": methods, "interpolation": interpolation, "density_multiplier": density_multiplier,
+            "schedule": schedule, "chunk": chunk, "workers": nw, "img": img_shm.name,
+            "proxy": proxy_bytes, "parent_pid": os.getpid(), "hook": dict(_test_hook or {}),
+        }
+        if "dda" in methods:
+            dens = np.asarray(volume.density)
+            if dens.dtype not in (np.float32, np.float64):
+                dens = dens.astype(np.float32)
+            vol_shm = segs.create("vol", dens.nbytes)
+            view = np.ndarray(dens.shape, dtype=dens.dtype, buffer=vol_shm.buf)
+            view[...] = dens
+            del view
+            cfg["volume"] = {"name": vol_shm.name, "shape": tuple(int(s) for s in dens.shape),
+                             "dtype": dens.dtype.str,
+                             "index_to_world": np.asarray(volume.index_to_world, dtype=np.float64).tolist()}
+        counter = ctx.Value("q", 0)
+        stop = ctx.RawValue("b", 0)
+        done = ctx.RawArray("q", nw)
+        target = _worker_target() if start_method == "spawn" else _worker_main
+        with _start_guard(start_method):
+            for i in range(nw):
+                r, w = ctx.Pipe(duplex=False)
+                p = ctx.Process(target=target, args=(cfg, w, counter, stop, done, i),
+                                name=f"qnet-render-{i}", daemon=True)
+                procs.append(p)
+                readers.append(r)
+                try:
+                    p.start()
+                finally:
+                    w.close()
+        t_started = time.perf_counter()
+
+        results, ready_at = {}, {}
+        pending = set(range(nw))
+        open_readers = set(range(nw))
+        last_progress = -1.0
+
+        def handle(i, msg):
+            kind = msg[0]
+            if kind == "ready":
+                ready_at[i] = time.perf_counter()
+            elif kind == "done":
+                results[i] = msg[1]
+            elif kind == "error":
+                raise _error_from_worker(msg[1], msg[2])
+
+        def drain(i):
+            r = readers[i]
+            while i in open_readers:
+                try:
+                    if not r.poll():
+                        return
+                    handle(i, r.recv())
+                except (EOFError, OSError):
+                    open_readers.discard(i)
+
+        while pending:
+            waitables = {readers[i]: ("r", i) for i in pending if i in open_readers}
+            waitables.update({procs[i].sentinel: ("p", i) for i in pending})
+            for obj in multiprocessing.connection.wait(list(waitables), timeout=_POLL_S):
+                what, i = waitables[obj]
+                if what == "r":
+                    drain(i)
+            for obj in multiprocessing.connection.wait([procs[i].sentinel for i in pending], timeout=0):
+                i = next(j for j in pending if procs[j].sentinel == obj)
+                drain(i)
+                procs[i].join(1.0)
+                if i not in results:
+                    code = procs[i].exitcode
+                    raise WorkerDied(f"A render worker died (exit code {code}); no image was produced — "
+                                     "try again, or use fewer workers.")
+                pending.discard(i)
+            if is_cancelled():
+                raise RenderCancelled("The render was cancelled; no image was produced.")
+            now = time.perf_counter()
+            if progress is not None and now - last_progress >= _PROGRESS_EVERY_S:
+                last_progress = now
+                progress(int(sum(done)), n_pix)
+        if progress is not None:
+            progress(n_pix, n_pix)
+
+        img_view = np.ndarray((len(methods), n_pix), dtype=np.float64, buffer=img_shm.buf)
+        images = {m: np.array(img_view[k]).reshape(height, width) for k, m in enumerate(methods)}
+        img_view = None
+        t_end = time.perf_counter()
+    finally:
+        img_view = None
+        _stop_processes(procs, stop, _STOP_GRACE_S)
+        for r in readers:
+            with contextlib.suppress(Exception):
+                r.close()
+        segs.free()
+
+    ws = [results[i] for i in range(nw)]
+    t_ready = max(ready_at.values()) if len(ready_at) == nw else t_started
+    timings = {
+        "wall_s": t_end - t_call,
+        "setup_s": t_ready - t_call,
+        "start_s": t_started - t_call,
+        "render_s": t_end - t_ready,
+        "method_s": {m: float(sum(w["method_s"][m] for w in ws)) for m in methods},
+        "rays_s": float(sum(w["rays_s"] for w in ws)),
+        "worker_busy_s": [w["busy_s"] for w in ws],
+        "worker_startup_s": [w["startup_s"] for w in ws],
+    }
+    stats = {
+        "rays": n_pix,
+        "rays_hit": int(sum(w["rays_hit"] for w in ws)) if "dda" in methods else None,
+        "voxel_steps": int(sum(w["voxel_steps"] for w in ws)) if "dda" in methods else None,
+        "chunks": int(sum(w["chunks"] for w in ws)),
+        "chunks_per_worker": [w["chunks"] for w in ws],
+        "pixels_per_worker": [w["pixels"] for w in ws],
+    }
+    return RenderResult(images=images, timings=timings, stats=stats, width=width, height=height,
+                        methods=methods, workers=nw, schedule=schedule, chunk=chunk,
+                        start_method=start_method,
+                        meta={"interpolation": interpolation, "density_multiplier": density_multiplier,
+                              "qnet_block": QNET_BLOCK})
+
+
+def qnet_reference(proxy, camera, density_multiplier=1.0, resolution=None):
+    """The Q-Net image :func:`render` produces, computed in this process (for tests and
+    for a no-pool fallback): ``proxy.optical_depth`` on each aligned block of
+    :data:`QNET_BLOCK` pixels of ``camera.rays()``."""
+    import numpy as np
+
+    camera = _as_camera(camera, resolution)
+    w, h = camera.image_size()
+    o, d, _, _ = camera.rays()
+    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+    out = np.empty(w * h)
+    for s in range(0, w * h, QNET_BLOCK):
+        out[s:s + QNET_BLOCK] = proxy.optical_depth(o[s:s + QNET_BLOCK], d[s:s + QNET_BLOCK],
+                                                    float(density_multiplier))
+    return out.reshape(h, w)
+
+
+# --------------------------------------------------------------------------
+# Worker side
+# --------------------------------------------------------------------------
+
+def _worker_main(cfg, conn, counter, stop, done, wid):
+    """Process target: render chunks until none are left or ``stop`` is set.
+
+    Sends ``("ready", t)``, then ``("done", stats)`` or ``("error", class, sentence)``
+    on ``conn``; never lets a traceback escape."""
+    try:
+        stats = _worker_run(cfg, conn, counter, stop, done, wid)
+        conn.send(("done", stats))
+    except KeyboardInterrupt:
+        pass
+    except QNetError as exc:
+        with contextlib.suppress(Exception):
+            conn.send(("error", type(exc).__name__, str(exc)))
+    except MemoryError:
+        with contextlib.suppress(Exception):
+            conn.send(("error", "QNetError", "A render worker ran out of memory; use fewer workers, "
+                                             "a smaller chunk or a lower resolution."))
+    except BaseException as exc:  # noqa: BLE001 - reported as one sentence
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        with contextlib.suppress(Exception):
+            conn.send(("error", "QNetError",
+                       f"A render worker failed ({type(exc).__name__}{': ' + text if text else ''}); "
+                       "no image was produced — please report this as a bug."))
+    finally:
+        with contextlib.suppress(Exception):
+            conn.close()
+
+
+def _hook_sleep(hook, wid, stop, key):
+    """Test hook: sleep ``hook[key]`` seconds (in steps, watching the stop flag)."""
+    secs = float(hook.get(key, 0.0))
+    only = hook.get("workers")
+    if secs <= 0 or (only is not None and wid not in only):
+        return
+    end = time.monotonic() + secs
+    while time.monotonic() < end and not stop.value:
+        time.sleep(0.02)
+
+
+def _worker_run(cfg, conn, counter, stop, done, wid):
+    t0 = time.perf_counter()
+    from multiprocessing import shared_memory
+
+    import numpy as np
+
+    from .camera import CameraSpec
+
+    hook = cfg.get("hook") or {}
+    methods = cfg["methods"]
+    n_pix = cfg["n_pix"]
+    chunk = cfg["chunk"]
+    dm = cfg["density_multiplier"]
+    interp = cfg["interpolation"]
+    parent = cfg["parent_pid"]
+    camera = CameraSpec.from_dict(cfg["camera"])
+    segs = []
+    img = vol = prx = None
+    try:
+        shm = shared_memory.SharedMemory(name=cfg["img"])
+        segs.append(shm)
+        img = np.ndarray((len(methods), n_pix), dtype=np.float64, buffer=shm.buf)
+        if "dda" in methods:
+            from . import dda
+            from .volume import Volume
+
+            if dda._numba is not None:
+                with contextlib.suppress(Exception):
+                    dda._numba.set_num_threads(1)
+            v = cfg["volume"]
+            vshm = shared_memory.SharedMemory(name=v["name"])
+            segs.append(vshm)
+            dens = np.ndarray(v["shape"], dtype=np.dtype(v["dtype"]), buffer=vshm.buf)
+            vol = Volume(dens, np.asarray(v["index_to_world"]))
+            # Load (or compile) the kernel now, so that start-up is not billed to the first chunk.
+            centre = vol.index_to_world @ np.append((np.array(vol.shape) - 1) / 2.0, 1.0)
+            dda.march(vol, centre[None, :3], np.ones((1, 3)), interpolation=interp)
+        if "qnet" in methods:
+            from .proxy import load_proxy
+
+            prx = load_proxy(io.BytesIO(cfg["proxy"]))
+        if hook.get("error"):
+            raise QNetError(str(hook["error"]))
+        if hook.get("crash"):
+            raise RuntimeError(str(hook["crash"]))
+        conn.send(("ready", time.perf_counter()))
+        startup = time.perf_counter() - t0
+        if hook.get("touch"):  # test hook: announce this worker's pid once it is ready
+            with open(os.path.join(hook["touch"], f"ready-{wid}"), "w") as fh:
+                fh.write(str(os.getpid()))
+        _hook_sleep(hook, wid, stop, "sleep_before")
+
+        if cfg["schedule"] == "static":
+            nw = cfg["workers"]
+            lo, hi = wid * n_pix // nw, (wid + 1) * n_pix // nw
+            ranges = ((s, min(s + chunk, hi)) for s in range(lo, hi, chunk))
+        else:
+            ranges = _dynamic_ranges(counter, n_pix, chunk)
+
+        m_s = {m: 0.0 for m in methods}
+        rays_s = busy = 0.0
+        hits = steps_total = chunks = pixels = 0
+        for s, e in ranges:
+            if stop.value or os.getppid() != parent:
+                break
+            tc = time.perf_counter()
+            # DDA rays [ds, de): a one-ray march rounds its set-up differently (numpy's matmul
+            # takes a gemv path for one row), so a one-pixel chunk is marched with a neighbour.
+            ds, de = s, e
+            if e - s == 1 and n_pix > 1:
+                ds, de = (s, s + 2) if s + 1 < n_pix else (s - 1, s + 1)
+            r0, r1 = ds, de
+            if "qnet" in methods:  # Q-Net: whole, globally aligned blocks [qs, qe)
+                qs = s - s % QNET_BLOCK
+                qe = min(n_pix, -(-e // QNET_BLOCK) * QNET_BLOCK)
+                r0, r1 = (qs, qe) if "dda" not in methods else (min(r0, qs), max(r1, qe))
+            o, d, tn, tf = camera.rays_for_pixels(r0, r1)
+            t1 = time.perf_counter()
+            rays_s += t1 - tc
+            for k, m in enumerate(methods):
+                tm = time.perf_counter()
+                if m == "dda":
+                    a, b = ds - r0, de - r0
+                    tau, st = dda.march(vol, o[a:b], d[a:b], interpolation=interp, density_multiplier=dm,
+                                        t_min=tn[a:b], t_max=tf[a:b], return_steps=True)
+                    tau, st = tau[s - ds:e - ds], st[s - ds:e - ds]
+                    hits += int(np.count_nonzero(st))
+                    steps_total += int(st.sum())
+                    img[k, s:e] = tau
+                else:
+                    out = np.empty(qe - qs)
+                    for bs in range(qs, qe, QNET_BLOCK):
+                        be = min(bs + QNET_BLOCK, qe)
+                        out[bs - qs:be - qs] = prx.optical_depth(o[bs - r0:be - r0], d[bs - r0:be - r0], dm)
+                    img[k, s:e] = out[s - qs:e - qs]
+                m_s[m] += time.perf_counter() - tm
+            chunks += 1
+            pixels += e - s
+            done[wid] += e - s
+            busy += time.perf_counter() - tc
+            _hook_sleep(hook, wid, stop, "sleep_after_chunk")
+        return {"method_s": m_s, "rays_s": rays_s, "busy_s": busy, "startup_s": startup,
+                "rays_hit": hits, "voxel_steps": steps_total, "chunks": chunks, "pixels": pixels}
+    finally:
+        img = vol = prx = None
+        dens = None  # noqa: F841
+        for shm in segs:
+            with contextlib.suppress(Exception):
+                shm.close()
+
+
+def _dynamic_ranges(counter, n_pix, chunk):
+    while True:
+        with counter.get_lock():
+            k = counter.value
+            counter.value = k + 1
+        s = k * chunk
+        if s >= n_pix:
+            return
+        yield s, min(s + chunk, n_pix)

@@ -1,0 +1,376 @@
+"""The multiprocessing render pool: bit-exact images, schedules, start methods,
+bpy-free spawn, cancel, dead workers, worker errors and no leaks."""
+import glob
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import multiprocessing
+
+import numpy as np
+import pytest
+
+from qnet_addon import pool
+from qnet_addon.camera import CameraError, CameraSpec
+from qnet_addon.errors import QNetError, VolumeError
+from qnet_addon.proxy import Net, Proxy
+from qnet_addon.render import render_dda
+from qnet_addon.volume import Volume
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ---------------------------------------------------------------- fixtures
+
+def _look_at(pos, target):
+    pos, target = np.asarray(pos, float), np.asarray(target, float)
+    back = pos - target
+    back /= np.linalg.norm(back)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, back, pos
+    return m
+
+
+@pytest.fixture(scope="module")
+def volume():
+    rng = np.random.default_rng(7)
+    shape = (22, 18, 26)
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    c = (np.array(shape) - 1) / 2
+    r2 = (((idx - c) / (np.array(shape) / 2.6)) ** 2).sum(-1)
+    dens = (np.exp(-2.0 * r2) * (0.6 + 0.4 * rng.random(shape))).astype(np.float32)
+    dens[dens < 0.05] = 0.0
+    ang = 0.4
+    rot = np.array([[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0], [0, 0, 1]])
+    m = np.eye(4)
+    m[:3, :3] = rot * 0.07
+    m[:3, 3] = [-0.8, -0.6, -0.9]
+    return Volume(dens, m)
+
+
+@pytest.fixture(scope="module")
+def camera():
+    return CameraSpec(matrix_world=_look_at([3.2, -2.5, 1.4], [0.0, 0.0, 0.0]), lens=40.0,
+                      resolution_x=37, resolution_y=23, clip_start=0.1, clip_end=100.0)
+
+
+@pytest.fixture(scope="module")
+def proxy(volume):
+    """Two bricks of random sigmoid MLPs over the volume's index box."""
+    rng = np.random.default_rng(3)
+    n = np.array(volume.shape, float)
+    lo, hi = np.full(3, -0.5), n - 0.5
+    mid = 0.5 * (lo[0] + hi[0])
+    nets = []
+    for a, b in ((lo[0], mid), (mid, hi[0])):
+        H = 12
+        nets.append(Net(rng.normal(size=(H, 3)) * 2.0, rng.normal(size=H), rng.normal(size=H) * 0.3,
+                        0.4, [a, lo[1], lo[2]], [b, hi[1], hi[2]]))
+    return Proxy(volume.index_to_world, volume.shape, nets, brick_grid=(2, 1, 1))
+
+
+def _tracker_pid():
+    from multiprocessing import resource_tracker
+    return getattr(resource_tracker._resource_tracker, "_pid", None)
+
+
+def _child_pids():
+    """Live (or zombie) children of this process, except multiprocessing's resource tracker."""
+    me, out = os.getpid(), []
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        try:
+            with open(stat) as fh:
+                text = fh.read()
+        except OSError:
+            continue
+        ppid = int(text.rsplit(")", 1)[1].split()[1])
+        pid = int(stat.split("/")[2])
+        if ppid == me and pid != _tracker_pid():
+            out.append(pid)
+    return out
+
+
+def _our_segments():
+    return {n for n in os.listdir("/dev/shm") if n.startswith(f"{pool.SHM_PREFIX}{os.getpid():x}_")}
+
+
+@pytest.fixture(autouse=True)
+def no_leaks():
+    """Every test: no worker process and no shared memory segment outlives the render."""
+    before = _our_segments()
+    yield
+    assert multiprocessing.active_children() == []
+    assert _child_pids() == []
+    assert _our_segments() - before == set()
+
+
+# ---------------------------------------------------------------- rays_for_pixels
+
+@pytest.mark.parametrize("kind", ["persp", "ortho_shift", "vertical_aspect"])
+def test_rays_for_pixels_equal_rays_slices_bit_for_bit(camera, kind):
+    d = camera.to_dict()
+    if kind == "ortho_shift":
+        d.update(type="ORTHO", ortho_scale=2.5, shift_x=0.21, clip_start=0.3)
+    elif kind == "vertical_aspect":
+        d.update(sensor_fit="VERTICAL", shift_y=-0.17, lens=17.3, pixel_aspect_y=1.3)
+    cam = CameraSpec.from_dict(d)
+    rng = np.random.default_rng(0)
+    for size in [None, (1, 1), (7, 5), (333, 97)]:
+        full = [a.reshape(-1, *a.shape[2:]) for a in cam.rays(*(size or ()))]
+        n = full[2].size
+        ranges = [(0, n), (0, 1), (n - 1, n), (n // 2, n // 2)] + \
+            [tuple(sorted(rng.integers(0, n + 1, 2).tolist())) for _ in range(5)]
+        for s, e in ranges:
+            part = cam.rays_for_pixels(s, e, *(size or ()))
+            for a, b in zip(part, full):
+                assert a.shape == b[s:e].shape
+                assert np.array_equal(a, b[s:e])
+
+
+def test_rays_for_pixels_rejects_bad_ranges(camera):
+    n = 37 * 23
+    for s, e in [(-1, 3), (5, 4), (0, n + 1), (0.5, 3)]:
+        with pytest.raises(CameraError):
+            camera.rays_for_pixels(s, e)
+
+
+# ---------------------------------------------------------------- images
+
+@pytest.mark.parametrize("interpolation", ["nearest", "trilinear"])
+def test_dda_equals_render_dda_for_every_schedule_and_chunk(volume, camera, interpolation):
+    ref, info = render_dda(volume, camera, interpolation, 1.7)
+    assert info["rays_hit"] > 50 and (ref == 0).any()  # the volume covers part of the frame
+    for schedule, chunk, workers in [("static", 4096, 2), ("dynamic", 97, 2), ("static", 50, 3),
+                                     ("dynamic", 1, 2)]:
+        r = pool.render(camera, "dda", volume=volume, interpolation=interpolation, density_multiplier=1.7,
+                        workers=workers, schedule=schedule, chunk=chunk, start_method="fork")
+        assert r.images["dda"].shape == (23, 37) and r.images["dda"].dtype == np.float64
+        assert np.array_equal(r.images["dda"], ref), (schedule, chunk)
+        assert r.stats["rays"] == 37 * 23
+        assert r.stats["rays_hit"] == info["rays_hit"]
+        assert r.stats["voxel_steps"] == info["voxel_steps"]
+        assert sum(r.stats["pixels_per_worker"]) == 37 * 23
+        assert sum(r.stats["chunks_per_worker"]) == r.stats["chunks"]
+
+
+def test_static_blocks_are_equal_and_contiguous(volume, camera):
+    r = pool.render(camera, "dda", volume=volume, workers=3, schedule="static", chunk=100, start_method="fork")
+    n = 37 * 23
+    assert r.stats["pixels_per_worker"] == [(w + 1) * n // 3 - w * n // 3 for w in range(3)]
+    assert r.workers == 3
+
+
+def test_qnet_identical_across_schedules_chunks_and_workers(volume, camera, proxy):
+    ref = pool.qnet_reference(proxy, camera, density_multiplier=0.8)
+    # ... and the same numbers as one whole-image call up to rounding (see pool's docstring).
+    o, d, _, _ = camera.rays()
+    whole = proxy.optical_depth(o, d, 0.8)
+    np.testing.assert_allclose(ref, whole, rtol=1e-12, atol=1e-12)
+    assert np.count_nonzero(ref) > 50
+    for schedule, chunk, workers in [("static", 4096, 2), ("dynamic", 100, 2), ("static", 333, 3),
+                                     ("dynamic", 1000, 3), ("dynamic", 7, 2)]:
+        r = pool.render(camera, "qnet", proxy=proxy, density_multiplier=0.8, workers=workers,
+                        schedule=schedule, chunk=chunk, start_method="fork")
+        assert np.array_equal(r.images["qnet"], ref), (schedule, chunk, workers)
+        assert r.stats["rays_hit"] is None
+
+
+def test_both_methods_in_one_pass(volume, camera, proxy):
+    r = pool.render(camera, "both", volume=volume, proxy=proxy, interpolation="nearest",
+                    resolution=(41, 19), workers=2, chunk=64, start_method="fork")
+    assert set(r.images) == {"dda", "qnet"} and r.methods == ("dda", "qnet")
+    assert np.array_equal(r.images["dda"], render_dda(volume, camera, "nearest", resolution=(41, 19))[0])
+    assert np.array_equal(r.images["qnet"], pool.qnet_reference(proxy, camera, resolution=(41, 19)))
+    assert set(r.timings["method_s"]) == {"dda", "qnet"}
+    for key in ("wall_s", "setup_s", "render_s", "rays_s"):
+        assert r.timings[key] >= 0.0
+    assert len(r.timings["worker_busy_s"]) == 2
+
+
+@pytest.mark.parametrize("size", [(1, 1), (1, 7), (7, 1), (5, 3)])
+def test_tiny_and_odd_images_with_chunk_larger_than_the_image(size):
+    vol = Volume(np.ones((3, 3, 3), np.float32), np.eye(4))
+    cam = CameraSpec(matrix_world=_look_at([1.0, -6.0, 1.0], [1.0, 1.0, 1.0]), lens=200.0)
+    ref = render_dda(vol, cam, "trilinear", resolution=size)[0]
+    assert ref.min() > 0  # every pixel sees the cube
+    r = pool.render(cam, "dda", volume=vol, resolution=size, workers=4, chunk=10_000, start_method="fork")
+    assert r.workers == 1 and r.stats["chunks"] == 1  # never more workers than chunks
+    assert np.array_equal(r.images["dda"], ref)
+    r = pool.render(cam, "dda", volume=vol, resolution=size, workers=4, chunk=2, start_method="fork",
+                    schedule="static")
+    assert r.workers == min(4, -(-size[0] * size[1] // 2))
+    assert np.array_equal(r.images["dda"], ref)
+
+
+def test_spawn_start_method(volume, camera, proxy):
+    r = pool.render(camera, "both", volume=volume, proxy=proxy, workers=2, chunk=128, start_method="spawn")
+    assert r.start_method == "spawn"
+    assert np.array_equal(r.images["dda"], render_dda(volume, camera, "trilinear")[0])
+    assert np.array_equal(r.images["qnet"], pool.qnet_reference(proxy, camera))
+
+
+def test_progress_reports_pixels_up_to_the_total(volume, camera):
+    calls = []
+    r = pool.render(camera, "dda", volume=volume, workers=2, chunk=50, start_method="fork",
+                    progress=lambda done, total: calls.append((done, total)))
+    n = 37 * 23
+    assert calls and calls[-1] == (n, n)
+    assert all(t == n for _, t in calls)
+    dones = [d for d, _ in calls]
+    assert dones == sorted(dones) and 0 <= dones[0]
+    assert r.images["dda"].shape == (23, 37)
+
+
+def test_progress_is_called_while_workers_are_busy(volume, camera):
+    calls = []
+    t0 = time.monotonic()
+    r = pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method="fork",
+                    progress=lambda d, t: calls.append(time.monotonic()), _test_hook={"sleep_before": 1.0})
+    assert r.workers == 2
+    assert time.monotonic() - t0 >= 1.0
+    gaps = np.diff([t0] + calls)
+    assert len(calls) >= 5 and gaps.max() < 0.5  # ~every 0.1 s (0.2 s asked; slack for a busy machine)
+
+
+# ---------------------------------------------------------------- bpy-free spawn
+
+_FAKE_INIT = '''
+import sys
+# Stands in for the Blender extension's __init__, which imports bpy: importing it
+# anywhere but in the "Blender" parent process is a failure.
+if "fake_blender_marker" not in sys.modules:
+    raise ImportError("bpy")
+'''
+
+_MAIN_SCRIPT = '''
+import os, sys, types
+if __name__ != "__main__":
+    raise RuntimeError("the user's script was re-imported in a worker")
+sys.modules["fake_blender_marker"] = types.ModuleType("fake_blender_marker")
+sys.path.insert(0, {tmp!r})
+import numpy as np
+from fakeext.qnet_addon import pool
+from fakeext.qnet_addon.volume import Volume
+from fakeext.qnet_addon.camera import CameraSpec
+from fakeext.qnet_addon.render import render_dda
+assert "qnet_addon" not in sys.modules
+vol = Volume(np.ones((3, 3, 3), np.float32), np.eye(4))
+m = np.eye(4); m[:3, 3] = (1.0, 1.0, 8.0)
+cam = CameraSpec(matrix_world=m, lens=120.0, resolution_x=9, resolution_y=7)
+r = pool.render(cam, "dda", volume=vol, workers=2, chunk=16, start_method="spawn")
+assert pool.render.__module__ == "fakeext.qnet_addon.pool"
+assert np.array_equal(r.images["dda"], render_dda(vol, cam, "trilinear")[0])
+assert r.images["dda"].max() > 0
+assert r.workers == 2
+print("POOL-OK", sys.modules["qnet_addon.pool"].__file__)
+'''
+
+
+def test_spawn_workers_never_import_the_extension_package_or_main(tmp_path):
+    pkg = tmp_path / "fakeext"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text(_FAKE_INIT)
+    os.symlink(os.path.join(ROOT, "qnet_addon"), pkg / "qnet_addon")
+    script = tmp_path / "user_script.py"
+    script.write_text(_MAIN_SCRIPT.format(tmp=str(tmp_path)))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, str(script)], cwd=str(tmp_path), env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "POOL-OK" in proc.stdout
+    assert os.path.join("fakeext", "qnet_addon", "pool.py") in proc.stdout
+    assert "Traceback" not in proc.stderr
+
+
+# ---------------------------------------------------------------- cancel, death, errors
+
+def test_cancel_from_an_event_stops_the_workers(volume, camera, tmp_path):
+    ev = threading.Event()
+    t0 = time.monotonic()
+    with pytest.raises(pool.RenderCancelled, match="cancelled"):
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method="fork", cancel=ev,
+                    progress=lambda d, t: time.monotonic() - t0 > 0.3 and ev.set(),
+                    _test_hook={"sleep_before": 60.0})
+    assert time.monotonic() - t0 < 15.0
+
+
+def test_cancel_callable_before_start_and_between_chunks(volume, camera):
+    with pytest.raises(pool.RenderCancelled):
+        pool.render(camera, "dda", volume=volume, start_method="fork", cancel=lambda: True)
+    state = {"n": 0}
+
+    def cancel():
+        state["n"] += 1
+        return state["n"] > 3
+
+    with pytest.raises(pool.RenderCancelled):
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=5, start_method="fork", cancel=cancel,
+                    _test_hook={"sleep_after_chunk": 0.2})
+
+
+def _kill_when_ready(tmp_path, victim, sent):
+    def progress(done, total):
+        f = tmp_path / f"ready-{victim}"
+        if not sent and f.exists():
+            os.kill(int(f.read_text()), signal.SIGKILL)
+            sent.append(time.monotonic())
+    return progress
+
+
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_killed_worker_is_detected_and_the_others_stopped(volume, camera, tmp_path, start_method):
+    sent = []
+    t0 = time.monotonic()
+    with pytest.raises(pool.WorkerDied) as err:
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method=start_method,
+                    progress=_kill_when_ready(tmp_path, 1, sent),
+                    _test_hook={"sleep_before": 60.0, "touch": str(tmp_path)})
+    assert str(err.value) == ("A render worker died (exit code -9); no image was produced — try again, "
+                              "or use fewer workers.")
+    assert isinstance(err.value, QNetError)
+    assert sent and time.monotonic() - sent[0] < 5.0  # promptly, not after the 60 s sleep
+    assert time.monotonic() - t0 < 30.0
+
+
+def test_worker_errors_come_back_as_one_sentence(volume, camera):
+    msg = "The density grid of the test volume is broken; re-bake it."
+    with pytest.raises(QNetError) as err:
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method="fork",
+                    _test_hook={"error": msg})
+    assert str(err.value) == msg
+    with pytest.raises(QNetError) as err:
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method="fork",
+                    _test_hook={"crash": "boom"})
+    text = str(err.value)
+    assert text.startswith("A render worker failed (RuntimeError: boom)") and "\n" not in text
+    assert "Traceback" not in text
+
+
+def test_bad_inputs_are_one_sentence_errors(volume, camera, proxy):
+    bad = volume.density.copy()
+    bad[3, 3, 3] = np.nan
+    with pytest.raises(VolumeError, match="NaN"):
+        pool.render(camera, "dda", volume=Volume(bad, volume.index_to_world), start_method="fork")
+    cases = [
+        dict(methods="voxels", volume=volume),
+        dict(methods="dda"),
+        dict(methods="qnet", volume=volume),
+        dict(methods="dda", volume=volume, schedule="guided"),
+        dict(methods="dda", volume=volume, chunk=0),
+        dict(methods="dda", volume=volume, workers=0),
+        dict(methods="dda", volume=volume, start_method="threads"),
+        dict(methods="dda", volume=volume, interpolation="cubic"),
+        dict(methods="dda", volume=volume, resolution=(0, 5)),
+        dict(methods="dda", volume=volume, density_multiplier=float("nan")),
+    ]
+    for kw in cases:
+        with pytest.raises(QNetError) as err:
+            pool.render(camera, **kw)
+        assert "\n" not in str(err.value) and str(err.value).endswith(".")
