@@ -4,8 +4,9 @@ One proxy size (``--hidden`` neurons, default 128) is placed over a volume
 index grid of n and 4n voxels per axis covering the SAME world box (only the
 box and index_to_world change), and traced with short rays (chords of ~1% of
 the box) and very long ones (chords through the whole box, and through a box
-scaled up 1000x).  All cases run side by side in one process
-(time.perf_counter, ``--repeats`` repeats, medians).  For contrast the exact
+scaled up 1000x).  All cases run side by side in one process, interleaved
+round-robin so that load on a shared machine hits every case alike
+(time.perf_counter, ``--repeats`` repeats; medians and minima, and their ratios).  For contrast the exact
 DDA (``qnet_addon.march``, nearest) runs on random grids of the same two
 resolutions: its cost grows with the number of voxels crossed.
 
@@ -57,14 +58,18 @@ def make_rays(kind, count, world_size, seed=1):
     return o, d
 
 
-def timed(fn, repeats):
-    fn()                                    # warm-up (imports, numba/torch init)
-    times = []
+def run_interleaved(cases, repeats):
+    """Time every case ``repeats`` times, round-robin (case 1, 2, ..., 1, 2, ...), so that
+    load on a shared machine hits all cases alike.  One warm-up call each first."""
+    for c in cases:
+        c["fn"]()
+    for c in cases:
+        c["times"] = []
     for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), times
+        for c in cases:
+            t = time.perf_counter()
+            c["fn"]()
+            c["times"].append(time.perf_counter() - t)
 
 
 def main(argv=None):
@@ -84,12 +89,11 @@ def main(argv=None):
     res = [args.n, 4 * args.n]
     rows = []
 
+    cases = []
+
     def add(method, backend, n, rays, world_size, fn, chord):
-        med, times = timed(fn, args.repeats)
-        rows.append(dict(method=method, backend=backend, grid=n, rays=rays, world_size=world_size,
-                         n_rays=args.rays, median_s=med, min_s=min(times), times_s=times,
-                         rays_per_s=args.rays / med, rays_per_s_best=args.rays / min(times),
-                         mean_chord_world=chord))
+        cases.append(dict(method=method, backend=backend, grid=n, rays=rays, world_size=world_size,
+                          n_rays=args.rays, mean_chord_world=chord, fn=fn))
 
     for n in res:
         for kind, wscale in (("short", 1.0), ("long", 1.0), ("long", 1000.0)):
@@ -140,33 +144,46 @@ def main(argv=None):
         except ImportError as exc:
             print(f"(DDA contrast skipped: {exc})")
 
+    run_interleaved(cases, args.repeats)
+    for c in cases:
+        times = c.pop("times")
+        c.pop("fn")
+        med = statistics.median(times)
+        rows.append(dict(c, median_s=med, min_s=min(times), times_s=times,
+                         rays_per_s=args.rays / med, rays_per_s_best=args.rays / min(times)))
+
     # ratios: cost at 4n vs n (same rays), long vs short (same grid)
-    def med(method, backend, n, rays, w):
+    def pick(method, backend, n, rays, w, key):
         for r in rows:
             if (r["method"], r["backend"], r["grid"], r["rays"], r["world_size"]) == (method, backend, n, rays, w):
-                return r["median_s"]
+                return r[key]
         return None
 
     ratios = {}
-    for method, backend in sorted({(r["method"], r["backend"]) for r in rows}):
-        a, b = med(method, backend, res[0], "long", world), med(method, backend, res[1], "long", world)
-        if a and b:
-            ratios[f"{method}/{backend}: time(4n)/time(n), long rays"] = b / a
-        s, l = med(method, backend, res[0], "short", world), med(method, backend, res[0], "long", world)
-        if s and l:
-            ratios[f"{method}/{backend}: time(long)/time(short), grid n"] = l / s
-        l1k = med(method, backend, res[0], "long", world * 1000)
-        if l and l1k:
-            ratios[f"{method}/{backend}: time(1000x world)/time(1x), long rays"] = l1k / l
+    for key in ("median_s", "min_s"):
+        for method, backend in sorted({(r["method"], r["backend"]) for r in rows}):
+            def med(*a):
+                return pick(*a, key)
+            a, b = med(method, backend, res[0], "long", world), med(method, backend, res[1], "long", world)
+            if a and b:
+                ratios[f"{method}/{backend}: time(4n)/time(n), long rays [{key[:-2]}]"] = b / a
+            s, l = med(method, backend, res[0], "short", world), med(method, backend, res[0], "long", world)
+            if s and l:
+                ratios[f"{method}/{backend}: time(long)/time(short), grid n [{key[:-2]}]"] = l / s
+            l1k = med(method, backend, res[0], "long", world * 1000)
+            if l and l1k:
+                ratios[f"{method}/{backend}: time(1000x world)/time(1x), long rays [{key[:-2]}]"] = l1k / l
 
-    print(f"Q-Net cost: {args.hidden} hidden units, {args.rays} rays, median of {args.repeats}")
-    print(f"{'method':6} {'backend':22} {'grid':>5} {'rays':>6} {'world':>7} {'chord':>9} {'median ms':>10} {'rays/s':>12}")
+    print(f"Q-Net cost: {args.hidden} hidden units, {args.rays} rays, {args.repeats} interleaved repeats")
+    print(f"{'method':6} {'backend':22} {'grid':>5} {'rays':>6} {'world':>7} {'chord':>9} {'median ms':>10} "
+          f"{'min ms':>8} {'rays/s(med)':>12} {'rays/s(best)':>12}")
     for r in rows:
         print(f"{r['method']:6} {r['backend']:22} {r['grid']:5d} {r['rays']:>6} {r['world_size']:7g} "
-              f"{r['mean_chord_world']:9.4g} {r['median_s'] * 1e3:10.2f} {r['rays_per_s']:12.4g}")
+              f"{r['mean_chord_world']:9.4g} {r['median_s'] * 1e3:10.2f} {r['min_s'] * 1e3:8.2f} "
+              f"{r['rays_per_s']:12.4g} {r['rays_per_s_best']:12.4g}")
     print("ratios (1.0 = no dependence):")
     for k, v in ratios.items():
-        print(f"  {k:60} {v:6.3f}")
+        print(f"  {k:72} {v:6.3f}")
 
     report = dict(benchmark="qnet_cost", hidden=args.hidden, n_rays=args.rays, repeats=args.repeats,
                   grids=res, rows=rows, ratios=ratios, torch=torch_info,
