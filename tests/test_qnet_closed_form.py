@@ -664,3 +664,23 @@ def test_t_min_t_max_clip_in_units_of_t_like_march():
     assert np.all(both == 0)
     np.testing.assert_allclose(p.optical_depth(o, d, t_min=t_stop) + got, full, rtol=1e-12)
     np.testing.assert_allclose(p.optical_depth(o, d, t_max=t_stop, backend="torch"), got, rtol=1e-10)
+
+
+def test_bricked_cell_averages_and_mass_are_sums_over_bricks():
+    rng = np.random.default_rng(33)
+    M = np.diag([0.1, 0.2, 0.3, 1.0])
+    nets = []
+    for i in range(2):
+        for j in range(2):
+            lo = np.array([i * 3, j * 2, 0], float) - 0.5
+            nets.append(Net(rng.normal(size=(5, 3)) * 3, rng.normal(size=5), rng.normal(size=5), 0.1,
+                            lo, lo + [3, 2, 4], y_scale=0.5, y_shift=0.02))
+    p = Proxy(M, (6, 4, 4), nets, brick_grid=(2, 2, 1))
+    avg = p.cell_averages()
+    singles = [Proxy(M, (6, 4, 4), [n]) for n in nets]
+    np.testing.assert_allclose(avg, sum(s.cell_averages() for s in singles), rtol=1e-13, atol=1e-15)
+    assert p.total_mass() == pytest.approx(sum(s.total_mass() for s in singles), rel=1e-13)
+    assert avg.sum() * np.prod([0.1, 0.2, 0.3]) == pytest.approx(p.total_mass(), rel=1e-12)
+    # each cell lies in exactly one brick here: its average is near the density at its centre
+    c = np.stack(np.meshgrid(np.arange(6), np.arange(4), np.arange(4), indexing="ij"), -1)
+    assert np.max(np.abs(avg - p.density_index(c))) < 0.5 * np.max(np.abs(avg))
