@@ -193,7 +193,7 @@ def build_plume(cache_abs):
                         radius=0.28, depth=0.12, location=(0.0, 0.0, 0.06))
     make_flow(src, density=1.0, temperature=1.0, volume_density=1.0, surface_distance=1.0,
               use_initial_velocity=True, velocity_coord=(0.0, 0.0, 0.6))
-    add_camera("Camera", (0.0, -5.2, 1.3), (0.0, 0.0, 1.0))
+    add_camera("Camera", (0.0, -4.3, 1.2), (0.0, 0.0, 1.0))
     return dom, ds, [src]
 
 
@@ -207,18 +207,18 @@ def build_cloud(cache_abs):
     dom.rotation_euler = Euler((math.radians(10.0), 0.0, math.radians(30.0)), "XYZ")
     dom.scale = (1.5, 1.0, 1.25)
     ds = make_domain(dom, 56, cache_abs, use_noise=False, use_adaptive_domain=False,
-                     use_dissolve_smoke=False, vorticity=0.0, alpha=0.0, beta=0.12)
-    c = world_point(dom, (0.0, 0.0, -0.3))
+                     use_dissolve_smoke=False, vorticity=0.0, alpha=-0.2, beta=0.6)
+    c = world_point(dom, (0.0, 0.0, -0.45))
     src = add_primitive(bpy.ops.mesh.primitive_ico_sphere_add, "Emitter", subdivisions=3,
                         radius=0.3, location=c)
-    fs = make_flow(src, density=0.8, temperature=0.6, volume_density=0.25, surface_distance=7.0,
+    fs = make_flow(src, density=0.9, temperature=1.0, volume_density=0.3, surface_distance=6.0,
                    use_initial_velocity=False)
     fs.use_inflow = True
     fs.keyframe_insert("use_inflow", frame=1)
     fs.keyframe_insert("use_inflow", frame=14)
     fs.use_inflow = False
     fs.keyframe_insert("use_inflow", frame=15)
-    add_camera("Camera", world_point(dom, (0.0, 0.0, 0.0)) + Vector((3.8, -3.6, 1.4)),
+    add_camera("Camera", world_point(dom, (0.0, 0.0, 0.0)) + Vector((2.8, -2.7, 1.0)),
                world_point(dom, (0.0, 0.0, 0.05)))
     return dom, ds, [src]
 
@@ -240,18 +240,19 @@ def build_adaptive(cache_abs):
     dom.scale = (1.5, 1.0, 1.25)
     ds = make_domain(dom, 40, cache_abs, use_noise=True, noise_scale=2, use_adaptive_domain=True,
                      adapt_margin=2, adapt_threshold=0.005, additional_res=0,
-                     use_dissolve_smoke=False, vorticity=0.05, alpha=1.0, beta=1.0)
+                     use_dissolve_smoke=True, dissolve_speed=25, use_dissolve_smoke_log=True,
+                     vorticity=0.05, alpha=1.0, beta=1.0)
     src = add_primitive(bpy.ops.mesh.primitive_uv_sphere_add, "Emitter", segments=16,
                         ring_count=8, radius=0.14, location=(0, 0, 0))
     make_flow(src, density=1.0, temperature=1.0, volume_density=1.0, surface_distance=1.0)
-    for f, x in ((1, -0.55), (N_FRAMES, 0.55)):
-        src.location = world_point(dom, (x, -0.2, -0.65))
+    for f, p in ((1, (-0.6, -0.35, -0.45)), (N_FRAMES, (0.55, 0.25, -0.3))):
+        src.location = world_point(dom, p)
         src.keyframe_insert("location", frame=f)
     for fc in src.animation_data.action.fcurves:
         for kp in fc.keyframe_points:
             kp.interpolation = "LINEAR"
-    add_camera("Camera", world_point(dom, (0.0, 0.0, 0.0)) + Vector((-1.5, -5.0, 1.2)),
-               world_point(dom, (0.0, 0.0, -0.1)))
+    add_camera("Camera", world_point(dom, (0.0, 0.0, 0.0)) + Vector((-1.3, -4.4, 1.0)),
+               world_point(dom, (0.0, 0.0, 0.1)))
     return dom, ds, [src]
 
 

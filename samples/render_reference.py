@@ -37,7 +37,7 @@ import bpy
 from mathutils import Vector
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DEFAULT_FRAMES = {"plume": [38, 40], "cloud": [38], "adaptive": [40]}
+DEFAULT_FRAMES = {"plume": [38, 40], "cloud": [38, 40], "adaptive": [38, 40]}
 
 
 # --------------------------------------------------------------------------- .npy writer
@@ -122,7 +122,7 @@ def setup_render(sc, samples, step_rate, res=None):
     cy.pixel_filter_type = "BOX"
     cy.filter_width = 0.01
     cy.volume_step_rate = step_rate
-    cy.volume_max_steps = 100000
+    cy.volume_max_steps = int(os.environ.get("QNET_MAX_STEPS", "2048"))
     cy.max_bounces = 16
     cy.volume_bounces = 0
     cy.transparent_max_bounces = 256
