@@ -87,9 +87,13 @@ class RenderResult:
     ``images``: ``{"dda": (H, W) float64, "qnet": (H, W) float64}`` for the
     methods asked for.  ``timings`` (seconds): ``wall_s`` (the whole call),
     ``setup_s`` (call start until every worker was ready: checks, shared
-    memory, process start, imports), ``render_s`` (``wall_s - setup_s``),
+    memory, process start, imports, kernel load), ``first_ready_s`` (until
+    the first worker was ready), ``render_s`` (all workers ready until the
+    image was complete), ``teardown_s`` (joining workers, freeing memory),
     ``method_s`` ``{"dda": ..., "qnet": ...}`` and ``rays_s`` summed over
-    workers, ``worker_busy_s`` and ``worker_startup_s`` per worker.
+    workers, ``worker_busy_s`` (wall time in chunks), ``worker_cpu_s`` (CPU time in
+    the chunk loop; below busy time when the machine is oversubscribed) and
+    ``worker_startup_s`` per worker.
     ``stats``: ``rays``, ``rays_hit`` and ``voxel_steps`` (DDA; None without
     it), ``chunks_per_worker``, ``pixels_per_worker``, ``chunks``.
     """
@@ -430,11 +434,12 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
         counter = ctx.Value("q", 0)
         stop = ctx.RawValue("b", 0)
         done = ctx.RawArray("q", nw)
+        go = ctx.RawValue("b", 0)  # set once every worker is ready (used by the sync_start hook)
         target = _worker_target() if start_method == "spawn" else _worker_main
         with _start_guard(start_method):
             for i in range(nw):
                 r, w = ctx.Pipe(duplex=False)
-                p = ctx.Process(target=target, args=(cfg, w, counter, stop, done, i),
+                p = ctx.Process(target=target, args=(cfg, w, counter, stop, done, i, go),
                                 name=f"qnet-render-{i}", daemon=True)
                 procs.append(p)
                 readers.append(r)
@@ -453,8 +458,11 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
             kind = msg[0]
             if kind == "ready":
                 ready_at[i] = time.perf_counter()
-            elif kind == "done":
+                if len(ready_at) == nw:
+                    go.value = 1
+            elif kind == "done":  # the worker's pixels are all written; it exits by itself
                 results[i] = msg[1]
+                pending.discard(i)
             elif kind == "error":
                 raise _error_from_worker(msg[1], msg[2])
 
@@ -477,13 +485,11 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
                     drain(i)
             for obj in multiprocessing.connection.wait([procs[i].sentinel for i in pending], timeout=0):
                 i = next(j for j in pending if procs[j].sentinel == obj)
-                drain(i)
-                procs[i].join(1.0)
-                if i not in results:
-                    code = procs[i].exitcode
-                    raise WorkerDied(f"A render worker died (exit code {code}); no image was produced — "
-                                     "try again, or use fewer workers.")
-                pending.discard(i)
+                drain(i)  # a last message may still be in the pipe
+                if i in pending:
+                    procs[i].join(1.0)
+                    raise WorkerDied(f"A render worker died (exit code {procs[i].exitcode}); no image was "
+                                     "produced — try again, or use fewer workers.")
             if is_cancelled():
                 raise RenderCancelled("The render was cancelled; no image was produced.")
             now = time.perf_counter()
@@ -496,7 +502,7 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
         img_view = np.ndarray((len(methods), n_pix), dtype=np.float64, buffer=img_shm.buf)
         images = {m: np.array(img_view[k]).reshape(height, width) for k, m in enumerate(methods)}
         img_view = None
-        t_end = time.perf_counter()
+        t_done = time.perf_counter()
     finally:
         img_view = None
         _stop_processes(procs, stop, _STOP_GRACE_S)
@@ -504,17 +510,22 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
             with contextlib.suppress(Exception):
                 r.close()
         segs.free()
+    t_end = time.perf_counter()
 
     ws = [results[i] for i in range(nw)]
     t_ready = max(ready_at.values()) if len(ready_at) == nw else t_started
+    t_first = min(ready_at.values()) if ready_at else t_started
     timings = {
         "wall_s": t_end - t_call,
         "setup_s": t_ready - t_call,
         "start_s": t_started - t_call,
-        "render_s": t_end - t_ready,
+        "first_ready_s": t_first - t_call,
+        "render_s": t_done - t_ready,
+        "teardown_s": t_end - t_done,
         "method_s": {m: float(sum(w["method_s"][m] for w in ws)) for m in methods},
         "rays_s": float(sum(w["rays_s"] for w in ws)),
         "worker_busy_s": [w["busy_s"] for w in ws],
+        "worker_cpu_s": [w["cpu_s"] for w in ws],
         "worker_startup_s": [w["startup_s"] for w in ws],
     }
     stats = {
@@ -553,13 +564,13 @@ def qnet_reference(proxy, camera, density_multiplier=1.0, resolution=None):
 # Worker side
 # --------------------------------------------------------------------------
 
-def _worker_main(cfg, conn, counter, stop, done, wid):
+def _worker_main(cfg, conn, counter, stop, done, wid, go=None):
     """Process target: render chunks until none are left or ``stop`` is set.
 
     Sends ``("ready", t)``, then ``("done", stats)`` or ``("error", class, sentence)``
     on ``conn``; never lets a traceback escape."""
     try:
-        stats = _worker_run(cfg, conn, counter, stop, done, wid)
+        stats = _worker_run(cfg, conn, counter, stop, done, wid, go)
         conn.send(("done", stats))
     except KeyboardInterrupt:
         pass
@@ -579,6 +590,12 @@ def _worker_main(cfg, conn, counter, stop, done, wid):
     finally:
         with contextlib.suppress(Exception):
             conn.close()
+        # Everything is reported: leave now rather than through a full interpreter shutdown
+        # (hundreds of ms with numpy and numba loaded, which the parent would wait for).
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(0)
 
 
 def _hook_sleep(hook, wid, stop, key):
@@ -592,7 +609,7 @@ def _hook_sleep(hook, wid, stop, key):
         time.sleep(0.02)
 
 
-def _worker_run(cfg, conn, counter, stop, done, wid):
+def _worker_run(cfg, conn, counter, stop, done, wid, go):
     t0 = time.perf_counter()
     from multiprocessing import shared_memory
 
@@ -643,16 +660,20 @@ def _worker_run(cfg, conn, counter, stop, done, wid):
             with open(os.path.join(hook["touch"], f"ready-{wid}"), "w") as fh:
                 fh.write(str(os.getpid()))
         _hook_sleep(hook, wid, stop, "sleep_before")
+        if hook.get("sync_start") and go is not None:  # benchmark hook: all workers start together
+            while not go.value and not stop.value and os.getppid() == parent:
+                time.sleep(0.001)
 
         if cfg["schedule"] == "static":
             nw = cfg["workers"]
             lo, hi = wid * n_pix // nw, (wid + 1) * n_pix // nw
-            ranges = ((s, min(s + chunk, hi)) for s in range(lo, hi, chunk))
+            ranges = _static_ranges(lo, hi, chunk)
         else:
             ranges = _dynamic_ranges(counter, n_pix, chunk)
 
         m_s = {m: 0.0 for m in methods}
         rays_s = busy = 0.0
+        cpu0 = time.process_time()
         hits = steps_total = chunks = pixels = 0
         for s, e in ranges:
             if stop.value or os.getppid() != parent:
@@ -694,6 +715,7 @@ def _worker_run(cfg, conn, counter, stop, done, wid):
             busy += time.perf_counter() - tc
             _hook_sleep(hook, wid, stop, "sleep_after_chunk")
         return {"method_s": m_s, "rays_s": rays_s, "busy_s": busy, "startup_s": startup,
+                "cpu_s": time.process_time() - cpu0,
                 "rays_hit": hits, "voxel_steps": steps_total, "chunks": chunks, "pixels": pixels}
     finally:
         img = vol = prx = None
@@ -701,6 +723,16 @@ def _worker_run(cfg, conn, counter, stop, done, wid):
         for shm in segs:
             with contextlib.suppress(Exception):
                 shm.close()
+
+
+def _static_ranges(lo, hi, chunk):
+    """[lo, hi) cut at the multiples of ``chunk`` (the dynamic schedule's chunk grid, so
+    inner pieces stay aligned to Q-Net blocks when ``chunk`` is a multiple of them)."""
+    s = lo
+    while s < hi:
+        e = min(hi, (s // chunk + 1) * chunk)
+        yield s, e
+        s = e
 
 
 def _dynamic_ranges(counter, n_pix, chunk):
