@@ -438,6 +438,56 @@ def _rays_to_index(proxy, origins, directions, t_min=None, t_max=None):
     return shape, xo, xd, ok, s_min, s_max
 
 
+_RAY_CHUNK = 1 << 16
+
+
+class _BrickPlanes:
+    """Slab tests of many rays against many boxes, sharing the work per face plane.
+
+    The t at which each ray crosses every distinct face plane is computed once
+    per axis; a box's slab interval is then a min/max of two columns.  The
+    result equals :func:`clip_rays_to_box` with the bricks' face convention
+    (upper faces closed only on the union's outer boundary) for every ray,
+    including direction components of 0."""
+
+    def __init__(self, nets):
+        self.nets = nets
+        self.planes = []
+        self.cols = []
+        for j in range(3):
+            p = np.unique(np.concatenate([[n.lo[j] for n in nets], [n.hi[j] for n in nets]]))
+            self.planes.append(p)
+            self.cols.append([(int(np.searchsorted(p, n.lo[j])), int(np.searchsorted(p, n.hi[j]))) for n in nets])
+
+    def intervals(self, xo, xd, s_lo, s_hi):
+        """Yield (net, t0, t1) per net; rays with t1 <= t0 miss it."""
+        T = []
+        for j in range(3):
+            p = self.planes[j]
+            x0 = xo[:, j:j + 1]
+            d = xd[:, j:j + 1]
+            zero = np.abs(d) < 1e-300
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                t = (p[None, :] - x0) * (1.0 / np.where(zero, 1.0, d))
+            if zero.any():
+                # parallel to the planes: -inf where the origin is at/above a plane, +inf
+                # below; the outermost plane (only ever an upper face) counts as closed
+                below = p[None, :] > x0
+                below[:, -1] = p[-1] >= x0[:, 0]
+                par = np.where(below, np.inf, -np.inf)
+                t = np.where(zero, par, t)
+            T.append(t)
+        for n, net in enumerate(self.nets):
+            t0 = s_lo
+            t1 = s_hi
+            for j in range(3):
+                a, b = self.cols[j][n]
+                ta, tb = T[j][:, a], T[j][:, b]
+                t0 = np.maximum(t0, np.minimum(ta, tb))
+                t1 = np.minimum(t1, np.maximum(ta, tb))
+            yield net, t0, t1
+
+
 def proxy_optical_depth(proxy, origins, directions, density_multiplier=1.0, t_min=None, t_max=None):
     """tau = integral density(o + t d) |d| dt over t >= 0 (and t_min <= t <= t_max
     when given), in world units, per ray (float64).
@@ -452,21 +502,21 @@ def proxy_optical_depth(proxy, origins, directions, density_multiplier=1.0, t_mi
     t1 = np.minimum(t1, s_max)
     live = np.flatnonzero(ok & (t1 > t0) & np.isfinite(t0) & np.isfinite(t1))
     if live.size:
-        xo_l, xd_l = xo[live], xd[live]
-        lo_l, hi_l = s_min[live], s_max[live]
-        acc = np.zeros(live.size)
-        single = len(proxy.nets) == 1
-        for net in proxy.nets:
-            if single and np.array_equal(net.lo, lo) and np.array_equal(net.hi, hi):
-                b0, b1 = t0[live], t1[live]
-            else:
-                b0, b1, _ = clip_rays_to_box(xo_l, xd_l, net.lo, net.hi, proxy.closed_hi(net))
-                b0 = np.maximum(b0, lo_l)
-                b1 = np.minimum(b1, hi_l)
-            sel = np.flatnonzero(b1 > b0)
-            if sel.size:
-                acc[sel] += net_ray_integrals(net, xo_l[sel], xd_l[sel], b0[sel], b1[sel])
-        tau[live] = acc
+        nets = proxy.nets
+        if len(nets) == 1 and np.array_equal(nets[0].lo, lo) and np.array_equal(nets[0].hi, hi):
+            tau[live] = net_ray_integrals(nets[0], xo[live], xd[live], t0[live], t1[live])
+        else:
+            planes = _BrickPlanes(nets)
+            for c in range(0, live.size, _RAY_CHUNK):
+                idx = live[c:c + _RAY_CHUNK]
+                xo_l, xd_l = xo[idx], xd[idx]
+                lo_l, hi_l = s_min[idx], s_max[idx]
+                acc = np.zeros(idx.size)
+                for net, b0, b1 in planes.intervals(xo_l, xd_l, lo_l, hi_l):
+                    sel = np.flatnonzero(b1 > b0)
+                    if sel.size:
+                        acc[sel] += net_ray_integrals(net, xo_l[sel], xd_l[sel], b0[sel], b1[sel])
+                tau[idx] = acc
     if density_multiplier != 1.0:
         tau *= float(density_multiplier)
     return tau.reshape(shape)

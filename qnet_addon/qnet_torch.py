@@ -112,6 +112,36 @@ class TorchNet:
         return L * (self.y_shift + self.y_scale * (out + self.b2))
 
 
+def _brick_intervals_torch(proxy, tnets, xo, xd, s_lo, s_hi):
+    """Torch version of :class:`qnet._BrickPlanes`: one t per ray and face plane,
+    then each box's interval from two columns per axis."""
+    torch = _torch()
+    from .qnet import _BrickPlanes
+    bp = _BrickPlanes(proxy.nets)
+    tiny = 1e-300 if xd.dtype == torch.float64 else 1e-37
+    T = []
+    for j in range(3):
+        p = torch.as_tensor(bp.planes[j], dtype=xo.dtype, device=xo.device)
+        x0 = xo[:, j:j + 1]
+        d = xd[:, j:j + 1]
+        zero = d.abs() < tiny
+        t = (p[None, :] - x0) * (1.0 / torch.where(zero, torch.ones_like(d), d))
+        if bool(zero.any()):
+            below = p[None, :] > x0
+            below[:, -1] = p[-1] >= x0[:, 0]
+            inf = torch.full_like(t, float("inf"))
+            t = torch.where(zero, torch.where(below, inf, -inf), t)
+        T.append(t)
+    for n, tn in enumerate(tnets):
+        t0, t1 = s_lo, s_hi
+        for j in range(3):
+            a, b = bp.cols[j][n]
+            ta, tb = T[j][:, a], T[j][:, b]
+            t0 = torch.maximum(t0, torch.minimum(ta, tb))
+            t1 = torch.minimum(t1, torch.maximum(ta, tb))
+        yield tn, t0, t1
+
+
 def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0, device=None, dtype=None,
                               return_tensor=False, t_min=None, t_max=None):
     """tau per ray like :meth:`Proxy.optical_depth`, computed in torch.
@@ -156,13 +186,14 @@ def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0
                 proxy._torch_cache = cache
             except AttributeError:
                 pass
-        for tn in cache[1]:
-            b0, b1, _ = clip_rays_to_box_torch(xo_l, xd_l, tn.lo, tn.hi, tn.closed_hi)
-            b0 = torch.maximum(b0, lo_l)
-            b1 = torch.minimum(b1, hi_l)
-            sel = torch.nonzero(b1 > b0).reshape(-1)
-            if sel.numel():
-                acc.index_add_(0, sel, tn.ray_integrals(xo_l[sel], xd_l[sel], b0[sel], b1[sel]))
+        nets = cache[1]
+        if len(nets) == 1 and np.array_equal(proxy.nets[0].lo, lo) and np.array_equal(proxy.nets[0].hi, hi):
+            acc = nets[0].ray_integrals(xo_l, xd_l, t0[live], t1[live])
+        else:
+            for tn, b0, b1 in _brick_intervals_torch(proxy, nets, xo_l, xd_l, lo_l, hi_l):
+                sel = torch.nonzero(b1 > b0).reshape(-1)
+                if sel.numel():
+                    acc.index_add_(0, sel, tn.ray_integrals(xo_l[sel], xd_l[sel], b0[sel], b1[sel]))
         tau[live] = acc
     if density_multiplier != 1.0:
         tau = tau * float(density_multiplier)
