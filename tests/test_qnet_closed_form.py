@@ -603,8 +603,19 @@ def _torch_case(rng):
     return p, o, d
 
 
-def test_torch_backend_equals_numpy_float64():
-    pytest.importorskip("torch")
+@pytest.fixture
+def one_torch_thread():
+    """Small CPU batches: one intra-op thread avoids pool contention on a busy 2-core box."""
+    torch = pytest.importorskip("torch")
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield torch
+    finally:
+        torch.set_num_threads(old)
+
+
+def test_torch_backend_equals_numpy_float64(one_torch_thread):
     rng = np.random.default_rng(28)
     p, o, d = _torch_case(rng)
     ref = p.optical_depth(o, d)
@@ -613,8 +624,8 @@ def test_torch_backend_equals_numpy_float64():
     np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-13)
 
 
-def test_torch_backend_float32_within_1e_5():
-    torch = pytest.importorskip("torch")
+def test_torch_backend_float32_within_1e_5(one_torch_thread):
+    torch = one_torch_thread
     rng = np.random.default_rng(29)
     p, o, d = _torch_case(rng)
     ref = p.optical_depth(o, d)
