@@ -44,7 +44,7 @@ DEFAULT_METHOD_LARGE = "vp-lbfgs"
 LM_MAX_NEURONS = 128
 DEFAULT_NEURONS_SINGLE = 256
 DEFAULT_NEURONS_BRICK = 24
-DEFAULT_MAX_SAMPLES = 65536
+DEFAULT_MAX_SAMPLES = {"single": 32768, "bricked": 131072}
 DILATION = 2
 PROGRESS_INTERVAL = 0.1
 # Auto-search ladders (see _auto_fit).
@@ -198,6 +198,8 @@ class _Problem:
                                             lo=self.offset + start - 0.5, hi=self.offset + stop - 0.5))
                     sizes.append(int(np.prod(stop - start)))
         total_nonempty = sum(sizes)
+        if max_samples is None:
+            max_samples = DEFAULT_MAX_SAMPLES["single" if self.grid == (1, 1, 1) else "bricked"]
         budget = max(int(max_samples), 64 * len(self.bricks))
         for b, n_b in zip(self.bricks, sizes):
             sl = b["sl"]
@@ -282,8 +284,9 @@ class _Trainer:
             v = rng.normal(size=(H, 3))
             L = float(ext.max())
             s = np.exp(rng.uniform(math.log(4.0 / L), math.log(4.0), H))   # per voxel
-            # Half of the units start on edges: a plane through a voxel picked
-            # with probability ~ |grad density|, normal along the gradient.
+            # edge_fraction of the units start on edges: a plane through a voxel
+            # picked with probability ~ |grad density|, normal along the gradient,
+            # steepness log-uniform in edge_steep (per voxel).
             gu, gv = b["grad_u"], b["grad_v"]
             m = int(round(self.edge_fraction * H)) if len(gu) else 0
             if m:
@@ -322,16 +325,23 @@ class _Trainer:
             # The normal equations are formed in float64 whatever the training
             # dtype: the sigmoid features are strongly collinear, and a float32
             # Gram matrix would need a ridge large enough to spoil the fit.
-            Phi = torch.cat([S, torch.ones_like(S[:, :, :1])], dim=2)
-            Phi64 = Phi.double()
-            Pw = Phi64 * self.Wt[:, :, None].double()
-            G = torch.bmm(Pw.transpose(1, 2), Phi64)
-            r = torch.bmm(Pw.transpose(1, 2), self.Y[:, :, None].double())
+            # Row chunks keep the temporaries small and let cancel act promptly.
+            B, N, H = S.shape
+            G = torch.zeros((B, H + 1, H + 1), dtype=torch.float64, device=S.device)
+            r = torch.zeros((B, H + 1, 1), dtype=torch.float64, device=S.device)
+            step = max(256, (1 << 21) // max(1, B * (H + 1)))
+            for s0 in range(0, N, step):
+                self.clock.tick()
+                Sc = S[:, s0:s0 + step].double()
+                Phi64 = torch.cat([Sc, torch.ones_like(Sc[:, :, :1])], dim=2)
+                Pw = Phi64 * self.Wt[:, s0:s0 + step, None].double()
+                G += torch.bmm(Pw.transpose(1, 2), Phi64)
+                r += torch.bmm(Pw.transpose(1, 2), self.Y[:, s0:s0 + step, None].double())
             lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
             G = G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device)
             c = torch.linalg.solve(G, r)[:, :, 0]
             c_t = c.to(self.dtype)
-            f = torch.bmm(Phi, c_t[:, :, None])[:, :, 0]
+            f = self.predict(S, c_t[:, :-1], c_t[:, -1])
             loss = ((f - self.Y) ** 2 * self.Wt).sum(dim=1).double() + lam * (c * c).sum(dim=1)
         return c_t[:, :-1].contiguous(), c_t[:, -1].contiguous(), loss
 
@@ -425,7 +435,7 @@ class _Trainer:
         B, H = self.B, self.H
         N = self.U.shape[1]
         P = 5 * H + 1 if full else 4 * H
-        chunk = max(256, (1 << 23) // max(1, B * P))
+        chunk = max(256, (1 << 21) // max(1, B * P))
         mu = torch.full((B,), 1e-3, dtype=torch.float64, device=self.dev)
         if full:
             loss = self.data_loss(self.W1, self.b1, self.w2, self.b2).double()
@@ -704,7 +714,7 @@ def _proxy_floats(n_bricks, neurons):
 
 
 def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, device="cpu", seed=0,
-        dtype=None, progress=None, cancel=None, method=None, max_samples=DEFAULT_MAX_SAMPLES, max_iter=None):
+        dtype=None, progress=None, cancel=None, method=None, max_samples=None, max_iter=None):
     """Fit a neural density proxy to ``volume`` and return a ``Proxy``.
 
     neurons: hidden units per net (default 256 single / 24 per brick), or "auto".
@@ -718,7 +728,8 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     max_iter: optional cap on optimiser iterations (with it, and no target, a
              fit on CPU is bit-for-bit reproducible whatever the machine load;
              a pure time budget is not, since it decides the iteration count).
-    max_samples: training-sample budget (see the module docstring).
+    max_samples: training-sample budget (see the module docstring); default
+             DEFAULT_MAX_SAMPLES["single"] for one net, ["bricked"] for bricks.
     progress(dict(iteration, loss, rmse, elapsed, eta, stage)) is called at
     least every 0.1 s of work; ``cancel`` (callable or threading.Event) is
     polled at least once per optimiser step and raises FitCancelled.
