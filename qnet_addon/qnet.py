@@ -291,46 +291,46 @@ def mean_sigmoid(a0, delta):
     delta = np.asarray(delta, dtype=np.float64)
     a0, delta = np.broadcast_arrays(a0, delta)
     shape = a0.shape
-    a0 = a0.reshape(-1)
-    delta = delta.reshape(-1)
-    ad = np.abs(delta)
-    with np.errstate(over="ignore"):
-        # sigmoid(a_lo) expm1(|delta|) = expm1(|delta|) / (1 + exp(-a_lo)); exp may
-        # overflow to inf for a_lo < -709, giving the correct limit 0.
-        den = np.minimum(delta, 0.0)
-        den += a0
-        np.negative(den, out=den)
+    return _mean_sigmoid_neg(-a0.reshape(-1), -delta.reshape(-1)).reshape(shape)
+
+
+def _mean_sigmoid_neg(na0, nd):
+    """:func:`mean_sigmoid` from ``na0 = -a0`` and ``nd = -delta`` (same-shape float64
+    arrays, left unchanged): the form the ray loop produces with negated weights,
+    which saves passes over the (rays x units) arrays.
+
+    Main formula, for 1e-3 <= |delta| <= 700 and a_lo >= -668:
+    log1p(expm1(|delta|) / (1 + exp(-a_lo))) / |delta|, with -a_lo = -a0 + max(-delta, 0).
+    The other lanes are recomputed from their own formulas."""
+    ad = np.abs(nd)
+    den = np.maximum(nd, 0.0)
+    den += na0                                  # -a_lo
+    ad_min = ad.min() if ad.size else 1.0
+    ad_max = ad.max() if ad.size else 0.0
+    den_max = den.max() if den.size else 0.0
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         np.exp(den, out=den)
-        den += 1.0
-        ad_c = np.maximum(ad, _TINY_DELTA)
-        np.minimum(ad_c, _HUGE_DELTA, out=ad_c)
-        g = np.expm1(ad_c)
+        den += 1.0                              # 1 + exp(-a_lo) = 1 / sigmoid(a_lo)
+        g = np.expm1(ad)
         g /= den
         np.log1p(g, out=g)
-        g /= ad_c
-    del ad_c
-    # Deep negative tail (sigmoid(a_lo) < 1e-290) or |delta| > 700: the
-    # relu + log1p form of the softplus difference, relatively accurate there.
-    far = None
-    if ad.size and (ad.max() > _HUGE_DELTA or den.max() > 1e290):
+        g /= ad
+    if ad_min < _TINY_DELTA:
+        # midpoint series of the mean value: s(m) + s2(m) d^2/24 + s4(m) d^4/1920
+        tiny = ad < _TINY_DELTA
+        m = -na0[tiny] - 0.5 * nd[tiny]
+        d2 = nd[tiny] ** 2
+        sg, p, t = _sig_parts(m)
+        g[tiny] = sg - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
+    if ad_max > _HUGE_DELTA or den_max > 668.0:
+        # |delta| > 700 or sigmoid(a_lo) < 1e-290: relu + log1p form of the softplus difference
         far = (ad > _HUGE_DELTA) | ((den > 1e290) & (ad >= _TINY_DELTA))
-    del den
-    tiny = ad < _TINY_DELTA if ad.size and ad.min() < _TINY_DELTA else None
-    if tiny is not None:
-        m = a0[tiny] + 0.5 * delta[tiny]
-        d2 = delta[tiny] ** 2
-        s, p, t = _sig_parts(m)
-        g[tiny] = s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
-    huge = far
-    if huge is not None:
-        dd = ad[huge]
-        a, dl = a0[huge], delta[huge]
-        alo = a + np.minimum(dl, 0.0)          # one of the two ends is a0 itself (exact)
+        a, dl, dd = -na0[far], -nd[far], ad[far]
+        alo = a + np.minimum(dl, 0.0)           # one of the two ends is a0 itself (exact)
         ahi = a + np.maximum(dl, 0.0)
         relu_diff = np.where(alo >= 0, dd, np.maximum(ahi, 0.0))   # relu(ahi) - relu(alo)
-        diff = relu_diff + np.log1p(np.exp(-np.abs(ahi))) - np.log1p(np.exp(-np.abs(alo)))
-        g[huge] = diff / dd
-    return g.reshape(shape)
+        g[far] = (relu_diff + np.log1p(np.exp(-np.abs(ahi))) - np.log1p(np.exp(-np.abs(alo)))) / dd
+    return g
 
 
 def interval_sigmoid_integrals(w, b, t0, t1):
@@ -385,15 +385,16 @@ def net_ray_integrals(net, xo, xd, t0, t1):
     h = net.hidden
     out = np.empty(n)
     step = max(1, _CHUNK_ELEMENTS // h)
-    W1T = net.W1.T
+    nW1T = -net.W1.T                            # negated: the formula needs -a0 and -delta
+    nb1 = -net.b1
     for s in range(0, n, step):
         e = min(n, s + step)
-        # eq 2.14 with M = u_d (3x1), c = u0: the 1-D net in t
-        slope = ud[s:e] @ W1T                   # (n, H)  W1~
-        a0 = u0[s:e] @ W1T                      # (n, H)  b1~ = b1 + W1 u0
-        a0 += net.b1
-        slope *= L[s:e, None]                   # delta = s L
-        g = mean_sigmoid(a0, slope)             # Li_1 sub-domain integral / L
+        # eq 2.14 with M = u_d (3x1), c = u0: the 1-D net in t, weight W1 u_d, bias b1 + W1 u0
+        nd = ud[s:e] @ nW1T                     # -(W1 u_d)
+        nd *= L[s:e, None]                      # -delta = -(W1 u_d) L
+        na0 = u0[s:e] @ nW1T                    # -(b1 + W1 u0) = -a0
+        na0 += nb1
+        g = _mean_sigmoid_neg(na0, nd)          # Li_1 sub-domain integral over [0, L], / L
         out[s:e] = g @ net.w2
     out += net.b2
     return L * (net.y_shift + net.y_scale * out)
