@@ -12,15 +12,18 @@ the rows of S, signs a_m, and prod(hi - lo) in place of 2^d for sub-domains).
 Stability (all real arguments, never NaN/inf):
 
 * ``softplus(a) = max(a, 0) + log1p(exp(-|a|))``; ``sigmoid`` from ``exp(-|a|)``.
-* 1-D (the ray integral, Li_1): with ``delta = s L`` computed from the slope
-  directly (never as a1 - a0) and ``a_lo = min(a0, a1)``,
+* 1-D (the ray integral, Li_1): the integral of sigmoid(a0 + s t) over
+  [0, L] is L times the mean value g of the sigmoid over [a0, a0 + delta],
+  with ``delta = s L`` computed from the slope directly (never as a1 - a0).
+  With ``a_lo = a0 + min(delta, 0)`` the exact identity
   ``softplus(a_lo + |delta|) - softplus(a_lo) = log1p(sigmoid(a_lo) expm1(|delta|))``
-  (exact identity, no cancellation for small delta, no overflow for
-  |delta| <= 700); for |delta| < 1e-3 the mean value of the sigmoid over the
-  interval is the midpoint series ``s(m) + s''(m) delta^2/24 + s''''(m) delta^4/1920``
-  (so s = 0 or 1e-300 is exact: L * sigmoid(a0)); for |delta| > 700, or
-  a_lo < -668 where sigmoid(a_lo) leaves the normal range, the
-  relu + log1p form ``max(|delta| + min(a_lo, 0), 0) + log1p(e^-|a_hi|) - log1p(e^-|a_lo|)``.
+  gives ``g = log1p(expm1(|delta|) / (1 + exp(-a_lo))) / |delta|``: no
+  cancellation for small delta, no overflow for |delta| <= 700.  For
+  |delta| < 1e-3 the midpoint series ``g = s(m) + s''(m) delta^2/24 +
+  s''''(m) delta^4/1920`` (m = a0 + delta/2; slopes of 0 or 1e-300 give exactly
+  L sigmoid(a0)); for |delta| > 700, or a_lo < -668 where sigmoid(a_lo)
+  leaves the normal range, ``(relu(a_hi) - relu(a_lo) + log1p(e^-|a_hi|) -
+  log1p(e^-|a_lo|)) / |delta|`` with one of a_lo, a_hi being a0 itself.
 * Li_2, Li_3 of -e^a: Taylor series in a about 0 with Dirichlet-eta
   coefficients for |a| <= 1, the defining series in e^a for a < -1, and the
   inversion formulas for a > 1:
@@ -35,7 +38,14 @@ Stability (all real arguments, never NaN/inf):
 The ray integral reads as the paper's recipe: the affine transform (eq 2.14)
 of the net by the ray's parametrisation u(t) = u_o + t u_d gives a 1-D net in
 t, whose integral over the clipped sub-domain [t0, t1] (§2.4.3.3) is the Li_1
-case above.  It is vectorised over rays (chunks of rays x hidden units).
+case above.  It is vectorised over rays (chunks of rays x hidden units);
+rays are first clipped to the union box and then to each brick (slab tests
+sharing one t per ray and face plane), so rays that miss cost nothing.
+Bricks own their lower faces; upper faces are closed only on the union's
+outer boundary (the same rule as :meth:`Proxy.density_index`).
+
+Cell averages evaluate the box integrals on the lattice of cell faces so
+that neighbouring cells share their vertices' polylog values.
 """
 from __future__ import annotations
 
