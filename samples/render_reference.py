@@ -3,7 +3,8 @@
 Run with the Blender binary (Debian's Blender 3.4.1 was used):
 
     blender -b --factory-startup --python samples/render_reference.py -- \
-        [--only plume,cloud] [--frames 38,40] [--samples 64] [--step-rate 0.2] [--tag ""]
+        [--only plume,cloud] [--frames 38,40] [--samples N] [--max-steps N]
+        [--step-rate 0.1] [--res WxH] [--tag _suffix]
     blender -b --factory-startup --python samples/render_reference.py -- --calibrate
 
 Per scene and frame it writes (EXR only to a temporary folder, never into samples/)
@@ -37,7 +38,16 @@ import bpy
 from mathutils import Vector
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DEFAULT_FRAMES = {"plume": [38, 40], "cloud": [38, 40], "adaptive": [38, 40]}
+# What the committed references used.  The adaptive domain is rotated about several axes, so
+# Cycles 3.4's automatic step (the smallest |component| of the rotated voxel diagonal) is far
+# below a voxel and every ray runs into volume_max_steps: there the step is
+# (segment length) / max_steps; 1024 steps keep it at ~0.1 noise voxel and the render ~2 min.
+SCENE_DEFAULTS = {
+    "plume": {"frames": [38, 40], "samples": 128, "max_steps": 2048},
+    "cloud": {"frames": [38, 40], "samples": 128, "max_steps": 2048},
+    "adaptive": {"frames": [38, 40], "samples": 64, "max_steps": 1024},
+}
+DEFAULT_STEP_RATE = 0.1
 
 
 # --------------------------------------------------------------------------- .npy writer
@@ -97,7 +107,7 @@ def absorption_material(density_from_attribute=True, density=1.0, gradient_y=Fal
     return mat
 
 
-def setup_render(sc, samples, step_rate, res=None):
+def setup_render(sc, samples, step_rate, res=None, max_steps=2048):
     w = bpy.data.worlds.new("RefWhite")
     w.use_nodes = True
     bg = w.node_tree.nodes.get("Background")
@@ -122,7 +132,7 @@ def setup_render(sc, samples, step_rate, res=None):
     cy.pixel_filter_type = "BOX"
     cy.filter_width = 0.01
     cy.volume_step_rate = step_rate
-    cy.volume_max_steps = int(os.environ.get("QNET_MAX_STEPS", "2048"))
+    cy.volume_max_steps = max_steps
     cy.max_bounces = 16
     cy.volume_bounces = 0
     cy.transparent_max_bounces = 256
@@ -236,7 +246,7 @@ def density_npz(path, ob, ds):
 # --------------------------------------------------------------------------- modes
 
 
-def render_scene(name, frames, samples, step_rate, tag, res):
+def render_scene(name, frames, samples, step_rate, tag, res, max_steps):
     d = os.path.join(HERE, name)
     info = json.load(open(os.path.join(d, "scene.json")))
     bpy.ops.wm.open_mainfile(filepath=os.path.join(d, name + ".blend"))
@@ -247,14 +257,17 @@ def render_scene(name, frames, samples, step_rate, tag, res):
     mat = absorption_material()
     dom.data.materials.clear()
     dom.data.materials.append(mat)
-    setup_render(sc, samples, step_rate, res)
+    setup_render(sc, samples, step_rate, res, max_steps)
     tmpdir = tempfile.mkdtemp(prefix="qnet_ref_")
     for f in frames:
         sc.frame_set(f)
         dg = bpy.context.evaluated_depsgraph_get()
         ev = dom.evaluated_get(dg)
         ds = ev.modifiers["Fluid"].domain_settings
-        dsum, dmax, shape = density_npz(os.path.join(d, "blender_density_f%04d.npz" % f), ev, ds)
+        # a tagged (trial) render leaves the committed density grids alone
+        npz_dir = tmpdir if tag else d
+        dsum, dmax, shape = density_npz(os.path.join(npz_dir, "blender_density_f%04d.npz" % f),
+                                        ev, ds)
         rows, W, H, secs = render_T(sc, tmpdir, "%s_%04d" % (name, f))
         stem = "cycles_T_f%04d%s" % (f, tag)
         write_npy(os.path.join(d, stem + ".npy"), rows, (H, W))
@@ -315,8 +328,8 @@ def calibrate(samples, step_rate):
 
 def main():
     argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
-    opts = {"only": None, "frames": None, "samples": 64, "step-rate": 0.2, "tag": "",
-            "res": None}
+    opts = {"only": None, "frames": None, "samples": None, "step-rate": DEFAULT_STEP_RATE,
+            "tag": "", "res": None, "max-steps": None}
     cal = False
     i = 0
     while i < len(argv):
@@ -329,21 +342,23 @@ def main():
             raise SystemExit("unknown argument " + a)
         opts[a[2:]] = argv[i + 1]
         i += 2
-    samples = int(opts["samples"])
     step_rate = float(opts["step-rate"])
     if cal:
-        res = calibrate(samples, step_rate)
+        res = calibrate(int(opts["samples"] or 32), step_rate)
         out = os.environ.get("QNET_CAL_OUT")
         if out:
             with open(out, "w") as fh:
                 json.dump(res, fh, indent=1)
         return
-    names = opts["only"].split(",") if opts["only"] else list(DEFAULT_FRAMES)
+    names = opts["only"].split(",") if opts["only"] else list(SCENE_DEFAULTS)
     res = tuple(int(v) for v in opts["res"].split("x")) if opts["res"] else None
     for name in names:
+        dflt = SCENE_DEFAULTS[name]
         frames = ([int(v) for v in opts["frames"].split(",")] if opts["frames"]
-                  else DEFAULT_FRAMES[name])
-        render_scene(name, frames, samples, step_rate, opts["tag"], res)
+                  else dflt["frames"])
+        samples = int(opts["samples"] or dflt["samples"])
+        max_steps = int(opts["max-steps"] or dflt["max_steps"])
+        render_scene(name, frames, samples, step_rate, opts["tag"], res, max_steps)
 
 
 if __name__ == "__main__":
