@@ -73,6 +73,19 @@ def turntable_task(spec, frame, cam_dict, model_text, settings, axis, distance, 
     return out
 
 
+_POSE = ("location", "rotation_mode", "rotation_euler", "rotation_quaternion", "rotation_axis_angle", "scale")
+
+
+def _pose(obj):
+    """The object's own transform channels, exactly (restoring matrix_world would round them)."""
+    return tuple(v if isinstance(v, str) else tuple(v) for v in (getattr(obj, k) for k in _POSE))
+
+
+def _set_pose(obj, pose):
+    for k, v in zip(_POSE, pose):
+        setattr(obj, k, v)
+
+
 class QNET_OT_turntable(JobOperatorMixin, Operator):
     bl_idname = "qnet.turntable"
     bl_label = "Run Turntable"
@@ -111,7 +124,7 @@ class QNET_OT_turntable(JobOperatorMixin, Operator):
         obj = state.resolve_domain(context)
         cam_obj = context.scene.camera
         self._camera_name = cam_obj.name if cam_obj else ""
-        self._camera_matrix = cam_obj.matrix_world.copy() if cam_obj else None
+        self._camera_pose = _pose(cam_obj) if cam_obj else None
         try:
             spec = state.domain_spec(obj)
             cam = state.camera_spec(context)
@@ -152,8 +165,9 @@ class QNET_OT_turntable(JobOperatorMixin, Operator):
 
     def cleanup(self, context):
         cam_obj = bpy.data.objects.get(getattr(self, "_camera_name", "") or "")
-        if cam_obj is not None and getattr(self, "_camera_matrix", None) is not None:
-            cam_obj.matrix_world = self._camera_matrix
+        pose = getattr(self, "_camera_pose", None)
+        if cam_obj is not None and pose is not None and _pose(cam_obj) != pose:
+            _set_pose(cam_obj, pose)
 
     def finish(self, context, result):
         opened = []

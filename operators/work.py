@@ -29,6 +29,9 @@ _CACHE_LOCK = threading.Lock()
 
 METHOD_NAMES = {"qnet": "Q-Net", "dda": "DDA"}
 
+#: Extra keyword arguments for ``pool.render`` (a seam for tests, e.g. ``start_method``).
+POOL_OPTIONS = {}
+
 
 def clear_cache():
     with _CACHE_LOCK:
@@ -182,7 +185,7 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
                 progress({"stage": "rendering", "fraction": done / max(total, 1), "pixels": done})
         r = pool.render(camera, list(methods), volume=volume, proxy=proxy, interpolation=interpolation,
                         density_multiplier=density_multiplier, resolution=resolution, workers=workers or None,
-                        schedule=schedule, chunk=chunk, cancel=cancel, progress=pool_progress)
+                        schedule=schedule, chunk=chunk, cancel=cancel, progress=pool_progress, **POOL_OPTIONS)
         t = dict(r.timings)
         per_method = t.get("method_s") or {}
         timings = {m: float(per_method.get(m, t.get("render_s", 0.0))) for m in methods}

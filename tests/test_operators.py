@@ -1,0 +1,437 @@
+"""The extension's operators on the PyPI ``bpy`` module (the extension loaded
+from this checkout as package ``qnet_optical_depth``).
+
+Every test works on a copy of ``samples/plume`` in a temporary folder (the
+.blend and its ``//plume_cache``), so nothing is written next to the samples.
+One fit (3 s budget) is shared by the tests that need a model.
+"""
+import glob
+import importlib.util
+import multiprocessing
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT, SAMPLES
+
+PKG = "qnet_optical_depth"
+BATCH_EXPR = "import bpy; bpy.ops.qnet.fit(); bpy.ops.qnet.render(method='BOTH', filepath='//od_####.exr')"
+W, H = 32, 24
+_SHARED = {}
+
+
+def load_extension():
+    """The checkout as the extension package (what Blender imports as bl_ext.<repo>.qnet_optical_depth)."""
+    if PKG in sys.modules:
+        return sys.modules[PKG]
+    spec = importlib.util.spec_from_file_location(PKG, os.path.join(ROOT, "__init__.py"),
+                                                  submodule_search_locations=[ROOT])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[PKG] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture
+def ext(blender):
+    mod = load_extension()
+    mod.register()
+    try:
+        yield blender
+    finally:
+        mod.unregister()
+
+
+def plume_copy(bpy, tmp_path, frame=38, seconds=3.0):
+    """Copy samples/plume to tmp, set small fit/render settings, save, and reopen it."""
+    dst = tmp_path / "plume"
+    if not dst.exists():
+        shutil.copytree(os.path.join(SAMPLES, "plume"), dst,
+                        ignore=shutil.ignore_patterns("*.npy", "*.npz", "*.json", "*.exr"))
+    path = str(dst / "plume.blend")
+    bpy.ops.wm.open_mainfile(filepath=path)
+    sc = bpy.context.scene
+    sc.frame_set(frame)
+    sc.qnet.seconds = seconds
+    sc.qnet.neurons = 32
+    sc.qnet.resolution_percentage = 20          # 160x120 camera -> 32x24
+    bpy.ops.wm.save_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    return path
+
+
+def model_text(bpy, tmp_path):
+    """A 3 s fit of the plume at frame 38 (shared between tests)."""
+    if "model" not in _SHARED:
+        plume_copy(bpy, tmp_path)
+        assert bpy.ops.qnet.fit() == {'FINISHED'}
+        _SHARED["model"] = bpy.data.objects["Domain"].qnet.data
+        _SHARED["summary"] = bpy.data.objects["Domain"].qnet.summary
+    return _SHARED["model"]
+
+
+def with_model(bpy, tmp_path, frame=38):
+    text = model_text(bpy, tmp_path)
+    plume_copy(bpy, tmp_path, frame=frame)
+    dom = bpy.data.objects["Domain"]
+    dom.qnet.data = text
+    dom.qnet.summary = _SHARED["summary"]
+    return dom
+
+
+def ext_mod(name):
+    return sys.modules[f"{PKG}.operators.{name}"]
+
+
+def no_leaks():
+    assert multiprocessing.active_children() == []
+    assert glob.glob(f"/dev/shm/qnet_{os.getpid():x}_*") == []
+    assert ext_mod("jobs").all_jobs() == []
+
+
+def core_dda(bpy, frame=38):
+    """The core's own DDA image (row 0 = top) for the open file's camera at W x H."""
+    state, work = ext_mod("state"), ext_mod("work")
+    from qnet_addon.camera import CameraSpec
+    from qnet_addon.render import render_dda
+    vol = work.load_volume(state.domain_spec(bpy.data.objects["Domain"]), frame)
+    cam = CameraSpec.from_dict(state.camera_spec(bpy.context))
+    tau, _ = render_dda(vol, cam, "trilinear", 1.0, (W, H))
+    return tau
+
+
+def pixels(bpy, name):
+    img = bpy.data.images[name]
+    w, h = img.size
+    a = np.empty(w * h * 4, dtype=np.float32)
+    img.pixels.foreach_get(a)
+    return a.reshape(h, w, 4)          # Blender order: row 0 = bottom
+
+
+def run_error(op, **kw):
+    """Run an operator that must fail; return its message."""
+    with pytest.raises(RuntimeError) as info:
+        op(**kw)
+    return str(info.value)
+
+
+# --------------------------------------------------------------------------
+def test_batch_expression_after_open_mainfile(ext, tmp_path):
+    bpy = ext
+    path = plume_copy(bpy, tmp_path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    exec(BATCH_EXPR, {})
+    dom = bpy.data.objects["Domain"]
+    _SHARED["model"], _SHARED["summary"] = dom.qnet.data, dom.qnet.summary
+    assert dom.qnet.data and "rmse" in dom.qnet.summary
+    out = tmp_path / "plume" / "od_0038.exr"
+    data = out.read_bytes()
+    assert data[:4] == b"\x76\x2f\x31\x01"
+    for ch in (b"QNet\0", b"DDA\0", b"RelError\0", b"Error.R\0"):
+        assert ch in data
+    # Image datablocks: names, float, Non-Color, flipped rows (Blender's row 0 is the bottom).
+    for name in ("OD Q-Net", "OD DDA", "OD Error"):
+        img = bpy.data.images[name]
+        assert img.is_float and img.colorspace_settings.name == "Non-Color"
+        assert tuple(img.size) == (W, H)
+    tau = core_dda(bpy)
+    assert not np.allclose(tau, tau[::-1])                 # the flip check means something
+    px = pixels(bpy, "OD DDA")
+    np.testing.assert_allclose(px[::-1, :, 0], tau.astype(np.float32), rtol=1e-6, atol=1e-7)
+    r, c = np.unravel_index(np.argmax(tau), tau.shape)
+    assert px[H - 1 - r, c, 0] == pytest.approx(tau[r, c], rel=1e-6)
+    last = ext_mod("state").load_json(bpy.context.scene.qnet.last_render)
+    assert set(last["timings"]) == {"qnet", "dda"} and "mre_0.1" in last["metrics"]
+    no_leaks()
+
+
+def test_transmittance_option(ext, tmp_path):
+    bpy = ext
+    plume_copy(bpy, tmp_path)
+    bpy.context.scene.qnet.output = 'TRANSMITTANCE'
+    assert bpy.ops.qnet.render(method='DDA') == {'FINISHED'}
+    np.testing.assert_allclose(pixels(bpy, "OD DDA")[::-1, :, 0], np.exp(-core_dda(bpy)), rtol=1e-6)
+
+
+def test_model_survives_save_and_reload(ext, tmp_path):
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    text = dom.qnet.data
+    path = str(tmp_path / "saved.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    dom = bpy.data.objects["Domain"]
+    assert dom.qnet.data == text
+    proxy = ext_mod("work").model_from_text(dom.qnet.data)
+    assert proxy.meta["domain"] == "Domain" and proxy.meta["frame"] == 38
+    assert bpy.ops.qnet.render(method='QNET') == {'FINISHED'}
+    assert "OD Q-Net" in bpy.data.images
+
+
+def test_export_import_round_trip(ext, tmp_path):
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    before = ext_mod("work").model_from_text(dom.qnet.data)
+    npz = str(tmp_path / "model.npz")
+    assert bpy.ops.qnet.export_model(filepath=npz) == {'FINISHED'}
+    dom.qnet.data = ""
+    assert bpy.ops.qnet.import_model(filepath=npz) == {'FINISHED'}
+    after = ext_mod("work").model_from_text(dom.qnet.data)
+    assert after.n_floats() == before.n_floats()
+    for a, b in zip(after.nets, before.nets):
+        np.testing.assert_array_equal(a.W1, b.W1)
+        np.testing.assert_array_equal(a.w2, b.w2)
+    np.testing.assert_array_equal(after.index_to_world, before.index_to_world)
+    # A file that is not a model: one sentence, the stored model intact.
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    msg = run_error(bpy.ops.qnet.import_model, filepath=str(bad))
+    assert "not a readable Q-Net proxy file" in msg
+    assert dom.qnet.data == ext_mod("work").model_to_text(after)
+
+
+def test_save_results_exr(ext, tmp_path):
+    bpy = ext
+    with_model(bpy, tmp_path)
+    assert bpy.ops.qnet.render(method='BOTH') == {'FINISHED'}
+    for which, names in (('ALL', (b"QNet\0", b"DDA\0", b"Error.G\0")), ('DDA', (b"Y\0",)), ('ERROR', (b"B\0",))):
+        out = tmp_path / f"res_{which}.exr"
+        assert bpy.ops.qnet.save_results(filepath=str(out), which=which) == {'FINISHED'}
+        data = out.read_bytes()
+        assert data[:4] == b"\x76\x2f\x31\x01" and all(n in data for n in names)
+
+
+def _images_snapshot(bpy):
+    return {n: pixels(bpy, n).copy() for n in ("OD Q-Net", "OD DDA", "OD Error") if n in bpy.data.images}
+
+
+def _assert_same(bpy, snap):
+    now = _images_snapshot(bpy)
+    assert set(now) == set(snap)
+    for k in snap:
+        np.testing.assert_array_equal(now[k], snap[k])
+
+
+def test_bad_inputs_report_one_sentence_and_keep_results(ext, tmp_path):
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    sc = bpy.context.scene
+    assert bpy.ops.qnet.render(method='BOTH') == {'FINISHED'}
+    snap, model, last = _images_snapshot(bpy), dom.qnet.data, sc.qnet.last_render
+
+    def intact():
+        _assert_same(bpy, snap)
+        assert bpy.data.objects["Domain"].qnet.data == model and sc.qnet.last_render == last
+        no_leaks()
+
+    # A missing frame (the panel's own frame, so Blender's fluid modifier is not asked for it).
+    sc.qnet.use_scene_frame = False
+    sc.qnet.frame = 20
+    msg = run_error(bpy.ops.qnet.render, method='DDA')
+    assert "Frame 20 is not in the cache of 'Domain' (cached frames: 36-40)" in msg
+    intact()
+    # A model fitted to another frame (same domain).
+    sc.qnet.frame = 40
+    msg = run_error(bpy.ops.qnet.render, method='QNET')
+    assert "The model was fitted to 'Domain' (frame 38, grid shape" in msg and "fit again for 'Domain' (frame 40" in msg
+    intact()
+    sc.qnet.use_scene_frame = True
+    # A model from another domain (renamed object).
+    dom.name = "Other"
+    msg = run_error(bpy.ops.qnet.render, method='BOTH')
+    assert "The model was fitted to 'Domain'" in msg and "fit again for 'Other'" in msg
+    dom.name = "Domain"
+    intact()
+    # A wrong cache format (UNI files where OpenVDB ones should be; the domain's settings stay as they are,
+    # since changing them makes Blender reset the cache).
+    data = tmp_path / "plume" / "plume_cache" / "data"
+    vdbs = sorted(data.glob("*.vdb"))
+    bpy.context.view_layer.update()       # evaluate the (renamed) domain now, while its cache is readable
+    for f in vdbs:
+        f.rename(f.with_suffix(".uni"))
+    work = ext_mod("work")
+    work.clear_cache()
+    try:
+        msg = run_error(bpy.ops.qnet.render, method='DDA')
+    finally:
+        for f in vdbs:
+            f.with_suffix(".uni").rename(f)
+    assert "holds UNI files, not OpenVDB" in msg
+    intact()
+    # No model yet.
+    dom.qnet.data = ""
+    msg = run_error(bpy.ops.qnet.render, method='QNET')
+    assert "'Domain' has no Q-Net model yet" in msg
+    dom.qnet.data = model
+    intact()
+    # No camera: the button says why (poll message) and nothing runs.
+    cam = sc.camera
+    sc.camera = None
+    assert not bpy.ops.qnet.render.poll()
+    msg = run_error(bpy.ops.qnet.render)
+    assert "The scene has no active camera" in msg
+    sc.camera = cam
+    intact()
+
+
+def test_no_domain(ext):
+    """The empty factory file: no domain, so nothing can run, and each button says why."""
+    bpy = ext
+    assert not bpy.ops.qnet.fit.poll() and not bpy.ops.qnet.render.poll() and not bpy.ops.qnet.turntable.poll()
+    assert "No smoke domain" in run_error(bpy.ops.qnet.render)
+    assert "No smoke domain" in run_error(bpy.ops.qnet.fit)
+    assert "No smoke domain" in run_error(bpy.ops.qnet.export_model, filepath="/nonexistent/x.npz")
+    assert not any(n in bpy.data.images for n in ("OD Q-Net", "OD DDA", "OD Error"))
+    no_leaks()
+
+
+def test_killed_worker_is_reported(ext, tmp_path):
+    bpy = ext
+    with_model(bpy, tmp_path)
+    assert bpy.ops.qnet.render(method='DDA') == {'FINISHED'}
+    snap = _images_snapshot(bpy)
+    work = ext_mod("work")
+    killed = []
+
+    def killer():
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not killed:
+            for p in multiprocessing.active_children():
+                os.kill(p.pid, signal.SIGKILL)
+                killed.append(p.pid)
+                break
+            time.sleep(0.05)
+
+    work.POOL_OPTIONS["_test_hook"] = {"sleep_before": 30.0}
+    t = threading.Thread(target=killer, daemon=True)
+    t.start()
+    try:
+        msg = run_error(bpy.ops.qnet.render, method='DDA')
+    finally:
+        work.POOL_OPTIONS.clear()
+        t.join(5)
+    assert killed
+    assert "worker" in msg.lower()
+    _assert_same(bpy, snap)
+    no_leaks()
+
+
+def test_cancel_fit_and_render_jobs(ext, tmp_path):
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    state, work, jobs = ext_mod("state"), ext_mod("work"), ext_mod("jobs")
+    spec = state.domain_spec(dom)
+    # Fit: cancelled at its first progress report; nothing is returned, the stored model is untouched.
+    holder = {}
+
+    def fit_target(progress, cancel):
+        def p(info):
+            progress(info)
+            if info.get("stage") not in (None, "reading"):
+                cancel.set()
+        return work.fit_task(spec, 38, {"seconds": 30.0, "neurons": 32}, p, cancel)
+
+    job = jobs.BackgroundJob("fit", fit_target).start()
+    t0 = time.perf_counter()
+    assert job.wait(timeout=60) == jobs.CANCELLED
+    assert time.perf_counter() - t0 < 25
+    assert job.result is None and dom.qnet.data == _SHARED["model"]
+    # Render through the pool: cancelled while its workers start.
+    cam = state.camera_spec(bpy.context)
+    settings = state.render_settings(bpy.context, ("qnet", "dda"), W, H)
+    work.POOL_OPTIONS["_test_hook"] = {"sleep_before": 30.0}
+    try:
+        job = jobs.BackgroundJob("render", lambda p, c: work.render_task(spec, 38, cam, dom.qnet.data, settings,
+                                                                         p, c)).start()
+        time.sleep(0.5)
+        job.cancel()
+        assert job.wait(timeout=30) == jobs.CANCELLED
+    finally:
+        work.POOL_OPTIONS.clear()
+    no_leaks()
+
+
+def test_main_thread_not_blocked_while_fitting(ext, tmp_path):
+    """Poll the fit job from the main thread as the modal timer does; no gap may exceed 0.1 s."""
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    state, work, jobs = ext_mod("state"), ext_mod("work"), ext_mod("jobs")
+    spec = state.domain_spec(dom)
+    work.load_volume(spec, 38)            # what the operator's job reads first, cached
+    job = jobs.BackgroundJob("fit", lambda p, c: work.fit_task(spec, 38, {"seconds": 4.0, "neurons": 32}, p, c))
+    job.start()
+    gaps, last, polls = [], time.perf_counter(), 0
+    while job.poll() == jobs.RUNNING:
+        now = time.perf_counter()
+        gaps.append(now - last)
+        last = now
+        polls += 1
+        time.sleep(0.01)                  # a 10 ms timer
+    assert job.state == jobs.DONE, job.error
+    assert polls > 50
+    assert max(gaps) < 0.1, f"longest gap between polls {max(gaps):.3f} s"
+    assert job.progress.get("iteration", 0) >= 1
+    proxy = work.model_from_text(job.result["model"])
+    assert proxy.meta["frame"] == 38
+
+
+def test_turntable_writes_outputs_restores_camera_and_keeps_views_on_cancel(ext, tmp_path):
+    bpy = ext
+    with_model(bpy, tmp_path)
+    cam = bpy.context.scene.camera
+    before = [list(r) for r in cam.matrix_world]
+    out = tmp_path / "tt"
+    assert bpy.ops.qnet.turntable(step=120.0, directory=str(out), axis='Z', width=W, height=H) == {'FINISHED'}
+    assert [list(r) for r in cam.matrix_world] == before
+    assert (out / "turntable_Z.csv").exists()
+    for name in ("error_vs_angle_Z.png", "time_vs_angle_Z.png"):
+        assert (out / name).exists() and name in bpy.data.images
+    tt = ext_mod("state").load_json(bpy.context.scene.qnet.last_turntable)
+    assert tt["views"] == 3 and not tt["cancelled"]
+    from qnet_addon.turntable import read_csv
+    rows = read_csv(str(out / "turntable_Z.csv"))
+    assert [r["angle_deg"] for r in rows] == [0.0, 120.0, 240.0]
+    assert all(r["qnet_s"] > 0 and r["dda_s"] > 0 and "mre_std_0.1" in r for r in rows)
+    # Cancelled after the first view: the finished view is kept (CSV and plots).
+    state, work, jobs = ext_mod("state"), ext_mod("work"), ext_mod("jobs")
+    tt_mod = ext_mod("op_turntable")
+    dom = bpy.data.objects["Domain"]
+    settings = state.render_settings(bpy.context, ("qnet", "dda"), W, H)
+    out2 = str(tmp_path / "tt2")
+
+    def target(progress, cancel):
+        def p(info):
+            progress(info)
+            if info.get("view") == 0:
+                cancel.set()
+        return tt_mod.turntable_task(state.domain_spec(dom), 38, state.camera_spec(bpy.context), dom.qnet.data,
+                                     settings, "X", 0.0, 90.0, out2, p, cancel)
+
+    res = jobs.run_sync("turntable", target)
+    assert res["cancelled"] and len(res["records"]) == 1 and res["total"] == 4
+    assert os.path.exists(os.path.join(out2, "turntable_X.csv")) and res["plots"]
+    # An error midway: reported, camera back where it was.
+    calls = []
+    real = work.render_images
+
+    def failing(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise ValueError("Boom in view two.")
+        return real(*a, **k)
+
+    work.render_images = failing
+    try:
+        msg = run_error(bpy.ops.qnet.turntable, step=120.0, directory=str(tmp_path / "tt3"), width=W, height=H)
+    finally:
+        work.render_images = real
+    assert "Boom in view two." in msg
+    assert [list(r) for r in cam.matrix_world] == before
+    no_leaks()
