@@ -312,6 +312,8 @@ def _mean_sigmoid_neg(na0, nd):
     Main formula, for 1e-3 <= |delta| <= 700 and a_lo >= -668:
     log1p(expm1(|delta|) / (1 + exp(-a_lo))) / |delta|, with -a_lo = -a0 + max(-delta, 0).
     The other lanes are recomputed from their own formulas."""
+    na0 = np.ascontiguousarray(na0)             # (no-op for the ray loop's arrays)
+    nd = np.ascontiguousarray(nd)
     ad = np.abs(nd)
     den = np.maximum(nd, 0.0)
     den += na0                                  # -a_lo
@@ -325,21 +327,25 @@ def _mean_sigmoid_neg(na0, nd):
         g /= den
         np.log1p(g, out=g)
         g /= ad
-    if ad_min < _TINY_DELTA:
-        # midpoint series of the mean value: s(m) + s2(m) d^2/24 + s4(m) d^4/1920
-        tiny = ad < _TINY_DELTA
-        m = -na0[tiny] - 0.5 * nd[tiny]
-        d2 = nd[tiny] ** 2
-        sg, p, t = _sig_parts(m)
-        g[tiny] = sg - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
-    if ad_max > _HUGE_DELTA or den_max > 668.0:
-        # |delta| > 700 or sigmoid(a_lo) < 1e-290: relu + log1p form of the softplus difference
-        far = (ad > _HUGE_DELTA) | ((den > 1e290) & (ad >= _TINY_DELTA))
-        a, dl, dd = -na0[far], -nd[far], ad[far]
-        alo = a + np.minimum(dl, 0.0)           # one of the two ends is a0 itself (exact)
-        ahi = a + np.maximum(dl, 0.0)
-        relu_diff = np.where(alo >= 0, dd, np.maximum(ahi, 0.0))   # relu(ahi) - relu(alo)
-        g[far] = (relu_diff + np.log1p(np.exp(-np.abs(ahi))) - np.log1p(np.exp(-np.abs(alo)))) / dd
+    # The few special lanes are patched by integer index (one nonzero pass each;
+    # boolean gathers/scatters would cost several full passes).
+    if ad_min < _TINY_DELTA or ad_max > _HUGE_DELTA or den_max > 668.0:
+        na0f, ndf, adf, gf = na0.reshape(-1), nd.reshape(-1), ad.reshape(-1), g.reshape(-1)
+        if ad_min < _TINY_DELTA:
+            # midpoint series of the mean value: s(m) + s2(m) d^2/24 + s4(m) d^4/1920
+            i = np.flatnonzero(adf < _TINY_DELTA)
+            m = -na0f[i] - 0.5 * ndf[i]
+            d2 = ndf[i] ** 2
+            sg, p, t = _sig_parts(m)
+            gf[i] = sg - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
+        if ad_max > _HUGE_DELTA or den_max > 668.0:
+            # |delta| > 700 or sigmoid(a_lo) < 1e-290: relu + log1p form of the softplus difference
+            i = np.flatnonzero((adf > _HUGE_DELTA) | ((den.reshape(-1) > 1e290) & (adf >= _TINY_DELTA)))
+            a, dl, dd = -na0f[i], -ndf[i], adf[i]
+            alo = a + np.minimum(dl, 0.0)           # one of the two ends is a0 itself (exact)
+            ahi = a + np.maximum(dl, 0.0)
+            relu_diff = np.where(alo >= 0, dd, np.maximum(ahi, 0.0))   # relu(ahi) - relu(alo)
+            gf[i] = (relu_diff + np.log1p(np.exp(-np.abs(ahi))) - np.log1p(np.exp(-np.abs(alo)))) / dd
     return g
 
 
