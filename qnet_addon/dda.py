@@ -125,18 +125,12 @@ def _start_cells(p0, d, cell_lo, cell_hi):
 # NumPy lock-step kernels (the fallback when numba is missing)
 # --------------------------------------------------------------------------
 
-def _np_next_crossings(cell, p0, d, inv, origin_shift):
-    """t (from the entry point) at which each ray leaves its current cell along each axis."""
-    with np.errstate(invalid="ignore"):
-        bound = cell + origin_shift + (d > 0)
-        t = (bound - p0) * inv
-    return np.where(d != 0.0, t, np.inf)
+def _np_traverse(p0, d, length, cell, n, cell_min, segment_integral):
+    """Lock-step Amanatides-Woo over all rays at once: one cell per ray per pass.
 
-
-def _np_nearest(grid, p0, d, length, cell):
-    n = np.array(grid.shape)
-    flat = grid.reshape(-1)
-    strides = np.array([grid.shape[1] * grid.shape[2], grid.shape[2], 1])
+    ``segment_integral(rows_cell, p0, d, t, seg)`` returns each active ray's
+    integral of the field over its current cell segment [t, t + seg].
+    """
     with np.errstate(divide="ignore"):
         inv = np.where(d != 0.0, 1.0 / np.where(d != 0.0, d, 1.0), 0.0)
     step = np.sign(d).astype(np.int64)
@@ -145,73 +139,58 @@ def _np_nearest(grid, p0, d, length, cell):
     idx = np.arange(p0.shape[0])
     t = np.zeros(p0.shape[0])
     cell = cell.copy()
-    tnext = _np_next_crossings(cell, p0, d, inv, 0.0)
+    with np.errstate(invalid="ignore"):
+        tnext = np.where(d != 0.0, (cell + (d > 0) - p0) * inv, np.inf)
     while idx.size:
         a = np.argmin(tnext, axis=1)
         rows = np.arange(idx.size)
-        tn = tnext[rows, a]
-        end = np.minimum(tn, length)
+        end = np.minimum(tnext[rows, a], length)
         seg = np.maximum(end - t, 0.0)
-        acc[idx] += flat[cell @ strides] * seg
+        acc[idx] += segment_integral(cell, p0, d, t, seg)
         steps[idx] += 1
         t = end
         cell[rows, a] += step[rows, a]
         ca = cell[rows, a]
-        alive = (end < length) & (ca >= 0) & (ca < n[a])
+        alive = (end < length) & (ca >= cell_min) & (ca < n[a])
         tnext[rows, a] = (cell[rows, a] + (d[rows, a] > 0) - p0[rows, a]) * inv[rows, a]
         if not alive.all():
             idx, p0, d, length, cell, inv, step, t, tnext = (
                 x[alive] for x in (idx, p0, d, length, cell, inv, step, t, tnext))
     return acc, steps
+
+
+def _np_nearest(grid, p0, d, length, cell):
+    flat = grid.reshape(-1)
+    strides = np.array([grid.shape[1] * grid.shape[2], grid.shape[2], 1])
+
+    def segment(cell, p0, d, t, seg):
+        return flat[cell @ strides] * seg
+
+    return _np_traverse(p0, d, length, cell, np.array(grid.shape), 0, segment)
 
 
 def _np_trilinear(grid, p0, d, length, cell):
     # Pad with one layer of zeros so that every cell corner in [-1, n] is stored.
     padded = np.pad(grid.astype(np.float64, copy=False), 1)
     flat = padded.reshape(-1)
-    n = np.array(grid.shape)
     sx, sy = padded.shape[1] * padded.shape[2], padded.shape[2]
     strides = np.array([sx, sy, 1])
     corner_offsets = np.array([a * sx + b * sy + c for a in (0, 1) for b in (0, 1) for c in (0, 1)])
-    with np.errstate(divide="ignore"):
-        inv = np.where(d != 0.0, 1.0 / np.where(d != 0.0, d, 1.0), 0.0)
-    step = np.sign(d).astype(np.int64)
-    acc = np.zeros(p0.shape[0])
-    steps = np.zeros(p0.shape[0], dtype=np.int64)
-    idx = np.arange(p0.shape[0])
-    t = np.zeros(p0.shape[0])
-    cell = cell.copy()
-    tnext = _np_next_crossings(cell, p0, d, inv, 0.0)
-    while idx.size:
-        a = np.argmin(tnext, axis=1)
-        rows = np.arange(idx.size)
-        tn = tnext[rows, a]
-        end = np.minimum(tn, length)
-        seg = np.maximum(end - t, 0.0)
-        base = (cell + 1) @ strides
-        c = flat[base[:, None] + corner_offsets]  # (m, 8) corners, x-major
-        total = np.zeros(idx.size)
-        for g in (_G0, _G1):
-            tg = t + g * seg
-            f = p0 + tg[:, None] * d - cell  # local coordinates in [0, 1]
-            f = np.clip(f, 0.0, 1.0)
+
+    def segment(cell, p0, d, t, seg):
+        c = flat[((cell + 1) @ strides)[:, None] + corner_offsets]  # (m, 8) corners, x-major
+        total = np.zeros(cell.shape[0])
+        for g in (_G0, _G1):  # two-point Gauss-Legendre: exact for the cubic
+            f = np.clip(p0 + (t + g * seg)[:, None] * d - cell, 0.0, 1.0)  # local coordinates
             fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
             c00 = c[:, 0] * (1 - fz) + c[:, 1] * fz
             c01 = c[:, 2] * (1 - fz) + c[:, 3] * fz
             c10 = c[:, 4] * (1 - fz) + c[:, 5] * fz
             c11 = c[:, 6] * (1 - fz) + c[:, 7] * fz
             total += (c00 * (1 - fy) + c01 * fy) * (1 - fx) + (c10 * (1 - fy) + c11 * fy) * fx
-        acc[idx] += 0.5 * seg * total
-        steps[idx] += 1
-        t = end
-        cell[rows, a] += step[rows, a]
-        ca = cell[rows, a]
-        alive = (end < length) & (ca >= -1) & (ca < n[a])
-        tnext[rows, a] = (cell[rows, a] + (d[rows, a] > 0) - p0[rows, a]) * inv[rows, a]
-        if not alive.all():
-            idx, p0, d, length, cell, inv, step, t, tnext = (
-                x[alive] for x in (idx, p0, d, length, cell, inv, step, t, tnext))
-    return acc, steps
+        return 0.5 * seg * total
+
+    return _np_traverse(p0, d, length, cell, np.array(grid.shape), -1, segment)
 
 
 # --------------------------------------------------------------------------

@@ -36,26 +36,28 @@ def _bundled_site_packages():
     return found
 
 
+def _import_any():
+    for name in ("openvdb", "pyopenvdb"):  # Blender >= 4.4 / older
+        try:
+            return importlib.import_module(name)
+        except ImportError:
+            pass
+    return None
+
+
 def openvdb_module():
     """Return OpenVDB's Python module (``openvdb`` or ``pyopenvdb``), or raise a clear error."""
     global _MODULE
-    if _MODULE is not None:
-        return _MODULE
-    for name in ("openvdb", "pyopenvdb"):
-        try:
-            _MODULE = importlib.import_module(name)
-            return _MODULE
-        except ImportError:
-            pass
-    for path in _bundled_site_packages():
+    if _MODULE is None:
+        _MODULE = _import_any()
+    for path in ([] if _MODULE is not None else _bundled_site_packages()):
         if path not in sys.path:
             sys.path.append(path)
-        for name in ("openvdb", "pyopenvdb"):
-            try:
-                _MODULE = importlib.import_module(name)
-                return _MODULE
-            except ImportError:
-                pass
+        _MODULE = _import_any()
+        if _MODULE is not None:
+            break
+    if _MODULE is not None:
+        return _MODULE
     raise VolumeError(
         "OpenVDB's Python module is not available; install the bpy module (pip install bpy==5.0.1) "
         "or run inside Blender, which bundles it.")
