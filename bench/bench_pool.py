@@ -12,6 +12,8 @@ Measured in ONE process run, configurations interleaved repeat by repeat, median
    hook), so their ``render_s`` is the pure parallel phase.
 2. static vs dynamic with the volume in a corner of a wider frame (shorter lens and
    shift), so that the static split leaves one worker almost idle.
+   ``dda_pool_reusedN``: a :class:`RenderPool` of N workers started once and reused
+   (no start-up in ``wall_s``), the way an interactive caller would use it.
 3. chunk sizes (dynamic, 2 workers, corner camera).
 4. Q-Net closed form through the pool (a random-weight H=32 proxy on the plume's box:
    a timing stand-in, not a fit), 1 vs 2 workers.
@@ -68,8 +70,8 @@ def random_proxy(volume, hidden=32, seed=0):
     return Proxy(volume.index_to_world, volume.shape, [net], meta={"note": "random weights, timing only"})
 
 
-def run(label, rows, **kw):
-    r = pool.render(**kw)
+def run(label, rows, fn=pool.render, **kw):
+    r = fn(**kw)
     row = {"config": label, "wall_s": r.timings["wall_s"], "setup_s": r.timings["setup_s"],
            "worker_cpu_s": r.timings["worker_cpu_s"],
            "render_s": r.timings["render_s"], "workers": r.workers, "schedule": r.schedule, "chunk": r.chunk,
@@ -143,6 +145,10 @@ def main(argv=None):
 
     base = dict(methods="dda", volume=volume, interpolation="trilinear")
     qcam = camera.with_resolution(max(1, W // 2), max(1, H // 2))
+    # Persistent pools: start-up paid once (warmed by one render each), then reused.
+    pools = {nw: pool.RenderPool(workers=nw) for nw in (1, 2)}
+    for rp in pools.values():
+        rp.render(camera, "dda", volume=volume, resolution=(64, 48), chunk=64)  # every worker warm
     for rep in range(args.repeats):
         print(f"repeat {rep + 1}/{args.repeats}", flush=True)
         t = time.perf_counter()
@@ -157,6 +163,9 @@ def main(argv=None):
         for nw in (1, 2):
             r = run(f"dda_workers{nw}", rows, camera=camera, workers=nw, **base)
             check(f"dda_workers{nw}", r.images["dda"], ref)
+        for nw in (1, 2):
+            r = run(f"dda_pool_reused{nw}", rows, fn=pools[nw].render, camera=camera, **base)
+            check(f"dda_pool_reused{nw}", r.images["dda"], ref)
         for nw in (1, 2):  # workers wait until all are up: render_s is the pure parallel phase
             r = run(f"dda_workers{nw}_sync", rows, camera=camera, workers=nw, _test_hook={"sync_start": True},
                     **base)
@@ -171,6 +180,8 @@ def main(argv=None):
             r = run(f"qnet_workers{nw}", rows, camera=qcam, methods="qnet", proxy=proxy, workers=nw)
             check(f"qnet_workers{nw}", r.images["qnet"], qref)
 
+    for rp in pools.values():
+        rp.close()
     summary = summarise(rows)
 
     def ratio(a, b, key):
@@ -178,6 +189,7 @@ def main(argv=None):
 
     figures = {
         "speedup_2_workers_wall": ratio("dda_workers1", "dda_workers2", "wall_s_median"),
+        "speedup_2_workers_pool_reused_wall": ratio("dda_pool_reused1", "dda_pool_reused2", "wall_s_median"),
         "speedup_2_workers_render_sync_start": ratio("dda_workers1_sync", "dda_workers2_sync",
                                                      "render_s_median"),
         "speedup_2_workers_wall_sync_start": ratio("dda_workers1_sync", "dda_workers2_sync", "wall_s_median"),

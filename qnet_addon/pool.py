@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 
 from .errors import QNetError
 
-__all__ = ["render", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
+__all__ = ["render", "RenderPool", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
            "METHODS", "QNET_BLOCK", "SHM_PREFIX"]
 
 METHODS = ("dda", "qnet")
@@ -294,15 +294,12 @@ def _python_executable():
     return None
 
 
-def _stop_processes(procs, stop, grace):
-    """Ask workers to stop, wait ``grace`` seconds, then terminate and kill what is left."""
-    if stop is not None:
-        stop.value = 1
+def _stop_processes(procs, grace):
+    """Join ``procs`` for up to ``grace`` seconds, then terminate and kill what is left."""
     deadline = time.monotonic() + grace
     for p in procs:
-        if p.pid is None:
-            continue
-        p.join(max(0.0, deadline - time.monotonic()))
+        if p.pid is not None:
+            p.join(max(0.0, deadline - time.monotonic()))
     for p in procs:
         if p.pid is not None and p.is_alive():
             p.terminate()
@@ -332,6 +329,330 @@ def _error_from_worker(kind, message):
     return cls(message)
 
 
+def _died(code):
+    return WorkerDied(f"A render worker died (exit code {code}); no image was produced — "
+                      "try again, or use fewer workers.")
+
+
+def _cancelled():
+    return RenderCancelled("The render was cancelled; no image was produced.")
+
+
+class _Job:
+    """The checked arguments of one render."""
+
+    def __init__(self, camera, methods, volume, proxy, interpolation, density_multiplier, resolution,
+                 schedule, chunk, cancel, progress, allow_inside, hook):
+        self.methods = _parse_methods(methods)
+        self.camera = _as_camera(camera, resolution)
+        self.width, self.height = self.camera.image_size()
+        self.n_pix = self.width * self.height
+        from .dda import INTERPOLATIONS
+
+        if interpolation not in INTERPOLATIONS:
+            raise QNetError(f"Unknown interpolation {interpolation!r}; use 'nearest' or 'trilinear'.")
+        self.interpolation = interpolation
+        if isinstance(density_multiplier, bool) or not isinstance(density_multiplier, numbers.Real) or \
+                not math.isfinite(float(density_multiplier)):
+            raise QNetError(f"The density multiplier is {density_multiplier!r}; give a finite number.")
+        self.density_multiplier = float(density_multiplier)
+        if schedule not in SCHEDULES:
+            raise QNetError(f"Unknown schedule {schedule!r}; use 'dynamic' or 'static'.")
+        self.schedule = schedule
+        self.chunk = _whole("chunk size", chunk)
+        self.n_chunks = -(-self.n_pix // self.chunk)
+        self.volume = volume
+        if "dda" in self.methods:
+            if volume is None:
+                raise QNetError("The DDA render needs a volume; pass volume= (or render only 'qnet').")
+            from .render import check_renderable
+
+            check_renderable(volume, allow_inside, self.camera)
+        self.proxy_bytes = None
+        if "qnet" in self.methods:
+            from .proxy import Proxy
+
+            if not isinstance(proxy, Proxy):
+                raise QNetError("The Q-Net render needs a fitted proxy; pass proxy= (a Proxy), or render "
+                                "only 'dda'.")
+            self.proxy_bytes = proxy.to_bytes()
+        self.is_cancelled = _cancel_test(cancel)
+        self.progress = progress
+        self.hook = dict(hook or {})
+
+
+def _check_workers(workers, start_method):
+    workers = _whole("worker count", (os.cpu_count() or 1) if workers is None else workers)
+    start_method = "spawn" if start_method is None else start_method
+    if start_method not in START_METHODS:
+        raise QNetError(f"Unknown start method {start_method!r}; use 'spawn' or 'fork'.")
+    import multiprocessing
+
+    try:
+        ctx = multiprocessing.get_context(start_method)
+    except ValueError:
+        raise QNetError(f"The {start_method!r} start method is not available on this system; use 'spawn'.") \
+            from None
+    return workers, start_method, ctx
+
+
+class RenderPool:
+    """Render worker processes kept for several renders, so that start-up is paid once.
+
+    ::
+
+        with RenderPool(workers=2) as rp:            # spawn by default
+            a = rp.render(camera, "dda", volume=vol)
+            b = rp.render(camera2, "both", volume=vol, proxy=prx)
+
+    :meth:`render` takes the arguments of the module-level :func:`render` (except
+    ``workers``/``start_method``, fixed per pool) and starts the workers the first
+    time.  A cancelled render, or an error a worker reports, leaves the pool ready
+    for the next render; a dead worker, or workers that do not stop within a few
+    seconds, close the pool and the next render starts fresh workers.
+    :meth:`close` (or leaving the ``with`` block) stops and joins every worker.
+    One render at a time (not thread-safe); use it from one thread.
+    """
+
+    def __init__(self, workers=None, start_method=None):
+        self.workers, self.start_method, self._ctx = _check_workers(workers, start_method)
+        self._procs = []
+        self._conns = []
+        self._shared = None
+        self._job_id = 0
+
+    # -------------------------------------------------------------- lifetime
+    @property
+    def running(self) -> bool:
+        """True while worker processes are up."""
+        return bool(self._procs)
+
+    def pids(self):
+        """Process ids of the workers (empty when not running)."""
+        return [p.pid for p in self._procs]
+
+    def start(self):
+        """Start the workers now (otherwise the first :meth:`render` does)."""
+        if self._procs:
+            if all(p.is_alive() for p in self._procs):
+                return
+            self.close()
+        ctx = self._ctx
+        counter = ctx.Value("q", 0)
+        stop = ctx.RawValue("b", 0)
+        done = ctx.RawArray("q", self.workers)
+        go = ctx.RawValue("b", 0)
+        target = _worker_target() if self.start_method == "spawn" else _worker_main
+        try:
+            with _start_guard(self.start_method):
+                for i in range(self.workers):
+                    mine, theirs = ctx.Pipe(duplex=True)
+                    p = ctx.Process(target=target, args=(theirs, counter, stop, done, i, go, os.getpid()),
+                                    name=f"qnet-render-{i}", daemon=True)
+                    self._procs.append(p)
+                    self._conns.append(mine)
+                    try:
+                        p.start()
+                    finally:
+                        theirs.close()
+        except BaseException:
+            self.close()
+            raise
+        self._shared = (counter, stop, done, go)
+
+    def close(self):
+        """Stop and join every worker (terminating any that do not exit promptly)."""
+        procs, conns = self._procs, self._conns
+        self._procs, self._conns, self._shared = [], [], None
+        if not procs:
+            return
+        for c in conns:
+            with contextlib.suppress(Exception):
+                c.send(("exit",))
+        try:
+            _stop_processes(procs, _STOP_GRACE_S)
+        finally:
+            for c in conns:
+                with contextlib.suppress(Exception):
+                    c.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self.close()
+
+    # ---------------------------------------------------------------- render
+    def render(self, camera, methods, volume=None, proxy=None, interpolation="trilinear",
+               density_multiplier=1.0, resolution=None, schedule="dynamic", chunk=4096, cancel=None,
+               progress=None, allow_inside=False, _test_hook=None) -> RenderResult:
+        """One render on this pool's workers; see the module-level :func:`render`."""
+        t_call = time.perf_counter()
+        job = _Job(camera, methods, volume, proxy, interpolation, density_multiplier, resolution, schedule,
+                   chunk, cancel, progress, allow_inside, _test_hook)
+        if job.is_cancelled():
+            raise _cancelled()
+        self.start()
+        t_started = time.perf_counter()
+        return self._run(job, t_call, t_started)
+
+    def _run(self, job, t_call, t_started):
+        import multiprocessing.connection
+
+        import numpy as np
+
+        counter, stop, done, go = self._shared
+        nw = min(self.workers, job.n_chunks)
+        procs, conns = self._procs[:nw], self._conns[:nw]
+        with counter.get_lock():
+            counter.value = 0
+        stop.value = 0
+        go.value = 0
+        for i in range(self.workers):
+            done[i] = 0
+        self._job_id += 1
+        job_id = self._job_id
+        methods, n_pix = job.methods, job.n_pix
+        segs = _Segments()
+        results, errors, ready_at = {}, [], {}
+        replied = set()
+        dead = []
+        finished = False
+        img_view = None
+
+        def handle(i, msg):
+            if len(msg) < 2 or msg[1] != job_id:
+                return
+            kind = msg[0]
+            if kind == "ready":
+                ready_at[i] = time.perf_counter()
+                if len(ready_at) == nw:
+                    go.value = 1
+            elif kind == "done":  # the worker's share is written (or it stopped early)
+                results[i] = msg[2]
+                replied.add(i)
+            elif kind == "error":
+                replied.add(i)
+                errors.append(_error_from_worker(msg[2], msg[3]))
+
+        def poll(timeout):
+            """Read what the job's workers sent; record the ones that died without replying."""
+            waitables = {conns[i]: i for i in range(nw) if i not in replied}
+            waitables.update({procs[i].sentinel: i for i in range(nw) if i not in replied})
+            if not waitables:
+                return
+            for obj in multiprocessing.connection.wait(list(waitables), timeout=timeout):
+                i = waitables[obj]
+                if i in replied:
+                    continue
+                try:
+                    while conns[i].poll():
+                        handle(i, conns[i].recv())
+                except (EOFError, OSError):
+                    pass
+                if i not in replied and not procs[i].is_alive():
+                    procs[i].join(1.0)
+                    replied.add(i)
+                    dead.append(procs[i].exitcode)
+
+        try:
+            img_shm = segs.create("img", len(methods) * n_pix * 8)
+            cfg = {
+                "job": job_id, "camera": job.camera.to_dict(), "n_pix": n_pix, "methods": methods,
+                "interpolation": job.interpolation, "density_multiplier": job.density_multiplier,
+                "schedule": job.schedule, "chunk": job.chunk, "workers": nw, "img": img_shm.name,
+                "proxy": job.proxy_bytes, "hook": job.hook,
+            }
+            if "dda" in methods:
+                dens = np.asarray(job.volume.density)
+                if dens.dtype not in (np.float32, np.float64):
+                    dens = dens.astype(np.float32)
+                vol_shm = segs.create("vol", dens.nbytes)
+                view = np.ndarray(dens.shape, dtype=dens.dtype, buffer=vol_shm.buf)
+                view[...] = dens
+                del view
+                cfg["volume"] = {"name": vol_shm.name, "shape": tuple(int(s) for s in dens.shape),
+                                 "dtype": dens.dtype.str,
+                                 "index_to_world": np.asarray(job.volume.index_to_world, np.float64).tolist()}
+            for i in range(nw):
+                try:
+                    conns[i].send(("job", cfg))
+                except (OSError, ValueError):
+                    replied.add(i)
+                    dead.append(procs[i].exitcode if not procs[i].is_alive() else None)
+            last_progress = -1.0
+            while len(replied) < nw:
+                if dead:
+                    raise _died(dead[0])
+                if errors:
+                    raise errors[0]
+                poll(_POLL_S)
+                if job.is_cancelled():
+                    raise _cancelled()
+                now = time.perf_counter()
+                if job.progress is not None and now - last_progress >= _PROGRESS_EVERY_S:
+                    last_progress = now
+                    job.progress(int(sum(done[:nw])), n_pix)
+            if dead:
+                raise _died(dead[0])
+            if errors:
+                raise errors[0]
+            if job.progress is not None:
+                job.progress(n_pix, n_pix)
+            img_view = np.ndarray((len(methods), n_pix), dtype=np.float64, buffer=img_shm.buf)
+            images = {m: np.array(img_view[k]).reshape(job.height, job.width) for k, m in enumerate(methods)}
+            img_view = None
+            finished = True
+            t_done = time.perf_counter()
+        finally:
+            img_view = None
+            if not finished:
+                # Stop the others at their next chunk and wait for their replies, so that the
+                # pool can be reused; workers that died or do not answer in time close it.
+                stop.value = 1
+                deadline = time.monotonic() + _STOP_GRACE_S
+                while len(replied) < nw and time.monotonic() < deadline:
+                    poll(0.05)
+                if dead or len(replied) < nw:
+                    self.close()
+            segs.free()
+
+        ws = [results[i] for i in range(nw)]
+        t_ready = max(ready_at.values()) if len(ready_at) == nw else t_started
+        t_first = min(ready_at.values()) if ready_at else t_started
+        timings = {
+            "wall_s": t_done - t_call,
+            "setup_s": t_ready - t_call,
+            "start_s": t_started - t_call,
+            "first_ready_s": t_first - t_call,
+            "render_s": t_done - t_ready,
+            "teardown_s": 0.0,
+            "method_s": {m: float(sum(w["method_s"][m] for w in ws)) for m in methods},
+            "rays_s": float(sum(w["rays_s"] for w in ws)),
+            "worker_busy_s": [w["busy_s"] for w in ws],
+            "worker_cpu_s": [w["cpu_s"] for w in ws],
+            "worker_startup_s": [w["startup_s"] for w in ws],
+        }
+        stats = {
+            "rays": n_pix,
+            "rays_hit": int(sum(w["rays_hit"] for w in ws)) if "dda" in methods else None,
+            "voxel_steps": int(sum(w["voxel_steps"] for w in ws)) if "dda" in methods else None,
+            "chunks": int(sum(w["chunks"] for w in ws)),
+            "chunks_per_worker": [w["chunks"] for w in ws],
+            "pixels_per_worker": [w["pixels"] for w in ws],
+        }
+        return RenderResult(images=images, timings=timings, stats=stats, width=job.width, height=job.height,
+                            methods=methods, workers=nw, schedule=job.schedule, chunk=job.chunk,
+                            start_method=self.start_method,
+                            meta={"interpolation": job.interpolation,
+                                  "density_multiplier": job.density_multiplier, "qnet_block": QNET_BLOCK,
+                                  "pool_pids": self.pids()})
+
+
 # --------------------------------------------------------------------------
 # The public entry point (parent)
 # --------------------------------------------------------------------------
@@ -354,6 +675,7 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
         called by the parent about every 0.1 s and once at the end.
     allow_inside : as :func:`render.render_dda` (the camera may sit inside the volume).
 
+    The workers live for this call only (see :class:`RenderPool` to keep them).
     The DDA image equals ``render_dda(volume, camera, ...)`` bit for bit; the Q-Net
     image equals :func:`qnet_reference`.  Q-Net ignores the camera clip range (the
     closed form integrates t >= 0), as ``Proxy.optical_depth`` does.
@@ -361,186 +683,22 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
     :class:`WorkerDied` when a worker process dies, :class:`RenderCancelled`.
     """
     t_call = time.perf_counter()
-    methods = _parse_methods(methods)
-    camera = _as_camera(camera, resolution)
-    width, height = camera.image_size()
-    n_pix = width * height
-    from .dda import INTERPOLATIONS
-
-    if interpolation not in INTERPOLATIONS:
-        raise QNetError(f"Unknown interpolation {interpolation!r}; use 'nearest' or 'trilinear'.")
-    if isinstance(density_multiplier, bool) or not isinstance(density_multiplier, numbers.Real) or \
-            not math.isfinite(float(density_multiplier)):
-        raise QNetError(f"The density multiplier is {density_multiplier!r}; give a finite number.")
-    density_multiplier = float(density_multiplier)
-    if schedule not in SCHEDULES:
-        raise QNetError(f"Unknown schedule {schedule!r}; use 'dynamic' or 'static'.")
-    chunk = _whole("chunk size", chunk)
-    workers = _whole("worker count", (os.cpu_count() or 1) if workers is None else workers)
-    start_method = "spawn" if start_method is None else start_method
-    if start_method not in START_METHODS:
-        raise QNetError(f"Unknown start method {start_method!r}; use 'spawn' or 'fork'.")
-    import multiprocessing
-    import multiprocessing.connection
-
+    workers, start_method, _ = _check_workers(workers, start_method)
+    job = _Job(camera, methods, volume, proxy, interpolation, density_multiplier, resolution, schedule,
+               chunk, cancel, progress, allow_inside, _test_hook)
+    if job.is_cancelled():
+        raise _cancelled()
+    rp = RenderPool(min(workers, job.n_chunks), start_method)
     try:
-        ctx = multiprocessing.get_context(start_method)
-    except ValueError:
-        raise QNetError(f"The {start_method!r} start method is not available on this system; use 'spawn'.") from None
-    if "dda" in methods:
-        if volume is None:
-            raise QNetError("The DDA render needs a volume; pass volume= (or render only 'qnet').")
-        from .render import check_renderable
-
-        check_renderable(volume, allow_inside, camera)
-    proxy_bytes = None
-    if "qnet" in methods:
-        from .proxy import Proxy
-
-        if not isinstance(proxy, Proxy):
-            raise QNetError("The Q-Net render needs a fitted proxy; pass proxy= (a Proxy), or render only 'dda'.")
-        proxy_bytes = proxy.to_bytes()
-    is_cancelled = _cancel_test(cancel)
-    if is_cancelled():
-        raise RenderCancelled("The render was cancelled; no image was produced.")
-
-    import numpy as np
-
-    n_chunks = -(-n_pix // chunk)
-    nw = min(workers, n_chunks)
-    segs = _Segments()
-    procs, readers = [], []
-    stop = None
-    img_view = None
-    try:
-        img_shm = segs.create("img", len(methods) * n_pix * 8)
-        cfg = {
-            "camera": camera.to_dict(), "width": width, "height": height, "n_pix": n_pix,
-            "methods": methods, "interpolation": interpolation, "density_multiplier": density_multiplier,
-            "schedule": schedule, "chunk": chunk, "workers": nw, "img": img_shm.name,
-            "proxy": proxy_bytes, "parent_pid": os.getpid(), "hook": dict(_test_hook or {}),
-        }
-        if "dda" in methods:
-            dens = np.asarray(volume.density)
-            if dens.dtype not in (np.float32, np.float64):
-                dens = dens.astype(np.float32)
-            vol_shm = segs.create("vol", dens.nbytes)
-            view = np.ndarray(dens.shape, dtype=dens.dtype, buffer=vol_shm.buf)
-            view[...] = dens
-            del view
-            cfg["volume"] = {"name": vol_shm.name, "shape": tuple(int(s) for s in dens.shape),
-                             "dtype": dens.dtype.str,
-                             "index_to_world": np.asarray(volume.index_to_world, dtype=np.float64).tolist()}
-        counter = ctx.Value("q", 0)
-        stop = ctx.RawValue("b", 0)
-        done = ctx.RawArray("q", nw)
-        go = ctx.RawValue("b", 0)  # set once every worker is ready (used by the sync_start hook)
-        target = _worker_target() if start_method == "spawn" else _worker_main
-        with _start_guard(start_method):
-            for i in range(nw):
-                r, w = ctx.Pipe(duplex=False)
-                p = ctx.Process(target=target, args=(cfg, w, counter, stop, done, i, go),
-                                name=f"qnet-render-{i}", daemon=True)
-                procs.append(p)
-                readers.append(r)
-                try:
-                    p.start()
-                finally:
-                    w.close()
-        t_started = time.perf_counter()
-
-        results, ready_at = {}, {}
-        pending = set(range(nw))
-        open_readers = set(range(nw))
-        last_progress = -1.0
-
-        def handle(i, msg):
-            kind = msg[0]
-            if kind == "ready":
-                ready_at[i] = time.perf_counter()
-                if len(ready_at) == nw:
-                    go.value = 1
-            elif kind == "done":  # the worker's pixels are all written; it exits by itself
-                results[i] = msg[1]
-                pending.discard(i)
-            elif kind == "error":
-                raise _error_from_worker(msg[1], msg[2])
-
-        def drain(i):
-            r = readers[i]
-            while i in open_readers:
-                try:
-                    if not r.poll():
-                        return
-                    handle(i, r.recv())
-                except (EOFError, OSError):
-                    open_readers.discard(i)
-
-        while pending:
-            waitables = {readers[i]: ("r", i) for i in pending if i in open_readers}
-            waitables.update({procs[i].sentinel: ("p", i) for i in pending})
-            for obj in multiprocessing.connection.wait(list(waitables), timeout=_POLL_S):
-                what, i = waitables[obj]
-                if what == "r":
-                    drain(i)
-            for obj in multiprocessing.connection.wait([procs[i].sentinel for i in pending], timeout=0):
-                i = next(j for j in pending if procs[j].sentinel == obj)
-                drain(i)  # a last message may still be in the pipe
-                if i in pending:
-                    procs[i].join(1.0)
-                    raise WorkerDied(f"A render worker died (exit code {procs[i].exitcode}); no image was "
-                                     "produced — try again, or use fewer workers.")
-            if is_cancelled():
-                raise RenderCancelled("The render was cancelled; no image was produced.")
-            now = time.perf_counter()
-            if progress is not None and now - last_progress >= _PROGRESS_EVERY_S:
-                last_progress = now
-                progress(int(sum(done)), n_pix)
-        if progress is not None:
-            progress(n_pix, n_pix)
-
-        img_view = np.ndarray((len(methods), n_pix), dtype=np.float64, buffer=img_shm.buf)
-        images = {m: np.array(img_view[k]).reshape(height, width) for k, m in enumerate(methods)}
-        img_view = None
-        t_done = time.perf_counter()
+        rp.start()
+        result = rp._run(job, t_call, time.perf_counter())
     finally:
-        img_view = None
-        _stop_processes(procs, stop, _STOP_GRACE_S)
-        for r in readers:
-            with contextlib.suppress(Exception):
-                r.close()
-        segs.free()
+        t_close = time.perf_counter()
+        rp.close()
     t_end = time.perf_counter()
-
-    ws = [results[i] for i in range(nw)]
-    t_ready = max(ready_at.values()) if len(ready_at) == nw else t_started
-    t_first = min(ready_at.values()) if ready_at else t_started
-    timings = {
-        "wall_s": t_end - t_call,
-        "setup_s": t_ready - t_call,
-        "start_s": t_started - t_call,
-        "first_ready_s": t_first - t_call,
-        "render_s": t_done - t_ready,
-        "teardown_s": t_end - t_done,
-        "method_s": {m: float(sum(w["method_s"][m] for w in ws)) for m in methods},
-        "rays_s": float(sum(w["rays_s"] for w in ws)),
-        "worker_busy_s": [w["busy_s"] for w in ws],
-        "worker_cpu_s": [w["cpu_s"] for w in ws],
-        "worker_startup_s": [w["startup_s"] for w in ws],
-    }
-    stats = {
-        "rays": n_pix,
-        "rays_hit": int(sum(w["rays_hit"] for w in ws)) if "dda" in methods else None,
-        "voxel_steps": int(sum(w["voxel_steps"] for w in ws)) if "dda" in methods else None,
-        "chunks": int(sum(w["chunks"] for w in ws)),
-        "chunks_per_worker": [w["chunks"] for w in ws],
-        "pixels_per_worker": [w["pixels"] for w in ws],
-    }
-    return RenderResult(images=images, timings=timings, stats=stats, width=width, height=height,
-                        methods=methods, workers=nw, schedule=schedule, chunk=chunk,
-                        start_method=start_method,
-                        meta={"interpolation": interpolation, "density_multiplier": density_multiplier,
-                              "qnet_block": QNET_BLOCK})
+    result.timings["teardown_s"] = t_end - t_close
+    result.timings["wall_s"] = t_end - t_call
+    return result
 
 
 def qnet_reference(proxy, camera, density_multiplier=1.0, resolution=None):
@@ -564,34 +722,40 @@ def qnet_reference(proxy, camera, density_multiplier=1.0, resolution=None):
 # Worker side
 # --------------------------------------------------------------------------
 
-def _worker_main(cfg, conn, counter, stop, done, wid, go=None):
-    """Process target: render chunks until none are left or ``stop`` is set.
+def _worker_main(conn, counter, stop, done, wid, go, parent):
+    """Process target: run the jobs the parent sends until told to exit (or orphaned).
 
-    Sends ``("ready", t)``, then ``("done", stats)`` or ``("error", class, sentence)``
-    on ``conn``; never lets a traceback escape."""
+    Per job it sends ``("ready", job, t)`` once attached, then ``("done", job, stats)``
+    or ``("error", job, class, sentence)``; never lets a traceback escape."""
     try:
-        stats = _worker_run(cfg, conn, counter, stop, done, wid, go)
-        conn.send(("done", stats))
-    except KeyboardInterrupt:
+        while True:
+            if not conn.poll(0.25):
+                if os.getppid() != parent:
+                    break
+                continue
+            msg = conn.recv()
+            if msg[0] != "job":
+                break
+            cfg = msg[1]
+            try:
+                conn.send(("done", cfg["job"], _run_job(cfg, conn, counter, stop, done, wid, go, parent)))
+            except QNetError as exc:
+                conn.send(("error", cfg["job"], type(exc).__name__, str(exc)))
+            except MemoryError:
+                conn.send(("error", cfg["job"], "QNetError", "A render worker ran out of memory; use fewer "
+                           "workers, a smaller chunk or a lower resolution."))
+            except Exception as exc:  # noqa: BLE001 - reported as one sentence
+                text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                conn.send(("error", cfg["job"], "QNetError",
+                           f"A render worker failed ({type(exc).__name__}{': ' + text if text else ''}); "
+                           "no image was produced — please report this as a bug."))
+    except (KeyboardInterrupt, EOFError, OSError):
         pass
-    except QNetError as exc:
-        with contextlib.suppress(Exception):
-            conn.send(("error", type(exc).__name__, str(exc)))
-    except MemoryError:
-        with contextlib.suppress(Exception):
-            conn.send(("error", "QNetError", "A render worker ran out of memory; use fewer workers, "
-                                             "a smaller chunk or a lower resolution."))
-    except BaseException as exc:  # noqa: BLE001 - reported as one sentence
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        with contextlib.suppress(Exception):
-            conn.send(("error", "QNetError",
-                       f"A render worker failed ({type(exc).__name__}{': ' + text if text else ''}); "
-                       "no image was produced — please report this as a bug."))
     finally:
         with contextlib.suppress(Exception):
             conn.close()
-        # Everything is reported: leave now rather than through a full interpreter shutdown
-        # (hundreds of ms with numpy and numba loaded, which the parent would wait for).
+        # Leave without a full interpreter shutdown (hundreds of ms with numpy and numba
+        # loaded, which the parent would wait for); everything has been reported.
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 stream.flush()
@@ -609,7 +773,7 @@ def _hook_sleep(hook, wid, stop, key):
         time.sleep(0.02)
 
 
-def _worker_run(cfg, conn, counter, stop, done, wid, go):
+def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
     t0 = time.perf_counter()
     from multiprocessing import shared_memory
 
@@ -618,15 +782,15 @@ def _worker_run(cfg, conn, counter, stop, done, wid, go):
     from .camera import CameraSpec
 
     hook = cfg.get("hook") or {}
+    job = cfg["job"]
     methods = cfg["methods"]
     n_pix = cfg["n_pix"]
     chunk = cfg["chunk"]
     dm = cfg["density_multiplier"]
     interp = cfg["interpolation"]
-    parent = cfg["parent_pid"]
     camera = CameraSpec.from_dict(cfg["camera"])
     segs = []
-    img = vol = prx = None
+    img = vol = prx = dens = None
     try:
         shm = shared_memory.SharedMemory(name=cfg["img"])
         segs.append(shm)
@@ -654,20 +818,19 @@ def _worker_run(cfg, conn, counter, stop, done, wid, go):
             raise QNetError(str(hook["error"]))
         if hook.get("crash"):
             raise RuntimeError(str(hook["crash"]))
-        conn.send(("ready", time.perf_counter()))
+        conn.send(("ready", job, time.perf_counter()))
         startup = time.perf_counter() - t0
         if hook.get("touch"):  # test hook: announce this worker's pid once it is ready
             with open(os.path.join(hook["touch"], f"ready-{wid}"), "w") as fh:
                 fh.write(str(os.getpid()))
         _hook_sleep(hook, wid, stop, "sleep_before")
-        if hook.get("sync_start") and go is not None:  # benchmark hook: all workers start together
+        if hook.get("sync_start"):  # benchmark hook: all workers start together
             while not go.value and not stop.value and os.getppid() == parent:
                 time.sleep(0.001)
 
         if cfg["schedule"] == "static":
             nw = cfg["workers"]
-            lo, hi = wid * n_pix // nw, (wid + 1) * n_pix // nw
-            ranges = _static_ranges(lo, hi, chunk)
+            ranges = _static_ranges(wid * n_pix // nw, (wid + 1) * n_pix // nw, chunk)
         else:
             ranges = _dynamic_ranges(counter, n_pix, chunk)
 
@@ -690,8 +853,7 @@ def _worker_run(cfg, conn, counter, stop, done, wid, go):
                 qe = min(n_pix, -(-e // QNET_BLOCK) * QNET_BLOCK)
                 r0, r1 = (qs, qe) if "dda" not in methods else (min(r0, qs), max(r1, qe))
             o, d, tn, tf = camera.rays_for_pixels(r0, r1)
-            t1 = time.perf_counter()
-            rays_s += t1 - tc
+            rays_s += time.perf_counter() - tc
             for k, m in enumerate(methods):
                 tm = time.perf_counter()
                 if m == "dda":
@@ -718,8 +880,7 @@ def _worker_run(cfg, conn, counter, stop, done, wid, go):
                 "cpu_s": time.process_time() - cpu0,
                 "rays_hit": hits, "voxel_steps": steps_total, "chunks": chunks, "pixels": pixels}
     finally:
-        img = vol = prx = None
-        dens = None  # noqa: F841
+        img = vol = prx = dens = None  # noqa: F841 - drop the views before closing the segments
         for shm in segs:
             with contextlib.suppress(Exception):
                 shm.close()

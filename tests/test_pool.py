@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 import multiprocessing
@@ -374,3 +373,39 @@ def test_bad_inputs_are_one_sentence_errors(volume, camera, proxy):
         with pytest.raises(QNetError) as err:
             pool.render(camera, **kw)
         assert "\n" not in str(err.value) and str(err.value).endswith(".")
+
+
+# ---------------------------------------------------------------- persistent pool
+
+def test_render_pool_reuses_its_workers_through_cancel_errors_and_death(volume, camera, proxy, tmp_path):
+    ref = render_dda(volume, camera, "trilinear")[0]
+    qref = pool.qnet_reference(proxy, camera)
+    with pool.RenderPool(workers=2, start_method="fork") as rp:
+        assert not rp.running
+        a = rp.render(camera, "dda", volume=volume, chunk=64)
+        pids = rp.pids()
+        assert rp.running and len(pids) == 2 and a.meta["pool_pids"] == pids
+        assert np.array_equal(a.images["dda"], ref)
+        b = rp.render(camera, "both", volume=volume, proxy=proxy, chunk=100, schedule="static")
+        assert np.array_equal(b.images["dda"], ref) and np.array_equal(b.images["qnet"], qref)
+        c = rp.render(camera, "dda", volume=volume, resolution=(1, 1))  # one worker used, one idle
+        assert c.workers == 1 and np.array_equal(c.images["dda"], render_dda(volume, camera, "trilinear",
+                                                                              resolution=(1, 1))[0])
+        with pytest.raises(pool.RenderCancelled):
+            rp.render(camera, "dda", volume=volume, chunk=64, cancel=lambda: True)
+        ev = threading.Event()
+        with pytest.raises(pool.RenderCancelled):
+            rp.render(camera, "dda", volume=volume, chunk=64, cancel=ev, progress=lambda d, t: ev.set(),
+                      _test_hook={"sleep_before": 60.0})
+        with pytest.raises(QNetError, match="broken"):
+            rp.render(camera, "dda", volume=volume, chunk=64, _test_hook={"error": "The grid is broken; fix it."})
+        assert rp.pids() == pids  # cancel and a reported error keep the workers
+        assert np.array_equal(rp.render(camera, "dda", volume=volume, chunk=64).images["dda"], ref)
+        sent = []
+        with pytest.raises(pool.WorkerDied):
+            rp.render(camera, "dda", volume=volume, chunk=64, progress=_kill_when_ready(tmp_path, 0, sent),
+                      _test_hook={"sleep_before": 60.0, "touch": str(tmp_path)})
+        assert not rp.running  # a death closes the pool ...
+        d = rp.render(camera, "dda", volume=volume, chunk=64)  # ... and the next render starts afresh
+        assert np.array_equal(d.images["dda"], ref) and set(rp.pids()).isdisjoint(pids)
+    assert not rp.running
