@@ -7,6 +7,7 @@ Sub-commands::
     render         INPUT -o tau.exr|tau.npy  (camera from the .blend or --camera-json)
                    --method dda|qnet|both [--model model.npz]
     fit            INPUT -o model.npz [--neurons N|auto] [--bricks B|auto] [--seconds S]
+    bench          [--quick|--tiny] [--out report/]   (the speed-against-error report)
 
 Errors are reported as one sentence on stderr with exit status 2; nothing is
 written unless the command succeeds.
@@ -224,6 +225,7 @@ def build_parser():
     p = argparse.ArgumentParser(prog="python -m qnet_addon", description="Q-Net Optical Depth core: exact and neural optical depth through smoke.")
     p.add_argument("--version", action="version", version=f"qnet_addon {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("bench", help="regenerate the speed-against-error report (python -m qnet_addon bench --help)")
 
     def common(sp):
         sp.add_argument("input", help=".blend (smoke domain), .vdb or volume .npz")
@@ -277,6 +279,11 @@ def build_parser():
 
 
 def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"]:
+        # The speed-against-error report has its own options (see qnet_addon/report.py).
+        from .report import main as report_main
+        return report_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
