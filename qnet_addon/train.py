@@ -47,9 +47,13 @@ DEFAULT_NEURONS_BRICK = 24
 DEFAULT_MAX_SAMPLES = {"single": 32768, "bricked": 131072}
 DILATION = 2
 PROGRESS_INTERVAL = 0.1
+SMALL_WORK = 1_000_000      # samples x neurons below which CPU fits use one thread
+STALL_WINDOW = 25
+STALL_REL = 1e-4
 # Auto-search ladders (see _auto_fit).
 AUTO_NEURONS = (4, 8, 16, 32, 64, 128, 256, 512)
 AUTO_BRICKS = ((1, 1, 1), (2, 2, 2), (3, 3, 3), (4, 4, 4), (6, 6, 6))
+AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
 
 
 class FitCancelled(QNetError):
@@ -64,12 +68,20 @@ class _OutOfTime(Exception):
     """Internal: the time budget ran out inside an optimiser step."""
 
 
-def _import_torch():
+_WARM = []
+
+
+def _import_torch(warm=True):
     try:
         import torch
     except ImportError:
         raise FitError("Fitting needs PyTorch; install it with `pip install torch==2.13.0` "
                        "(into Blender's Python or the worker environment) and try again.") from None
+    if warm and not _WARM:
+        # The first torch.optim optimiser of a process imports torch._dynamo
+        # (and sympy): seconds of one-time work that must not eat a fit's budget.
+        torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+        _WARM.append(True)
     return torch
 
 
@@ -395,6 +407,8 @@ class _Trainer:
               "lbfgs": self._lbfgs_full, "adam": self._adam}[method]
         self.target = target_rmse
         self._last_check = -1e9
+        self._losses = []
+        self.stalled = False
         self.reached = False
         self.clock.stage = "training"
         self.clock.iteration = 0
@@ -409,6 +423,15 @@ class _Trainer:
             return True
         if self.max_iter is not None and self.iterations >= self.max_iter:
             return True
+        # Converged / stalled: under STALL_REL relative gain over the last
+        # STALL_WINDOW reports (a deterministic test: it looks at losses only).
+        hist = self._losses
+        hist.append(float(loss_total))
+        if len(hist) > STALL_WINDOW:
+            old = hist[-1 - STALL_WINDOW]
+            if hist[-1] >= old * (1.0 - STALL_REL):
+                self.stalled = True
+                return True
         if self.target is not None:
             est = math.sqrt(max(float(loss_total), 0.0)) * self.prob.y_scale
             now = self.clock.elapsed()
@@ -655,14 +678,25 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
     # Reserve time for the final full-grid evaluation (~1e8 unit evaluations a second).
     reserve = min(0.25 * seconds, 0.05 + prob.n_total * neurons / 1e8)
     clock.deadline = min(outer, time.perf_counter() + seconds - reserve)
+    # Tiny problems run single-threaded on CPU: their ops are too small to
+    # split, and OpenMP threads on a busy machine cost more than they give
+    # (measured: 60 LM steps of a 16^3, 32-neuron fit, 0.3 s vs 10+ s).
+    threads = torch.get_num_threads()
+    work = len(prob.bricks) * max(len(b["y"]) for b in prob.bricks) * neurons
+    small = dev.type == "cpu" and work < SMALL_WORK and threads > 1
+    if small:
+        torch.set_num_threads(1)
     try:
         tr = _Trainer(torch, prob, neurons, dt, dev, seed, clock)
         tr.run(method, target_rmse, max_iter)
+        clock.deadline = outer
+        clock.stage = "evaluating"
+        clock.tick(force=True)
+        sse, mx = tr.full_error()
     finally:
         clock.deadline = outer
-    clock.stage = "evaluating"
-    clock.tick(force=True)
-    sse, mx = tr.full_error()
+        if small:
+            torch.set_num_threads(threads)
     mse = sse / prob.n_total
     rmse = math.sqrt(mse)
     W1, b1, w2, b2 = tr.params_numpy()
@@ -741,12 +775,20 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     meets the target, skipping every candidate whose render cost
     (neurons x mean non-empty bricks crossed by an axis-aligned ray) is not
     below the best found so far; ties go to fewer stored floats.  Each
-    candidate fit stops as soon as it meets the target and gets at most a
-    quarter of the remaining budget.  The cheapest candidate that met the
+    candidate fit stops as soon as it meets the target, stalls, or reaches
+    AUTO_MAX_ITER iterations (so the search does not depend on the machine's
+    speed while the budget lasts), and gets at most half the remaining budget.  The cheapest candidate that met the
     target wins; if none did, the one with the lowest RMSE is returned and
     ``meta['target_met']`` is False.
     """
-    torch = _import_torch()
+    # One-time imports are not counted in ``seconds``; only the L-BFGS/Adam
+    # paths use torch.optim (whose first optimiser imports torch._dynamo).
+    auto = isinstance(neurons, str) or isinstance(bricks, str)
+    may_optim = (method in ("vp-lbfgs", "lbfgs", "adam") or auto
+                 or (method is None and isinstance(neurons, (int, np.integer)) and neurons > LM_MAX_NEURONS)
+                 or (method is None and neurons is None and bricks in (None, 1, (1, 1, 1))
+                     and DEFAULT_NEURONS_SINGLE > LM_MAX_NEURONS))
+    torch = _import_torch(warm=may_optim)
     clock = _Clock(seconds, progress, cancel)
     clock.tick(force=True)
     dt = _resolve_dtype(torch, dtype)
@@ -814,8 +856,9 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
             if left <= 0.05:
                 break
             clock.stage = f"auto bricks={prob.grid} neurons={H}"
-            params, info = _fit_one(torch, volume, prob, H, left / 4 if left > 8 else left,
-                                    target_rmse, dev, seed, dt, clock, method)
+            m = _pick_method(method, H)
+            params, info = _fit_one(torch, volume, prob, H, left / 2, target_rmse, dev, seed, dt, clock, m,
+                                    max_iter=AUTO_MAX_ITER[m])
             tried.append(dict(bricks=list(prob.grid), neurons=H, render_cost=cost, floats=floats,
                               rmse=info["rmse"], met=bool(info["rmse"] <= target_rmse),
                               seconds=info["train_seconds"]))

@@ -263,19 +263,19 @@ def test_same_seed_gives_identical_parameters():
 
 # ---------------------------------------------------------------- auto mode
 def test_auto_mode_meets_target_and_uses_fewer_neurons_for_easier_volume():
+    # one wide blob (met with 16 neurons when measured) vs two narrow ones (>= 64)
     easy = _volume(_blob(12, centre=(5.5, 5.5, 5.5), sigma=2.5, amp=1.0, cut=1e-2))
-    d = np.zeros((12, 12, 12), np.float32)
-    d[2:10, 3:9, 2:11] = 1.0
-    d[5:8, 5:7, 4:8] = 0.3
-    hard = _volume(d)
+    hard = _volume(_blob(12, centre=(3.0, 3.5, 3.0), sigma=1.3, amp=1.0, cut=1e-2)
+                   + _blob(12, centre=(8.5, 8.0, 8.5), sigma=1.3, amp=1.0, cut=1e-2))
     target = 0.03
-    pe = fit(easy, neurons="auto", seconds=20, target_rmse=target, seed=0)
-    ph = fit(hard, neurons="auto", seconds=20, target_rmse=target, seed=0)
+    pe = fit(easy, neurons="auto", seconds=30, target_rmse=target, seed=0)
+    ph = fit(hard, neurons="auto", seconds=30, target_rmse=target, seed=0)
     assert pe.meta["target_met"] is True
     assert _rmse(pe, easy) <= target
     assert pe.meta["neurons"] < ph.meta["neurons"]
     tried = pe.meta["auto_search"]["tried"]
     assert tried[-1]["met"] and not any(t["met"] for t in tried[:-1])
+    assert [t["neurons"] for t in tried] == list(train.AUTO_NEURONS[:len(tried)])
 
 
 def test_target_rmse_stops_early():
