@@ -18,6 +18,13 @@ Measured in ONE process run, configurations interleaved repeat by repeat, median
 4. Q-Net closed form through the pool (a random-weight H=32 proxy on the plume's box:
    a timing stand-in, not a fit), 1 vs 2 workers.
 
+``cpu_bound_speedup_estimate_*`` divides the CPU seconds of the 1-worker run by the
+largest per-worker CPU seconds of the 2-worker run: the speedup two free cores would
+give.  On a machine shared with other jobs ``cpu/busy`` (CPU time over wall time
+inside the workers) falls below 1 and the wall-clock speedups shrink accordingly;
+``machine_parallelism_numba_threads`` (in-process numba, 1 thread vs all) shows how
+much parallelism the machine offered during the run.
+
 Every image is also checked bit for bit against the single-process result.
 Timings on a shared machine are noisy; compare figures from the same run only.
 """
@@ -187,6 +194,12 @@ def main(argv=None):
     def ratio(a, b, key):
         return summary[a][key] / summary[b][key]
 
+    def cpu_estimate(one, two):
+        """Speedup if every worker had a core of its own: 1-worker CPU s / slowest 2-worker CPU s."""
+        a = med([sum(r["worker_cpu_s"]) for r in rows[one]])
+        b = med([max(r["worker_cpu_s"]) for r in rows[two]])
+        return a / b if b > 0 else None
+
     figures = {
         "speedup_2_workers_wall": ratio("dda_workers1", "dda_workers2", "wall_s_median"),
         "speedup_2_workers_pool_reused_wall": ratio("dda_pool_reused1", "dda_pool_reused2", "wall_s_median"),
@@ -197,6 +210,8 @@ def main(argv=None):
         "corner_static_over_dynamic_render": ratio("corner_static", "corner_dynamic", "render_s_median"),
         "qnet_speedup_2_workers_wall": ratio("qnet_workers1", "qnet_workers2", "wall_s_median"),
         "qnet_speedup_2_workers_render": ratio("qnet_workers1", "qnet_workers2", "render_s_median"),
+        "cpu_bound_speedup_estimate_dda": cpu_estimate("dda_pool_reused1", "dda_pool_reused2"),
+        "cpu_bound_speedup_estimate_qnet": cpu_estimate("qnet_workers1", "qnet_workers2"),
         "inprocess_render_dda_s_median": med(inproc),
         "inprocess_render_dda_1thread_s_median": med(inproc1) if inproc1 else None,
         "machine_parallelism_numba_threads": med(inproc1) / med(inproc) if inproc1 else None,

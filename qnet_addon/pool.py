@@ -33,6 +33,11 @@ never import bpy: the process target is this module imported as top-level
 ``__main__`` is hidden so that multiprocessing does not re-run a user script
 in the workers.
 
+:func:`render` starts its workers for one call; a :class:`RenderPool` keeps
+them for many renders (process start-up, imports and numba kernel loading then
+happen once), survives cancelled renders and errors that workers report, and
+starts afresh after a worker death.
+
 Everything is cleaned up in ``finally``: workers are stopped, joined and if
 need be terminated (never left running), and the shared memory segments
 (named ``qnet_...``) are unlinked, on success, error, cancel and worker death.
