@@ -19,6 +19,9 @@ CLASSES = (
 
 
 def register():
+    # Blender 4.4+ hides its bundled Python modules (openvdb, which reads the smoke caches) until asked.
+    if hasattr(bpy.utils, "expose_bundled_modules"):
+        bpy.utils.expose_bundled_modules()
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     state.register_properties()

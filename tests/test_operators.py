@@ -435,3 +435,64 @@ def test_turntable_writes_outputs_restores_camera_and_keeps_views_on_cancel(ext,
     assert "Boom in view two." in msg
     assert [list(r) for r in cam.matrix_world] == before
     no_leaks()
+
+
+class _Layout:
+    """Stands in for bpy's UILayout: records labels and checks every prop() names a real property."""
+
+    def __init__(self, log):
+        self.__dict__["log"] = log
+
+    def __setattr__(self, name, value):
+        pass
+
+    def __getattr__(self, name):
+        def call(*args, **kw):
+            if name == "prop":
+                data, prop = args[0], args[1]
+                assert hasattr(data, prop), f"layout.prop of a missing property {prop!r}"
+            if name == "operator":
+                assert args[0].startswith("qnet.")
+            if name == "operator":
+                self.log.append((name, args[0]))
+            else:
+                self.log.append((name, kw.get("text", args[0] if args and isinstance(args[0], str) else "")))
+            return self
+        return call
+
+
+def _draw_all(bpy):
+    panel = sys.modules[f"{PKG}.ui.panel"]
+    log = []
+    for cls in panel.CLASSES:
+        fake = type("P", (), {"layout": _Layout(log)})()
+        cls.draw(fake, bpy.context)
+    return [t for kind, t in log if kind == "label"], log
+
+
+def test_panels_draw_in_every_state(ext, tmp_path):
+    bpy = ext
+    labels, _ = _draw_all(bpy)                             # empty file: says why nothing can run
+    assert any("No smoke domain" in t for t in labels)
+    dom = with_model(bpy, tmp_path)
+    assert bpy.ops.qnet.read_source() == {'FINISHED'}
+    assert bpy.ops.qnet.render(method='BOTH') == {'FINISHED'}
+    labels, log = _draw_all(bpy)
+    text = "\n".join(labels)
+    for want in ("Active voxels", "Tight bounds", "Memory", "Fit error: density RMSE", "floats vs",
+                 "Q-Net:", "DDA:", "MRE (slack 0.1)", "Transmittance error", "legend"):
+        assert want in text, want
+    assert ("operator", "qnet.fit") in [(k, t) for k, t in log]
+    # While a job runs the main panel shows its progress and a cancel button.
+    jobs = ext_mod("jobs")
+    job = jobs.BackgroundJob("fit", lambda p, c: (p({"stage": "training", "elapsed": 1.0, "eta": 3.0,
+                                                     "iteration": 7, "rmse": 0.01}), c.wait(30))).start()
+    time.sleep(0.2)
+    job.poll()
+    labels, log = _draw_all(bpy)
+    assert any("A fit is running" in t for t in labels)
+    assert any(k == "progress" for k, _ in log) and ("operator", "qnet.cancel") in log
+    assert not bpy.ops.qnet.render.poll()
+    assert bpy.ops.qnet.cancel() == {'FINISHED'}
+    assert job.wait(10) == jobs.CANCELLED
+    assert dom.qnet.data
