@@ -86,7 +86,8 @@ def main(argv=None):
     ap.add_argument("--cloud", default=os.path.join(os.path.dirname(HERE), "samples", "cloud", "cloud.blend"))
     ap.add_argument("--out", default=None)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2,
+                    help="torch intra-op threads (on the shared 2-core box 1 measured faster than 2)")
     ap.add_argument("--compare-seconds", type=float, default=30.0)
     ap.add_argument("--single-neurons", type=int, default=256)
     ap.add_argument("--bricks", type=int, nargs=3, default=(4, 4, 4))
@@ -95,6 +96,8 @@ def main(argv=None):
     ap.add_argument("--done-neurons", type=int, default=512)
     ap.add_argument("--skip-compare", action="store_true")
     ap.add_argument("--skip-done", action="store_true")
+    ap.add_argument("--skip-cancel", action="store_true")
+    ap.add_argument("--cancel-after", type=float, default=5.0)
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
     a = ap.parse_args(argv)
 
@@ -119,6 +122,27 @@ def main(argv=None):
             for r in best:
                 run(f"dtype-{mode}", vol, results, a.out, method=r["method"], dtype="float64",
                     seconds=a.compare_seconds, seed=a.seed, **nk)
+    if not a.skip_cancel:
+        import threading
+        from qnet_addon.train import FitCancelled
+        print("\n== cancel latency (single net, done-neurons, default method) ==")
+        ev = threading.Event()
+        stamp = {}
+
+        def set_later():
+            time.sleep(a.cancel_after)
+            stamp["set"] = time.perf_counter()
+            ev.set()
+
+        threading.Thread(target=set_later, daemon=True).start()
+        try:
+            fit(vol, neurons=a.done_neurons, seconds=60, seed=a.seed, cancel=ev)
+            lat = None
+        except FitCancelled:
+            lat = time.perf_counter() - stamp["set"]
+        results["cancel_latency_s"] = lat
+        print(f"cancel set after {a.cancel_after:.1f} s; FitCancelled raised {lat:.3f} s later" if lat is not None
+              else "fit finished before the cancel")
     if not a.skip_done:
         print(f"\n== done means, {a.fit_seconds:.0f} s budget each (default method/dtype) ==")
         cloud = None

@@ -675,8 +675,9 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
     clock.tick(force=True)
     t0 = clock.elapsed()
     outer = clock.deadline
-    # Reserve time for the final full-grid evaluation (~1e8 unit evaluations a second).
-    reserve = min(0.25 * seconds, 0.05 + prob.n_total * neurons / 1e8)
+    # Reserve time for the final float64 full-grid evaluation (measured ~4e7
+    # voxel x neuron evaluations a second on one busy core).
+    reserve = min(0.25 * seconds, 0.05 + prob.n_total * neurons / 3e7)
     clock.deadline = min(outer, time.perf_counter() + seconds - reserve)
     # Tiny problems run single-threaded on CPU: their ops are too small to
     # split, and OpenMP threads on a busy machine cost more than they give
