@@ -20,7 +20,7 @@ class QNET_OT_read_source(Operator):
     bl_idname = "qnet.read_source"
     bl_label = "Read Smoke Cache"
     bl_description = "Read the smoke domain's cached frame and show its resolution, bounds, active voxels and memory"
-    bl_options = {'REGISTER'}
+    bl_options = {'REGISTER', 'UNDO'}
 
     @classmethod
     def poll(cls, context):

@@ -91,7 +91,7 @@ class QNET_OT_turntable(JobOperatorMixin, Operator):
     bl_label = "Run Turntable"
     bl_description = ("Orbit the camera round the smoke, render Q-Net and DDA at every step and write images, "
                       "a CSV and plots of error and time against angle")
-    bl_options = {'REGISTER'}
+    bl_options = {'REGISTER', 'UNDO'}
     job_kind = "turntable"
 
     axis: EnumProperty(

@@ -123,9 +123,7 @@ def check_model_matches(proxy, vol, domain_name, frame):
 
 # -------------------------------------------------------------------- fit
 def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
-    """Read the frame and fit a proxy; returns model text + summary + source info."""
-    from ..qnet_addon.train import fit
-
+    """Read the frame and fit a proxy in a worker process; returns model text + summary + source info."""
     progress({"stage": "reading", "fraction": 0.0})
     vol = load_volume(spec_dict, frame)
     info = source_info(vol)
@@ -138,33 +136,123 @@ def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
     frac = kwargs.pop("target_fraction", None)
     if frac:
         kwargs["target_rmse"] = float(frac) * max(info["max_density"], 1e-30)
-    threads = _leave_a_core()
-    try:
-        proxy = fit(vol, progress=progress, cancel=cancel, **kwargs)
-    finally:
-        _restore_threads(threads)
+    proxy = fit_in_process(vol, kwargs, progress, cancel)
     return {"model": model_to_text(proxy), "summary": model_summary(proxy), "source": info}
 
 
-def _leave_a_core():
-    """Train on all cores but one, so Blender's UI thread keeps a core."""
-    try:
-        import torch
-    except ImportError:
-        return None
-    old = torch.get_num_threads()
-    want = max(1, (os.cpu_count() or 2) - 1)
-    if want < old:
-        torch.set_num_threads(want)
-    return old
+#: Extra folders for the fit worker's sys.path (besides this process's own sys.path).
+WORKER_PATHS = []
+_CANCEL_GRACE_S = 10.0
 
 
-def _restore_threads(old):
-    if old is None:
-        return
-    import torch
-    if torch.get_num_threads() != old:
-        torch.set_num_threads(old)
+class FitWorkerDied(QNetError):
+    """The fit worker process ended without a result (killed, crashed, out of memory)."""
+
+
+def python_executable():
+    """The Python interpreter to run workers with (``sys.executable`` unless it is Blender itself)."""
+    import sys
+
+    exe = sys.executable or ""
+    if "blender" not in os.path.basename(exe).lower() and exe:
+        return exe
+    ver = f"{sys.version_info[0]}.{sys.version_info[1]}"
+    for cand in (os.path.join(sys.prefix, "bin", f"python{ver}"), os.path.join(sys.prefix, "bin", "python3"),
+                 os.path.join(sys.prefix, "bin", "python.exe"), os.path.join(sys.prefix, "python.exe")):
+        if os.path.isfile(cand):
+            return cand
+    raise QNetError("Cannot find Blender's Python interpreter to run the fit in; reinstall Blender.")
+
+
+def fit_in_process(vol, kwargs, progress, cancel):
+    """``qnet_addon.train.fit(vol, **kwargs)`` in a child process (``fit_worker.py``).
+
+    The child is always ended: on success, error, cancel (``cancel`` line,
+    then kill after a grace period) and when this thread is interrupted."""
+    import queue
+    import subprocess
+    import sys
+    import tempfile
+
+    from ..qnet_addon.proxy import load_proxy
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fit_worker.py")
+    env = dict(os.environ)
+    # Whatever this process can import (PyTorch in Blender's or the extension's site-packages), the worker can.
+    env["QNET_EXTRA_PATH"] = os.pathsep.join(p for p in WORKER_PATHS + list(sys.path) if p and os.path.isdir(p))
+    env["QNET_TORCH_THREADS"] = str(max(1, (os.cpu_count() or 2) - 1))   # leave Blender's UI a core
+    env.pop("PYTHONSTARTUP", None)
+    with tempfile.TemporaryDirectory(prefix="qnet_fit_") as job_dir:
+        np.savez(os.path.join(job_dir, "volume.npz"), density=vol.density, index_to_world=vol.index_to_world)
+        with open(os.path.join(job_dir, "meta.json"), "w") as f:
+            json.dump(vol.meta, f, default=str)
+        with open(os.path.join(job_dir, "kwargs.json"), "w") as f:
+            json.dump(kwargs, f)
+        err_path = os.path.join(job_dir, "stderr.txt")
+        with open(err_path, "w") as err:
+            proc = subprocess.Popen([python_executable(), script, root, job_dir], stdin=subprocess.PIPE,
+                                    stdout=subprocess.PIPE, stderr=err, env=env, text=True, bufsize=1)
+        lines = queue.Queue()
+
+        def read():
+            for line in proc.stdout:
+                lines.put(line)
+            lines.put(None)
+        reader = threading.Thread(target=read, name="qnet-fit-reader", daemon=True)
+        reader.start()
+        result, cancel_sent = None, None
+        try:
+            while True:
+                if cancel.is_set() and cancel_sent is None:
+                    cancel_sent = time.perf_counter()
+                    try:
+                        proc.stdin.write("cancel\n")
+                        proc.stdin.flush()
+                    except OSError:
+                        pass
+                if cancel_sent is not None and time.perf_counter() - cancel_sent > _CANCEL_GRACE_S:
+                    proc.kill()
+                try:
+                    line = lines.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                if line is None:
+                    break
+                try:
+                    msg = json.loads(line)
+                except ValueError:
+                    continue
+                if "progress" in msg:
+                    progress(msg["progress"])
+                elif "done" in msg:
+                    result = load_proxy(msg["done"])
+                elif "error" in msg:
+                    result = msg
+            code = proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            for stream in (proc.stdin, proc.stdout):
+                try:
+                    stream.close()
+                except OSError:
+                    pass
+            reader.join(timeout=5)
+        if isinstance(result, dict):
+            if cancel.is_set() or result.get("cancelled") or result.get("type") == "FitCancelled":
+                raise JobCancelled("cancelled")
+            raise QNetError(result["error"])
+        if result is None:
+            if cancel.is_set():
+                raise JobCancelled("cancelled")
+            with open(err_path, errors="replace") as f:
+                tail = [ln for ln in f.read().strip().splitlines() if ln.strip()][-1:]
+            why = f" ({tail[0].strip()[:200]})" if tail else ""
+            raise FitWorkerDied(f"The fit worker process ended unexpectedly (exit code {code}){why}; "
+                                "fit again, with a smaller model or time budget if memory ran out.")
+        return result
 
 
 # ----------------------------------------------------------------- render

@@ -496,3 +496,144 @@ def test_panels_draw_in_every_state(ext, tmp_path):
     assert bpy.ops.qnet.cancel() == {'FINISHED'}
     assert job.wait(10) == jobs.CANCELLED
     assert dom.qnet.data
+
+
+class _WM:
+    """The window-manager calls the modal flow makes, recorded."""
+
+    def __init__(self):
+        self.calls, self.windows = [], []
+
+    def __getattr__(self, name):
+        def call(*args, **kw):
+            self.calls.append((name, args))
+            return ("timer", len(self.calls)) if name == "event_timer_add" else None
+        return call
+
+
+class _Context:
+    """bpy.context with a fake window manager, window and workspace (the bpy module has no event loop)."""
+
+    def __init__(self, bpy):
+        self._bpy, self.window_manager, self.window = bpy, _WM(), object()
+        self.workspace = type("WS", (), {"status": [], "status_text_set": lambda s, t: s.status.append(t)})()
+
+    def __getattr__(self, name):
+        return getattr(self._bpy.context, name)
+
+
+class _Event:
+    def __init__(self, type_, value='NOTHING'):
+        self.type, self.value = type_, value
+
+
+def _modal_operator(cls_name, bpy, **props):
+    """An instance of the operator's Python logic outside Blender's operator machinery."""
+    op_jobs, common = ext_mod("op_jobs"), ext_mod("common")
+    real = getattr(op_jobs, cls_name)
+    reports = []
+    attrs = {k: v for k, v in vars(real).items() if callable(v) and not k.startswith("__")}
+    attrs.update(props, report=lambda self, kind, msg: reports.append((set(kind), msg)), job_kind=real.job_kind)
+    Fake = type("Fake" + cls_name, (common.JobOperatorMixin,), attrs)
+    return Fake(), reports
+
+
+def _drive(op, ctx, escape_after=None, timeout=60):
+    t0 = time.perf_counter()
+    ticks = 0
+    while time.perf_counter() - t0 < timeout:
+        if escape_after is not None and ticks == escape_after:
+            assert op.modal(ctx, _Event('ESC', 'PRESS')) == {'RUNNING_MODAL'}
+        r = op.modal(ctx, _Event('TIMER'))
+        ticks += 1
+        if r != {'PASS_THROUGH'}:
+            return r
+        assert op.modal(ctx, _Event('MOUSEMOVE')) == {'PASS_THROUGH'}
+        time.sleep(0.05)
+    raise AssertionError("the modal operator did not finish")
+
+
+def test_modal_flow_progress_finish_and_escape(ext, tmp_path, monkeypatch):
+    """invoke -> timer ticks -> finish, and Esc -> cancelled with the previous model intact."""
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    monkeypatch.setattr(ext_mod("common"), "is_batch", lambda context: False)
+    before = dom.qnet.data
+    # Esc during a long fit: cancelled, warning, model untouched, timer removed, progress ended.
+    op, reports = _modal_operator("QNET_OT_fit", bpy, seconds=60.0)
+    ctx = _Context(bpy)
+    assert op.invoke(ctx, _Event('LEFTMOUSE')) == {'RUNNING_MODAL'}
+    names = [c[0] for c in ctx.window_manager.calls]
+    assert names[:3] == ["event_timer_add", "modal_handler_add", "progress_begin"]
+    assert _drive(op, ctx, escape_after=20) == {'CANCELLED'}
+    assert reports and reports[-1][0] == {'WARNING'} and "cancelled" in reports[-1][1]
+    names = [c[0] for c in ctx.window_manager.calls]
+    assert "progress_update" in names and names[-2:] == ["event_timer_remove", "progress_end"]
+    assert any(t and "Q-Net fit of 'Domain'" in t for t in ctx.workspace.status) and ctx.workspace.status[-1] is None
+    assert dom.qnet.data == before
+    # A render to completion: images written on the main thread by finish().
+    op, reports = _modal_operator("QNET_OT_render", bpy, method='DDA', filepath="", width=W, height=H)
+    ctx = _Context(bpy)
+    assert op.invoke(ctx, _Event('LEFTMOUSE')) == {'RUNNING_MODAL'}
+    assert _drive(op, ctx) == {'FINISHED'}
+    assert reports[-1][0] == {'INFO'} and "Rendered 'Domain' frame 38 at 32x24" in reports[-1][1]
+    np.testing.assert_allclose(pixels(bpy, "OD DDA")[::-1, :, 0], core_dda(bpy), rtol=1e-6)
+    no_leaks()
+
+
+def test_missing_torch_and_offline(ext, tmp_path, monkeypatch):
+    bpy = ext
+    with_model(bpy, tmp_path)
+    state = ext_mod("state")
+    monkeypatch.setitem(state._TORCH, "ok", False)
+    assert not bpy.ops.qnet.fit.poll()
+    assert "Fitting needs PyTorch" in run_error(bpy.ops.qnet.fit)
+    assert not bpy.app.online_access                      # the bpy module runs offline
+    assert "Online access is off" in run_error(bpy.ops.qnet.install_torch)
+    labels, log = _draw_all(bpy)
+    assert any("Fitting needs PyTorch" in t for t in labels) and ("operator", "qnet.install_torch") in log
+    assert any("Online access is off" in t for t in labels)
+
+
+def _children_running(needle):
+    me = str(os.getpid())
+    found = []
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        try:
+            with open(stat) as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            pid = int(stat.split("/")[2])
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read()
+        except OSError:
+            continue
+        if fields[1] == me and fields[0] != "Z" and needle.encode() in cmd:
+            found.append(pid)
+    return found
+
+
+def test_killed_fit_worker_is_reported(ext, tmp_path):
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    before = dom.qnet.data
+    killed = []
+
+    def killer():
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not killed:
+            for pid in _children_running("fit_worker.py"):
+                time.sleep(0.5)
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                break
+            time.sleep(0.05)
+
+    t = threading.Thread(target=killer, daemon=True)
+    t.start()
+    msg = run_error(bpy.ops.qnet.fit, seconds=30.0)
+    t.join(5)
+    assert killed
+    assert "The fit worker process ended unexpectedly (exit code -9)" in msg
+    assert bpy.data.objects["Domain"].qnet.data == before
+    assert _children_running("fit_worker.py") == []
+    no_leaks()
