@@ -102,6 +102,8 @@ def summarise(rows):
             "worker_busy_s_last": rs[-1]["worker_busy_s"],
             "worker_cpu_s_last": rs[-1]["worker_cpu_s"],
             "cpu_share_median": med([sum(r["worker_cpu_s"]) / max(1e-9, sum(r["worker_busy_s"])) for r in rs]),
+            "cpu_total_s_median": med([sum(r["worker_cpu_s"]) for r in rs]),
+            "cpu_max_worker_s_median": med([max(r["worker_cpu_s"]) for r in rs]),
             "chunks_per_worker_last": rs[-1]["chunks_per_worker"],
             "pixels_per_worker_last": rs[-1]["pixels_per_worker"],
         }
@@ -212,6 +214,9 @@ def main(argv=None):
         "qnet_speedup_2_workers_render": ratio("qnet_workers1", "qnet_workers2", "render_s_median"),
         "cpu_bound_speedup_estimate_dda": cpu_estimate("dda_pool_reused1", "dda_pool_reused2"),
         "cpu_bound_speedup_estimate_qnet": cpu_estimate("qnet_workers1", "qnet_workers2"),
+        # Load balance without the machine's contention: the slowest worker's CPU seconds.
+        "cpu_bound_static_over_dynamic_estimate": summary["corner_static"]["cpu_max_worker_s_median"]
+        / summary["corner_dynamic"]["cpu_max_worker_s_median"],
         "inprocess_render_dda_s_median": med(inproc),
         "inprocess_render_dda_1thread_s_median": med(inproc1) if inproc1 else None,
         "machine_parallelism_numba_threads": med(inproc1) / med(inproc) if inproc1 else None,
@@ -238,10 +243,11 @@ def main(argv=None):
         fh.write("\n")
 
     print(f"\n{'config':22s} {'workers':>7s} {'chunk':>6s} {'wall s':>8s} {'render s':>9s} {'setup s':>8s} "
-          f"{'cpu/busy':>8s}  chunks/worker")
+          f"{'cpu/busy':>8s} {'cpu sum':>8s} {'cpu max':>8s}  chunks/worker")
     for label, s in summary.items():
         print(f"{label:22s} {s['workers']:7d} {s['chunk']:6d} {s['wall_s_median']:8.3f} "
-              f"{s['render_s_median']:9.3f} {s['setup_s_median']:8.3f} {s['cpu_share_median']:8.2f}  "
+              f"{s['render_s_median']:9.3f} {s['setup_s_median']:8.3f} {s['cpu_share_median']:8.2f} "
+              f"{s['cpu_total_s_median']:8.3f} {s['cpu_max_worker_s_median']:8.3f}  "
               f"{s['chunks_per_worker_last']}")
     print(f"{'in-process render_dda':22s} {'-':>7s} {'-':>6s} {med(inproc):8.3f}  (numba, all threads)")
     if inproc1:
