@@ -7,7 +7,7 @@ disabling the extension leaves nothing behind.
 """
 import bpy
 
-from . import jobs, op_deps, op_files, op_jobs, op_turntable, state, work
+from . import common, jobs, op_deps, op_files, op_jobs, op_turntable, state, work
 
 CLASSES = (
     *state.CLASSES,
@@ -29,6 +29,8 @@ def register():
 
 
 def unregister():
+    op_deps.stop_install_timer()
+    common.end_all_modal()
     jobs.cancel_all()
     work.clear_cache()
     op_deps.remove_site_packages()

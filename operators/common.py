@@ -36,6 +36,22 @@ def no_job_running(cls):
     return True
 
 
+_MODAL = []    # (window_manager, timer, workspace) of running modal job operators
+
+
+def end_all_modal():
+    """Remove the timers and progress of modal job operators still running (``unregister``)."""
+    while _MODAL:
+        wm, timer, workspace = _MODAL.pop()
+        try:
+            wm.event_timer_remove(timer)
+            wm.progress_end()
+            if workspace is not None:
+                workspace.status_text_set(None)
+        except (ReferenceError, RuntimeError):
+            pass
+
+
 class JobOperatorMixin:
     """Mixin for operators whose work is ``self.task(progress, cancel)``.
 
@@ -96,6 +112,7 @@ class JobOperatorMixin:
         self._job = jobs.BackgroundJob(self.job_kind, task).start()
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
+        _MODAL.append((wm, self._timer, context.workspace))
         wm.modal_handler_add(self)
         wm.progress_begin(0, 1000)
         return {'RUNNING_MODAL'}
@@ -103,6 +120,9 @@ class JobOperatorMixin:
     def _end_modal(self, context):
         wm = context.window_manager
         if self._timer is not None:
+            for entry in list(_MODAL):
+                if entry[1] is self._timer:
+                    _MODAL.remove(entry)
             wm.event_timer_remove(self._timer)
             self._timer = None
         wm.progress_end()
@@ -112,6 +132,8 @@ class JobOperatorMixin:
 
     def modal(self, context, event):
         job = self._job
+        if job is None or self._timer is None:      # the extension was disabled meanwhile
+            return {'CANCELLED'}
         if event.type == 'ESC' and event.value == 'PRESS':
             job.cancel()
             return {'RUNNING_MODAL'}

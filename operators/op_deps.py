@@ -5,12 +5,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import threading
 
 import bpy
 from bpy.types import Operator
 
 from . import jobs, state
-from .common import JobOperatorMixin, no_job_running
+from .common import no_job_running
 
 TORCH_SPEC = "torch==2.13.0"
 TORCH_INDEX = "https://download.pytorch.org/whl/cpu"
@@ -76,12 +77,50 @@ def _pip_task(target):
     return task
 
 
-class QNET_OT_install_torch(JobOperatorMixin, Operator):
+_INSTALL = {}          # "job": the running download, "message": how the last one ended
+
+
+def install_message():
+    return _INSTALL.get("message", "")
+
+
+def _poll_install():
+    """bpy.app.timers callback: watch the download, finish it on the main thread."""
+    job = _INSTALL.get("job")
+    if job is None:
+        return None
+    state_ = job.poll()
+    state.tag_redraw()
+    if state_ == jobs.RUNNING:
+        return 0.5
+    del _INSTALL["job"]
+    _INSTALL["message"] = _finish_install(job.state, job.error)
+    return None
+
+
+def _finish_install(state_, error):
+    from .common import sentence
+    if state_ == jobs.DONE:
+        add_site_packages()
+        if state.torch_available(refresh=True):
+            return "PyTorch is installed; fitting is available."
+        return "PyTorch was downloaded but cannot be imported; restart Blender and try again."
+    if state_ == jobs.CANCELLED:
+        return "The PyTorch installation was cancelled."
+    return sentence(error)
+
+
+def stop_install_timer():
+    if bpy.app.timers.is_registered(_poll_install):
+        bpy.app.timers.unregister(_poll_install)
+    _INSTALL.clear()
+
+
+class QNET_OT_install_torch(Operator):
     bl_idname = "qnet.install_torch"
     bl_label = "Install PyTorch"
     bl_description = "Download PyTorch (needed for fitting) into this extension's user folder"
     bl_options = {'REGISTER'}
-    job_kind = "installation"
 
     @classmethod
     def poll(cls, context):
@@ -106,29 +145,31 @@ class QNET_OT_install_torch(JobOperatorMixin, Operator):
         col.label(text="Into this extension's user folder (removed with it).")
 
     def execute(self, context):
-        # Called on confirming the dialog (or in batch mode): run the download in the background.
-        if not bpy.app.background and context.window is not None:
-            return JobOperatorMixin.invoke(self, context, None)
-        return JobOperatorMixin.execute(self, context)
-
-    def prepare(self, context):
         if not bpy.app.online_access:
             self.report({'ERROR'}, "Online access is off; allow it in Preferences > System > Network and try again.")
-            return None
+            return {'CANCELLED'}
         target = site_packages(create=True)
         if target is None:
             self.report({'ERROR'}, "PyTorch can only be installed into an installed extension; install the "
                                    "extension from its .zip first.")
-            return None
-        return _pip_task(target)
-
-    def finish(self, context, result):
-        add_site_packages()
-        if state.torch_available(refresh=True):
-            self.report({'INFO'}, "PyTorch is installed; fitting is available.")
-            return {'FINISHED'}
-        self.report({'ERROR'}, "PyTorch was downloaded but cannot be imported; restart Blender and try again.")
-        return {'CANCELLED'}
+            return {'CANCELLED'}
+        task = _pip_task(target)
+        if bpy.app.background or context.window is None:
+            try:
+                task(lambda info: None, threading.Event())
+            except Exception as exc:  # noqa: BLE001
+                msg = _finish_install(jobs.FAILED, exc)
+            else:
+                msg = _finish_install(jobs.DONE, None)
+            ok = msg.startswith("PyTorch is installed")
+            self.report({'INFO'} if ok else {'ERROR'}, msg)
+            return {'FINISHED'} if ok else {'CANCELLED'}
+        # In the UI the download runs in the background, watched by a bpy.app.timers callback.
+        _INSTALL["job"] = jobs.BackgroundJob("installation", task).start()
+        _INSTALL.pop("message", None)
+        bpy.app.timers.register(_poll_install, first_interval=0.5)
+        self.report({'INFO'}, "Downloading PyTorch in the background; the Q-Net panel shows progress.")
+        return {'FINISHED'}
 
 
 CLASSES = (QNET_OT_install_torch,)

@@ -140,6 +140,9 @@ class QNET_PT_fit(_Sub):
             if not bpy.app.online_access:
                 box.label(text="Online access is off (Preferences > System > Network).", icon='INTERNET_OFFLINE')
             box.operator("qnet.install_torch", icon='IMPORT')
+        from ..operators import op_deps
+        if op_deps.install_message():
+            layout.label(text=op_deps.install_message(), icon='INFO')
         _why(layout, state.domain_problem(context), _busy())
         layout.operator("qnet.fit", icon='PLAY')
         row = layout.row(align=True)
