@@ -19,8 +19,8 @@ import os
 
 import bpy
 import numpy as np
-from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
-                       StringProperty)
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
+                       PointerProperty, StringProperty)
 from bpy.types import PropertyGroup
 
 from .domain_state import domain_spec_dict, find_fluid_domain_modifier, find_smoke_domains
@@ -127,18 +127,42 @@ class QNET_PG_settings(PropertyGroup):
                                    description="JSON figures of the last turntable run")
 
 
-CLASSES = (QNET_PG_model, QNET_PG_settings)
+#: The error overlay's colour map (the one ``work.error_overlay`` uses) at the legend's stops.
+LEGEND_MAP = "magma"
+LEGEND_STOPS = (0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+def _legend_colours():
+    from ..qnet_addon.metrics import colormap
+    return [tuple(float(c) for c in colormap(np.array([x]), 0.0, 1.0, LEGEND_MAP)[0]) for x in LEGEND_STOPS]
+
+
+def _legend_group():
+    ann = {}
+    for i, c in enumerate(_legend_colours()):
+        ann[f"c{i}"] = FloatVectorProperty(name=f"Legend {i}", subtype='COLOR_GAMMA', size=3, min=0.0, max=1.0,
+                                           default=c, options={'SKIP_SAVE'},
+                                           description="Colour of the error overlay at this relative error")
+    return type("QNET_PG_legend", (PropertyGroup,), {"__annotations__": ann,
+                                                      "__doc__": "Swatches of the error overlay's colour map."})
+
+
+QNET_PG_legend = _legend_group()
+
+CLASSES = (QNET_PG_model, QNET_PG_settings, QNET_PG_legend)
 
 
 def register_properties():
     bpy.types.Scene.qnet = PointerProperty(type=QNET_PG_settings)
     bpy.types.Object.qnet = PointerProperty(type=QNET_PG_model)
+    bpy.types.WindowManager.qnet_legend = PointerProperty(type=QNET_PG_legend)
 
 
 def unregister_properties():
-    for owner in (bpy.types.Object, bpy.types.Scene):
-        if hasattr(owner, "qnet"):
-            del owner.qnet
+    for owner, name in ((bpy.types.WindowManager, "qnet_legend"), (bpy.types.Object, "qnet"),
+                        (bpy.types.Scene, "qnet")):
+        if hasattr(owner, name):
+            delattr(owner, name)
 
 
 # ------------------------------------------------------------------- reading

@@ -302,7 +302,7 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
     return images, timings, {"renderer": "single-process"}
 
 
-def error_overlay(tau, tau_ref, slack=0.1, vmax=0.1, alpha=0.65, colormap="magma"):
+def error_overlay(tau, tau_ref, slack=0.1, vmax=0.1, alpha=0.65, colormap="magma"):  # legend: state.LEGEND_MAP
     """Colour-mapped relative error blended over the reference transmittance: (H, W, 3)."""
     from ..qnet_addon import metrics
 

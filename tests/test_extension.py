@@ -111,6 +111,7 @@ def test_install_use_uninstall_leaves_nothing(blender, built_zip, tmp_path):
                    "install_torch", "read_source"):
             assert hasattr(bpy.ops.qnet, op)
         assert "QNET_PT_main" in _qnet_types(bpy) and hasattr(bpy.types.Scene, "qnet")
+        assert hasattr(bpy.types.WindowManager, "qnet_legend")
 
         # Use it on a copy of the plume sample.
         dst = tmp_path / "plume"
@@ -142,6 +143,7 @@ def test_install_use_uninstall_leaves_nothing(blender, built_zip, tmp_path):
     assert _qnet_types(bpy) == []
     for owner in (bpy.types.Scene, bpy.types.Object):
         assert not hasattr(owner, "qnet")
+    assert not hasattr(bpy.types.WindowManager, "qnet_legend")
     with pytest.raises(KeyError):
         bpy.ops.qnet.fit.get_rna_type()
     assert _handler_counts(bpy) == handlers_before

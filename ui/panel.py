@@ -7,7 +7,6 @@ from bpy.types import Panel
 from ..operators import jobs, state
 from ..operators.domain_state import find_fluid_domain_modifier
 
-LEGEND_STOPS = ("black", "purple", "red-pink", "orange", "pale yellow")
 
 
 def _mb(n):
@@ -105,6 +104,9 @@ class QNET_PT_source(_Sub):
             col.label(text=f"Active voxels {info['active_voxels']} "
                            f"({100 * info['active_voxels'] / max(info['voxels'], 1):.1f} %)")
             col.label(text=f"Memory {_mb(info['bytes'])}, max density {info['max_density']:.4g}")
+            lo, hi = info.get("bounds_world", [[0, 0, 0], [0, 0, 0]])
+            col.label(text="World bounds (" + ", ".join(f"{v:.2f}" for v in lo) + ") to ("
+                           + ", ".join(f"{v:.2f}" for v in hi) + ")")
 
 
 class QNET_PT_fit(_Sub):
@@ -224,10 +226,15 @@ class QNET_PT_results(_Sub):
             col.label(text="Error overlay legend (OD Error)", icon='COLOR')
             vmax = context.scene.qnet.error_max
             col.label(text=f"Colour = |tau_qnet - tau_dda| / (tau_dda + {last.get('slack', 0.1):g})")
-            col.label(text="over the DDA transmittance (grey), magma map:")
-            for i, name in enumerate(LEGEND_STOPS):
-                v = vmax * i / (len(LEGEND_STOPS) - 1)
-                col.label(text=f"  {name}: {'>= ' if i == len(LEGEND_STOPS) - 1 else ''}{v:.3g}")
+            col.label(text=f"over the DDA transmittance (grey), {state.LEGEND_MAP} map:")
+            legend = getattr(context.window_manager, "qnet_legend", None)
+            swatches = box.row(align=True)
+            ticks = box.row(align=True)
+            for i, x in enumerate(state.LEGEND_STOPS):
+                if legend is not None:
+                    swatches.prop(legend, f"c{i}", text="")
+                last_stop = i == len(state.LEGEND_STOPS) - 1
+                ticks.label(text=f"{'>=' if last_stop else ''}{vmax * x:.3g}")
 
 
 class QNET_PT_turntable(_Sub):
