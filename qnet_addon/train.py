@@ -20,14 +20,39 @@ Training (all full-batch, all bricks of a bricked proxy batched together):
 * ``"lbfgs"``    L-BFGS on all parameters;
 * ``"adam"``     Adam on all parameters (the baseline).
 
-``method=None`` picks the measured winner (see ``bench/bench_fit.py``):
-``DEFAULT_METHOD`` for small nets, ``DEFAULT_METHOD_LARGE`` when a net has more
-than ``LM_MAX_NEURONS`` neurons (an LM step costs O(samples x params^2)).
+``method=None`` picks the measured winner (``bench/bench_fit.py`` on the
+sample plume, 46x46x62 tight voxels, same seed, 30 s each, float32, 1 thread):
 
-Samples: every voxel of the brick when it fits the sample budget, otherwise
-all voxels of the dilated non-zero mask ("near": the occupied voxels and their
-edges) plus a random subset of the empty rest ("far"), each stratum weighted by
-population / samples so the weighted loss estimates the full-grid MSE.
+=========  ==========================  ============================
+method     single net, 256 neurons     4x4x4 bricks, 24 neurons
+=========  ==========================  ============================
+vp-lbfgs   RMSE 0.087  (winner)        0.037
+vp-lm      0.105  (4 LM steps)         0.029  (winner)
+lm         0.100                       0.030
+lbfgs      0.111                       0.072
+adam       0.122                       0.077
+=========  ==========================  ============================
+
+so ``DEFAULT_METHOD`` (vp-lm) for nets of at most ``LM_MAX_NEURONS`` neurons
+and ``DEFAULT_METHOD_LARGE`` (vp-lbfgs) above, where an LM step, O(samples x
+params^2), gets too few steps into the budget.  float32 and float64 came out
+even (0.087 vs 0.088 single, 0.029 vs 0.028 bricked); float32 is the default.
+Whatever the training dtype, the normal equations of the output layer are
+formed and solved in float64 and the reported errors are evaluated in float64.
+
+Initialisation: ``edge_fraction`` of the hidden units get a plane through a
+voxel drawn with probability ~ |grad density|, normal along the gradient
+(the edges a hard-edged plume is made of); the others a plane through a random
+occupied voxel with a random unit normal; steepness log-uniform (transition
+from ~1 voxel to the box).  Then the output layer is solved exactly.
+
+Samples: every voxel of the brick when the tight bounds fit the sample budget
+(``DEFAULT_MAX_SAMPLES``), otherwise a stratified draw: up to 7/8 of the
+budget from the dilated non-zero mask ("near": the occupied voxels and their
+edges, ``DILATION`` voxels) and the rest from the empty remainder ("far"),
+each stratum weighted by population / samples so the weighted loss estimates
+the full-grid MSE.  (Residual-weighted resampling was considered but not
+needed: the sampled loss and the full-grid error agree to a few per cent.)
 """
 from __future__ import annotations
 
@@ -408,6 +433,8 @@ class _Trainer:
         self.target = target_rmse
         self._last_check = -1e9
         self._losses = []
+        # Adam is not monotone (its best loss can sit still for a while).
+        self.stall_window = STALL_WINDOW * (20 if method == "adam" else 1)
         self.stalled = False
         self.reached = False
         self.clock.stage = "training"
@@ -427,8 +454,9 @@ class _Trainer:
         # STALL_WINDOW reports (a deterministic test: it looks at losses only).
         hist = self._losses
         hist.append(float(loss_total))
-        if len(hist) > STALL_WINDOW:
-            old = hist[-1 - STALL_WINDOW]
+        window = self.stall_window
+        if len(hist) > window:
+            old = hist[-1 - window]
             if hist[-1] >= old * (1.0 - STALL_REL):
                 self.stalled = True
                 return True
@@ -505,13 +533,11 @@ class _Trainer:
                     ok = torch.isfinite(lossn) & (lossn < loss)
                     mu = torch.where(ok, (mu / 3).clamp_min(1e-12), (mu * 4).clamp_max(1e12))
                     if ok.any():
-                        k = ok.to(self.dtype)
                         self.W1 = torch.where(ok[:, None, None], W1n, self.W1)
                         self.b1 = torch.where(ok[:, None], b1n, self.b1)
                         self.w2 = torch.where(ok[:, None], w2n, self.w2)
                         self.b2 = torch.where(ok, b2n, self.b2)
                         loss = torch.where(ok, lossn, loss)
-                        del k
                         break
                     if self.clock.left() <= 0:
                         break
