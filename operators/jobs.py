@@ -68,10 +68,8 @@ class BackgroundJob:
             kind = "cancelled" if (_is_cancel_error(exc) or self.cancel_event.is_set()) else "error"
             self._queue.put((kind, exc))
         else:
-            if self.cancel_event.is_set():
-                self._queue.put(("cancelled", JobCancelled("cancelled")))
-            else:
-                self._queue.put(("done", result))
+            # A target that returns despite a cancel request returns what it finished (a turntable's views).
+            self._queue.put(("done", result))
 
     # -------------------------------------------------------------- main side
     def start(self):

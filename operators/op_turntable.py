@@ -34,24 +34,47 @@ def turntable_task(spec, frame, cam_dict, model_text, settings, axis, distance, 
     w, h = settings["resolution"]
     base = CameraSpec.from_dict(cam_dict).with_resolution(w, h)
     corners = vol.world_corners()
-    centre = 0.5 * (corners.min(axis=0) + corners.max(axis=0))
+    centre, auto_distance = turntable.fit_distance(corners, base)
     if distance <= 0:
-        import numpy as np
-        distance = float(np.linalg.norm(np.asarray(base.matrix_world)[:3, 3] - centre))
+        distance = float(auto_distance)          # the whole smoke in view from every angle
     if views_out is not None:
         views_out.extend(turntable.orbit_cameras(base, centre, distance, axis, step))
+    render_pool = _render_pool(settings["workers"])
 
     def render_view(camera):
         images, timings, _ = work.render_images(
             camera, ("qnet", "dda"), volume=vol, proxy=proxy, interpolation=settings["interpolation"],
             density_multiplier=settings["density_multiplier"], resolution=None, workers=settings["workers"],
-            schedule=settings["schedule"], chunk=settings["chunk"], cancel=cancel)
+            schedule=settings["schedule"], chunk=settings["chunk"], cancel=cancel, render_pool=render_pool)
         return {"dda": images["dda"], "qnet": images["qnet"], "dda_s": timings["dda"], "qnet_s": timings["qnet"]}
 
     def on_view(done, total, rec):
         progress({"stage": f"view {done} of {total}", "fraction": done / max(total, 1), "view": done - 1})
 
     t0 = time.perf_counter()
+    try:
+        return _run(turntable, base, centre, distance, axis, render_view, out_dir, step, settings, cancel,
+                    on_view, views_out, t0)
+    finally:
+        if render_pool is not None:
+            render_pool.close()
+
+
+def _render_pool(workers):
+    """One set of render workers for all views of a run (None: the core has no pool)."""
+    try:
+        from ..qnet_addon import pool
+    except ImportError:
+        return None
+    if not hasattr(pool, "RenderPool"):
+        return None
+    opts = {k: v for k, v in work.POOL_OPTIONS.items() if k in ("workers", "start_method")}
+    opts.setdefault("workers", workers or None)
+    return pool.RenderPool(**opts)
+
+
+def _run(turntable, base, centre, distance, axis, render_view, out_dir, step, settings, cancel, on_view,
+         views_out, t0):
     try:
         res = turntable.run_turntable(base, centre, distance, axis, render_view, out_dir, step_deg=step,
                                       slack_for_image=settings["slack"], cancel=cancel, progress=on_view)
@@ -101,7 +124,7 @@ class QNET_OT_turntable(JobOperatorMixin, Operator):
                ('Z', "Z", "Orbit about the Z axis"),
                ('ZSIN', "Z Wobble", "Orbit about Z with a sinusoidal elevation")])
     distance: FloatProperty(name="Distance", default=-1.0, options={'SKIP_SAVE'},
-                            description="Camera distance from the smoke's centre (0: the camera's; -1: panel)")
+                            description="Camera distance from the smoke's centre (0: frame the whole smoke; -1: the panel's)")
     step: FloatProperty(name="Step", default=0.0, min=0.0, max=360.0, options={'SKIP_SAVE'},
                         description="Degrees between views (0: the panel's setting, 2.5 by default)")
     directory: StringProperty(name="Output", default="", subtype='DIR_PATH', options={'SKIP_SAVE'},

@@ -115,7 +115,7 @@ class QNET_PG_settings(PropertyGroup):
         items=[('X', "X", "Orbit about the X axis"), ('Y', "Y", "Orbit about the Y axis"),
                ('Z', "Z", "Orbit about the Z axis"), ('ZSIN', "Z Wobble", "Orbit about Z with a sinusoidal elevation")])
     turntable_distance: FloatProperty(name="Distance", default=0.0, min=0.0, unit='LENGTH',
-                                      description="Camera distance from the smoke's centre (0: keep the camera's)")
+                                      description="Camera distance from the smoke's centre (0: far enough to see all of it from every angle)")
     turntable_step: FloatProperty(name="Step", default=2.5, min=0.01, max=360.0,
                                   description="Degrees between views")
     turntable_dir: StringProperty(name="Output", default="//turntable/", subtype='DIR_PATH',

@@ -257,11 +257,13 @@ def fit_in_process(vol, kwargs, progress, cancel):
 
 # ----------------------------------------------------------------- render
 def render_images(camera, methods, volume=None, proxy=None, interpolation="trilinear", density_multiplier=1.0,
-                  resolution=None, workers=None, schedule="dynamic", chunk=4096, cancel=None, progress=None):
+                  resolution=None, workers=None, schedule="dynamic", chunk=4096, cancel=None, progress=None,
+                  render_pool=None):
     """{method: (H, W) tau} (row 0 = top), timings {method: seconds}, stats.
 
     The one place that chooses the renderer: the core's process pool when it
-    is there, else the core's single-process DDA and closed-form Q-Net.
+    is there (``render_pool``: a ``pool.RenderPool`` whose workers are reused),
+    else the core's single-process DDA and closed-form Q-Net.
     """
     try:
         from ..qnet_addon import pool
@@ -271,9 +273,14 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
         def pool_progress(done, total):
             if progress:
                 progress({"stage": "rendering", "fraction": done / max(total, 1), "pixels": done})
-        r = pool.render(camera, list(methods), volume=volume, proxy=proxy, interpolation=interpolation,
-                        density_multiplier=density_multiplier, resolution=resolution, workers=workers or None,
-                        schedule=schedule, chunk=chunk, cancel=cancel, progress=pool_progress, **POOL_OPTIONS)
+        common = dict(volume=volume, proxy=proxy, interpolation=interpolation,
+                      density_multiplier=density_multiplier, resolution=resolution, schedule=schedule, chunk=chunk,
+                      cancel=cancel, progress=pool_progress)
+        if render_pool is not None:          # workers kept across renders (turntable views)
+            opts = {k: v for k, v in POOL_OPTIONS.items() if k not in ("workers", "start_method")}
+            r = render_pool.render(camera, list(methods), **common, **opts)
+        else:
+            r = pool.render(camera, list(methods), workers=workers or None, **common, **POOL_OPTIONS)
         t = dict(r.timings)
         per_method = t.get("method_s") or {}
         timings = {m: float(per_method.get(m, t.get("render_s", 0.0))) for m in methods}

@@ -485,8 +485,12 @@ def test_panels_draw_in_every_state(ext, tmp_path):
     assert ("operator", "qnet.fit") in [(k, t) for k, t in log]
     # While a job runs the main panel shows its progress and a cancel button.
     jobs = ext_mod("jobs")
-    job = jobs.BackgroundJob("fit", lambda p, c: (p({"stage": "training", "elapsed": 1.0, "eta": 3.0,
-                                                     "iteration": 7, "rmse": 0.01}), c.wait(30))).start()
+    def target(p, c):
+        p({"stage": "training", "elapsed": 1.0, "eta": 3.0, "iteration": 7, "rmse": 0.01})
+        if c.wait(30):
+            raise jobs.JobCancelled("cancelled")
+
+    job = jobs.BackgroundJob("fit", target).start()
     time.sleep(0.2)
     job.poll()
     labels, log = _draw_all(bpy)
@@ -527,10 +531,10 @@ class _Event:
         self.type, self.value = type_, value
 
 
-def _modal_operator(cls_name, bpy, **props):
+def _modal_operator(cls_name, bpy, module="op_jobs", **props):
     """An instance of the operator's Python logic outside Blender's operator machinery."""
-    op_jobs, common = ext_mod("op_jobs"), ext_mod("common")
-    real = getattr(op_jobs, cls_name)
+    common = ext_mod("common")
+    real = getattr(ext_mod(module), cls_name)
     reports = []
     attrs = {k: v for k, v in vars(real).items() if callable(v) and not k.startswith("__")}
     attrs.update(props, report=lambda self, kind, msg: reports.append((set(kind), msg)), job_kind=real.job_kind)
@@ -578,6 +582,27 @@ def test_modal_flow_progress_finish_and_escape(ext, tmp_path, monkeypatch):
     assert _drive(op, ctx) == {'FINISHED'}
     assert reports[-1][0] == {'INFO'} and "Rendered 'Domain' frame 38 at 32x24" in reports[-1][1]
     np.testing.assert_allclose(pixels(bpy, "OD DDA")[::-1, :, 0], core_dda(bpy), rtol=1e-6)
+    # A turntable: the camera follows the finished views, Esc keeps them, and the camera is put back exactly.
+    cam = bpy.context.scene.camera
+    pose = (tuple(cam.location), tuple(cam.rotation_euler), tuple(cam.scale))
+    seen = []
+    op, reports = _modal_operator("QNET_OT_turntable", bpy, module="op_turntable", axis='Z', distance=0.0,
+                                  step=45.0, directory=str(tmp_path / "tt_modal"), width=W, height=H)
+    real_describe = op.describe
+    op.describe = lambda job: (real_describe(job), seen.append(tuple(cam.location)))[0]
+    ctx = _Context(bpy)
+    assert op.invoke(ctx, _Event('LEFTMOUSE')) == {'RUNNING_MODAL'}
+    t0 = time.perf_counter()
+    while not os.path.exists(tmp_path / "tt_modal" / "views_Z") or \
+            len(os.listdir(tmp_path / "tt_modal" / "views_Z")) < 6:       # two views written
+        assert op.modal(ctx, _Event('TIMER')) == {'PASS_THROUGH'} and time.perf_counter() - t0 < 60
+        time.sleep(0.05)
+    assert _drive(op, ctx, escape_after=0) == {'FINISHED'}
+    assert reports[-1][0] == {'WARNING'} and "Turntable cancelled after" in reports[-1][1]
+    assert any(loc != pose[0] for loc in seen)                         # it did move along
+    assert (tuple(cam.location), tuple(cam.rotation_euler), tuple(cam.scale)) == pose
+    tt = ext_mod("state").load_json(bpy.context.scene.qnet.last_turntable)
+    assert tt["cancelled"] and 2 <= tt["views"] < 8 and tt["total"] == 8
     no_leaks()
 
 
