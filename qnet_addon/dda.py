@@ -37,6 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import QNetError, VolumeError
+from .linalg import transform_points, transform_vectors
 
 INTERPOLATIONS = ("nearest", "trilinear")
 
@@ -357,7 +358,7 @@ def _lengths(v):
 # --------------------------------------------------------------------------
 
 def march(volume, origins, directions, interpolation="nearest", density_multiplier=1.0,
-          t_min=None, t_max=None, backend=None, return_steps=False):
+          t_min=None, t_max=None, backend=None, return_steps=False, check_finite=True):
     """Exact optical depth along each ray through ``volume``.
 
     Parameters
@@ -374,6 +375,9 @@ def march(volume, origins, directions, interpolation="nearest", density_multipli
     backend : "numba" | "numpy" | None
     return_steps : bool
         Also return the number of cells each ray visited (for benchmarks).
+    check_finite : bool
+        Scan the grid for NaN/inf first (the documented policy).  Callers that
+        march one grid many times (render workers) check once and pass False.
 
     Returns
     -------
@@ -387,7 +391,7 @@ def march(volume, origins, directions, interpolation="nearest", density_multipli
     grid = np.asarray(volume.density)
     if grid.dtype not in (np.float32, np.float64):
         grid = grid.astype(np.float32)
-    if not np.all(np.isfinite(grid)):
+    if check_finite and not np.all(np.isfinite(grid)):
         bad = int(np.count_nonzero(~np.isfinite(grid)))
         raise VolumeError(f"The density grid has {bad} NaN or infinite voxels; re-bake the simulation or clean the grid before rendering.")
     o_w, d_w, shape = _as_rays(origins, directions)
@@ -397,8 +401,8 @@ def march(volume, origins, directions, interpolation="nearest", density_multipli
         return (tau.reshape(shape), steps.reshape(shape)) if return_steps else tau.reshape(shape)
 
     w2i = np.linalg.inv(volume.index_to_world)
-    o = o_w @ w2i[:3, :3].T + w2i[:3, 3]
-    d = d_w @ w2i[:3, :3].T
+    o = transform_points(o_w, w2i)
+    d = transform_vectors(d_w, w2i)
     n = np.array(grid.shape, dtype=np.float64)
     if interpolation == "nearest":
         # Cell c of the piecewise-constant field spans [c - 1/2, c + 1/2).

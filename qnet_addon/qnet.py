@@ -54,6 +54,8 @@ from fractions import Fraction
 
 import numpy as np
 
+from .linalg import matmul3, rowdot, transform_points, transform_vectors
+
 _CHUNK_ELEMENTS = 1 << 15   # rays x hidden units per chunk (256 kB temporaries stay in cache)
 _TINY_DELTA = 1e-3          # below: midpoint series of the mean sigmoid
 _HUGE_DELTA = 700.0         # above: expm1 would overflow; relu + log1p form
@@ -406,12 +408,12 @@ def net_ray_integrals(net, xo, xd, t0, t1):
     for s in range(0, n, step):
         e = min(n, s + step)
         # eq 2.14 with M = u_d (3x1), c = u0: the 1-D net in t, weight W1 u_d, bias b1 + W1 u0
-        nd = ud[s:e] @ nW1T                     # -(W1 u_d)
+        nd = matmul3(ud[s:e], nW1T)             # -(W1 u_d)
         nd *= L[s:e, None]                      # -delta = -(W1 u_d) L
-        na0 = u0[s:e] @ nW1T                    # -(b1 + W1 u0) = -a0
+        na0 = matmul3(u0[s:e], nW1T)            # -(b1 + W1 u0) = -a0
         na0 += nb1
         g = _mean_sigmoid_neg(na0, nd)          # Li_1 sub-domain integral over [0, L], / L
-        out[s:e] = g @ net.w2
+        out[s:e] = rowdot(g, net.w2)
     out += net.b2
     return L * (net.y_shift + net.y_scale * out)
 
@@ -441,8 +443,8 @@ def _rays_to_index(proxy, origins, directions, t_min=None, t_max=None):
     dlen = np.zeros(d.shape[0])
     dlen[ok] = big[ok] * nrm
     m = proxy.world_to_index
-    xo = o @ m[:3, :3].T + m[:3, 3]
-    xd = dn @ m[:3, :3].T
+    xo = transform_points(o, m)
+    xd = transform_vectors(dn, m)
     s_min = np.zeros(d.shape[0])
     s_max = np.full(d.shape[0], np.inf)
     with np.errstate(invalid="ignore", over="ignore"):
