@@ -16,14 +16,11 @@ Schedules
     more chunks.
 
 Results do not depend on the schedule, the chunk size or the number of
-workers, bit for bit: the DDA (:func:`dda.march`) treats every ray on its own
-(its per-ray set-up is row-independent; tested), so its image equals
-:func:`render.render_dda`'s.  The Q-Net closed form is NOT row-independent
-(``proxy.optical_depth`` reduces over hidden units with a BLAS ``gemv`` whose
-rounding depends on a ray's position in the batch), so the pool always
-evaluates it on the same fixed, globally aligned blocks of
-:data:`QNET_BLOCK` pixels (``[k QNET_BLOCK, (k + 1) QNET_BLOCK)``), whatever
-the chunking; :func:`qnet_reference` is the single-process equivalent.
+workers, bit for bit: :func:`dda.march` and ``proxy.optical_depth`` treat
+every ray on its own, with row-independent arithmetic (:mod:`.linalg`; tested
+in tests/test_row_independence.py), so the DDA image equals
+:func:`render.render_dda`'s and the Q-Net image equals
+:func:`qnet_reference`'s.
 
 Processes start with ``spawn`` by default everywhere (Blender is
 multithreaded, so ``fork`` is unsafe there); ``fork`` works too.  Workers
@@ -59,11 +56,9 @@ from dataclasses import dataclass, field
 from .errors import QNetError
 
 __all__ = ["render", "RenderPool", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
-           "METHODS", "QNET_BLOCK", "SHM_PREFIX"]
+           "METHODS", "SHM_PREFIX"]
 
 METHODS = ("dda", "qnet")
-#: Pixels per Q-Net evaluation block; blocks are aligned to multiples of this flat index.
-QNET_BLOCK = 256
 #: Every shared memory segment this module creates is named with this prefix.
 SHM_PREFIX = "qnet_"
 START_METHODS = ("spawn", "fork")
@@ -654,7 +649,7 @@ class RenderPool:
                             methods=methods, workers=nw, schedule=job.schedule, chunk=job.chunk,
                             start_method=self.start_method,
                             meta={"interpolation": job.interpolation,
-                                  "density_multiplier": job.density_multiplier, "qnet_block": QNET_BLOCK,
+                                  "density_multiplier": job.density_multiplier,
                                   "pool_pids": self.pids()})
 
 
@@ -708,19 +703,10 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
 
 def qnet_reference(proxy, camera, density_multiplier=1.0, resolution=None):
     """The Q-Net image :func:`render` produces, computed in this process (for tests and
-    for a no-pool fallback): ``proxy.optical_depth`` on each aligned block of
-    :data:`QNET_BLOCK` pixels of ``camera.rays()``."""
-    import numpy as np
-
+    for a no-pool fallback)."""
     camera = _as_camera(camera, resolution)
-    w, h = camera.image_size()
-    o, d, _, _ = camera.rays()
-    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
-    out = np.empty(w * h)
-    for s in range(0, w * h, QNET_BLOCK):
-        out[s:s + QNET_BLOCK] = proxy.optical_depth(o[s:s + QNET_BLOCK], d[s:s + QNET_BLOCK],
-                                                    float(density_multiplier))
-    return out.reshape(h, w)
+    o, d, tn, tf = camera.rays()
+    return proxy.optical_depth(o, d, float(density_multiplier), t_min=tn, t_max=tf)
 
 
 # --------------------------------------------------------------------------
@@ -847,34 +833,19 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
             if stop.value or os.getppid() != parent:
                 break
             tc = time.perf_counter()
-            # DDA rays [ds, de): a one-ray march rounds its set-up differently (numpy's matmul
-            # takes a gemv path for one row), so a one-pixel chunk is marched with a neighbour.
-            ds, de = s, e
-            if e - s == 1 and n_pix > 1:
-                ds, de = (s, s + 2) if s + 1 < n_pix else (s - 1, s + 1)
-            r0, r1 = ds, de
-            if "qnet" in methods:  # Q-Net: whole, globally aligned blocks [qs, qe)
-                qs = s - s % QNET_BLOCK
-                qe = min(n_pix, -(-e // QNET_BLOCK) * QNET_BLOCK)
-                r0, r1 = (qs, qe) if "dda" not in methods else (min(r0, qs), max(r1, qe))
-            o, d, tn, tf = camera.rays_for_pixels(r0, r1)
+            o, d, tn, tf = camera.rays_for_pixels(s, e)
             rays_s += time.perf_counter() - tc
             for k, m in enumerate(methods):
                 tm = time.perf_counter()
                 if m == "dda":
-                    a, b = ds - r0, de - r0
-                    tau, st = dda.march(vol, o[a:b], d[a:b], interpolation=interp, density_multiplier=dm,
-                                        t_min=tn[a:b], t_max=tf[a:b], return_steps=True)
-                    tau, st = tau[s - ds:e - ds], st[s - ds:e - ds]
+                    # The parent checked the grid once; the shared copy cannot change.
+                    tau, st = dda.march(vol, o, d, interpolation=interp, density_multiplier=dm,
+                                        t_min=tn, t_max=tf, return_steps=True, check_finite=False)
                     hits += int(np.count_nonzero(st))
                     steps_total += int(st.sum())
                     img[k, s:e] = tau
                 else:
-                    out = np.empty(qe - qs)
-                    for bs in range(qs, qe, QNET_BLOCK):
-                        be = min(bs + QNET_BLOCK, qe)
-                        out[bs - qs:be - qs] = prx.optical_depth(o[bs - r0:be - r0], d[bs - r0:be - r0], dm)
-                    img[k, s:e] = out[s - qs:e - qs]
+                    img[k, s:e] = prx.optical_depth(o, d, dm, t_min=tn, t_max=tf)
                 m_s[m] += time.perf_counter() - tm
             chunks += 1
             pixels += e - s
@@ -892,8 +863,7 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
 
 
 def _static_ranges(lo, hi, chunk):
-    """[lo, hi) cut at the multiples of ``chunk`` (the dynamic schedule's chunk grid, so
-    inner pieces stay aligned to Q-Net blocks when ``chunk`` is a multiple of them)."""
+    """[lo, hi) cut at the multiples of ``chunk`` (the dynamic schedule's chunk grid)."""
     s = lo
     while s < hi:
         e = min(hi, (s // chunk + 1) * chunk)
