@@ -133,6 +133,12 @@ def test_install_use_uninstall_leaves_nothing(blender, built_zip, tmp_path):
         assert (out / "turntable_Y.csv").exists() and (out / "error_vs_angle_Y.png").exists()
         tt = json.loads(sc.qnet.last_turntable)
         assert tt["views"] == 2
+        op_deps = sys.modules[f"{addon}.operators.op_deps"]
+        jobs = sys.modules[f"{addon}.operators.jobs"]
+        # Disable first: unregister must leave nothing behind while the files are still installed.
+        assert bpy.ops.preferences.addon_disable(module=addon) == {'FINISHED'}
+        assert _qnet_types(bpy) == [] and not hasattr(bpy.types.Scene, "qnet")
+        assert not bpy.app.timers.is_registered(op_deps._poll_install) and jobs.all_jobs() == []
     finally:
         assert bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id=PKG_ID) == {'FINISHED'}
         bpy.ops.preferences.extension_repo_remove(index=repo_index)

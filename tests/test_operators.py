@@ -662,3 +662,21 @@ def test_killed_fit_worker_is_reported(ext, tmp_path):
     assert bpy.data.objects["Domain"].qnet.data == before
     assert _children_running("fit_worker.py") == []
     no_leaks()
+
+
+@pytest.mark.parametrize("name", ["cloud", "adaptive"])
+def test_other_samples_read_and_render(ext, tmp_path, name):
+    """The cloud (parented-free, larger grid) and adaptive + noise samples through the same operators."""
+    bpy = ext
+    dst = tmp_path / name
+    shutil.copytree(os.path.join(SAMPLES, name), dst,
+                    ignore=shutil.ignore_patterns("*.npy", "*.npz", "*.json", "*.exr"))
+    bpy.ops.wm.open_mainfile(filepath=str(dst / f"{name}.blend"))
+    bpy.context.scene.frame_set(38)
+    assert bpy.ops.qnet.read_source() == {'FINISHED'}
+    info = ext_mod("state").load_json(bpy.data.objects["Domain"].qnet.source)
+    assert info["frame"] == 38 and info["active_voxels"] > 0
+    assert info["grid"] == ("density_noise" if name == "adaptive" else "density")
+    assert bpy.ops.qnet.render(method='DDA', width=W, height=H) == {'FINISHED'}
+    np.testing.assert_allclose(pixels(bpy, "OD DDA")[::-1, :, 0], core_dda(bpy), rtol=1e-6)
+    assert core_dda(bpy).max() > 0
