@@ -11,8 +11,10 @@ the sample's scene.json unless --frame is given), a .vdb or a volume .npz
    time budget, seed and volume, in single-net mode (--single-neurons) and in
    bricked mode (--bricks, --brick-neurons), float32; then float32 vs float64
    for the two best methods of each mode.
-2. Done means: a single net with --done-neurons (<= 512) neurons, and a bricked
+2. Cancel latency: a fit is cancelled from another thread after --cancel-after s.
+3. Done means: a single net with --done-neurons (<= 512) neurons, and a bricked
    proxy, each with --fit-seconds, on --volume and on --cloud.
+4. With --auto: neurons="auto", bricks="auto" at --auto-target x max density.
 Errors are over every voxel centre of the tight bounds, in density units,
 evaluated in float64 (proxy.meta["training"]).
 """
@@ -97,6 +99,8 @@ def main(argv=None):
     ap.add_argument("--skip-compare", action="store_true")
     ap.add_argument("--skip-done", action="store_true")
     ap.add_argument("--skip-cancel", action="store_true")
+    ap.add_argument("--auto", action="store_true", help="also run neurons='auto', bricks='auto'")
+    ap.add_argument("--auto-target", type=float, default=0.03, help="auto target RMSE as a fraction of the max")
     ap.add_argument("--cancel-after", type=float, default=5.0)
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
     a = ap.parse_args(argv)
@@ -156,6 +160,23 @@ def main(argv=None):
             run(f"done-{name}-single", v, results, a.out, neurons=a.done_neurons, seconds=a.fit_seconds, seed=a.seed)
             run(f"done-{name}-bricked", v, results, a.out, neurons=a.brick_neurons, bricks=bricks,
                 seconds=a.fit_seconds, seed=a.seed)
+    if a.auto:
+        print(f"\n== auto search: target RMSE {100 * a.auto_target:.1f}% of max, {a.fit_seconds:.0f} s budget ==")
+        vols = [("plume", vol)]
+        if a.cloud and os.path.exists(a.cloud):
+            vols.append(("cloud", load(a.cloud)[0]))
+        for name, v in vols:
+            target = a.auto_target * float(v.density.max())
+            t = time.perf_counter()
+            p = fit(v, neurons="auto", bricks="auto", target_rmse=target, seconds=a.fit_seconds, seed=a.seed)
+            r = row(f"auto-{name}", p, time.perf_counter() - t)
+            r["auto_search"] = p.meta["auto_search"]
+            r["target_met"] = p.meta["target_met"]
+            results["runs"].append(r)
+            show(r)
+            for c in p.meta["auto_search"]["tried"]:
+                print(f"    tried bricks={'x'.join(map(str, c['bricks']))} H={c['neurons']:<4} cost={c['render_cost']:.1f} "
+                      f"floats={c['floats']} rmse={c['rmse']:.4f} met={c['met']} ({c['seconds']:.1f} s)")
     print("\n== summary ==")
     for r in results["runs"]:
         show(r)

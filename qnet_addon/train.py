@@ -30,7 +30,7 @@ vp-lbfgs   RMSE 0.087  (winner)        0.037
 vp-lm      0.105  (4 LM steps)         0.029  (winner)
 lm         0.100                       0.030
 lbfgs      0.111                       0.072
-adam       0.122                       0.077
+adam       0.121                       0.062
 =========  ==========================  ============================
 
 so ``DEFAULT_METHOD`` (vp-lm) for nets of at most ``LM_MAX_NEURONS`` neurons
