@@ -1,9 +1,11 @@
 """Operators: translate Blender state into core calls, and results back.
 
-One list of classes (:data:`CLASSES`), registered in a loop.  ``unregister``
-also stops every background job, drops the cached volume and removes what
-``register`` added (properties, the extension's site-packages path), so
-disabling the extension leaves nothing behind.
+One list of classes (:data:`CLASSES`), registered in a loop, plus one
+``load_pre`` handler that cancels running jobs when another file is opened.
+``unregister`` also stops every background job, drops the cached volume and
+removes what ``register`` added (properties, the handler, timers, the
+extension's site-packages path), so disabling the extension leaves nothing
+behind.
 """
 import bpy
 
@@ -18,6 +20,16 @@ CLASSES = (
 )
 
 
+@bpy.app.handlers.persistent
+def _cancel_jobs_on_load(*_args):
+    """A new file: jobs started for the old one are cancelled (their results belong to it)."""
+    common.end_all_modal()
+    for job in jobs.all_jobs():
+        if job.kind != "installation":          # a download is not tied to a file
+            job.cancel()
+    work.clear_cache()
+
+
 def register():
     # Blender 4.4+ hides its bundled Python modules (openvdb, which reads the smoke caches) until asked.
     if hasattr(bpy.utils, "expose_bundled_modules"):
@@ -26,9 +38,12 @@ def register():
         bpy.utils.register_class(cls)
     state.register_properties()
     op_deps.add_site_packages()
+    bpy.app.handlers.load_pre.append(_cancel_jobs_on_load)
 
 
 def unregister():
+    while _cancel_jobs_on_load in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(_cancel_jobs_on_load)
     op_deps.stop_install_timer()
     common.end_all_modal()
     jobs.cancel_all()

@@ -141,11 +141,11 @@ def run_sync(kind, target):
 
 
 def active(kind=None):
-    """The running job (of ``kind``), or None."""
-    with _LOCK:
-        for job in _JOBS:
-            if job.state == RUNNING and (kind is None or job.kind == kind):
-                return job
+    """The running job (of ``kind``), or None.  Polls, so a job nobody watches any more
+    (its modal operator went away with a file load) does not look busy forever."""
+    for job in all_jobs():
+        if job.poll() == RUNNING and (kind is None or job.kind == kind):
+            return job
     return None
 
 

@@ -356,6 +356,13 @@ def test_cancel_fit_and_render_jobs(ext, tmp_path):
     finally:
         work.POOL_OPTIONS.clear()
     no_leaks()
+    # Opening another file cancels a job started for this one (nobody would collect its result).
+    job = jobs.BackgroundJob("fit", lambda p, c: work.fit_task(spec, 38, {"seconds": 30.0, "neurons": 32}, p, c))
+    job.start()
+    time.sleep(0.3)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert job.wait(timeout=30) == jobs.CANCELLED and jobs.active() is None
+    no_leaks()
 
 
 def test_main_thread_not_blocked_while_fitting(ext, tmp_path):
