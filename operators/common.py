@@ -97,9 +97,16 @@ class JobOperatorMixin:
                 self.report({'ERROR'}, sentence(exc))
             return {'CANCELLED'}
         try:
-            return self.finish(context, result)
+            return self._finish(context, result)
         finally:
             self.cleanup(context)
+
+    def _finish(self, context, result):
+        try:
+            return self.finish(context, result)
+        except Exception as exc:  # noqa: BLE001 -- writing results back failed: one report, no traceback
+            self.report({'ERROR'}, sentence(exc))
+            return {'CANCELLED'}
 
     # -- background
     def invoke(self, context, event):
@@ -150,7 +157,7 @@ class JobOperatorMixin:
         self._job = None
         if state == jobs.DONE:
             try:
-                return self.finish(context, job.result)
+                return self._finish(context, job.result)
             finally:
                 self.cleanup(context)
         self.cleanup(context)

@@ -455,6 +455,10 @@ class _Layout:
 
     def __getattr__(self, name):
         def call(*args, **kw):
+            if "icon" in kw:
+                import bpy
+                icons = bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items.keys()
+                assert kw["icon"] in icons, f"unknown icon {kw['icon']!r}"
             if name == "prop":
                 data, prop = args[0], args[1]
                 assert hasattr(data, prop), f"layout.prop of a missing property {prop!r}"
