@@ -1,6 +1,5 @@
 """What every job operator shares: run a task in the background (modal + timer)
 or synchronously (batch), show progress, cancel with Esc, report one sentence."""
-from __future__ import annotations
 
 import threading
 

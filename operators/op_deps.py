@@ -1,6 +1,5 @@
 """Optional dependency: PyTorch (for fitting), installed on request into the
 extension's own user directory, never into Blender's Python."""
-from __future__ import annotations
 
 import os
 import subprocess

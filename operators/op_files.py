@@ -1,5 +1,4 @@
 """File operators: export/import a model (.npz) and save results (OpenEXR)."""
-from __future__ import annotations
 
 import json
 

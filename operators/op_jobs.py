@@ -1,5 +1,4 @@
 """Fit, render, read and cancel: the operators that run core jobs."""
-from __future__ import annotations
 
 import json
 import os

@@ -6,7 +6,6 @@ moves the scene camera along with the finished views (interactive runs, for
 feedback) and always puts the camera back where it was, then opens the plots
 as image datablocks.
 """
-from __future__ import annotations
 
 import json
 import os

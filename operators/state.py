@@ -11,7 +11,6 @@ Property groups
     base64 of ``Proxy.to_bytes()`` plus a JSON summary, and what was last read
     from its cache.
 """
-from __future__ import annotations
 
 import importlib.util
 import json

@@ -1,5 +1,4 @@
 """The "Fit & Render Optical Depth" panel in the 3D View sidebar, "Q-Net" tab."""
-from __future__ import annotations
 
 import bpy
 from bpy.types import Panel
