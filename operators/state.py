@@ -254,8 +254,13 @@ def render_settings(context, methods, width=0, height=0):
     s = settings(context)
     return {"methods": list(methods), "interpolation": s.interpolation.lower(),
             "resolution": render_size(context, width, height), "workers": int(s.workers) or None,
-            "schedule": s.schedule.lower(), "chunk": int(s.chunk), "slack": float(s.slack),
-            "error_max": float(s.error_max), "density_multiplier": float(s.density_multiplier)}
+            "schedule": s.schedule.lower(), "chunk": int(s.chunk), "slack": _f32(s.slack),
+            "error_max": _f32(s.error_max), "density_multiplier": _f32(s.density_multiplier)}
+
+
+def _f32(v):
+    """A float property's value as the decimal the user typed (0.1, not 0.10000000149011612)."""
+    return float(f"{float(v):.7g}")
 
 
 def load_json(text):
