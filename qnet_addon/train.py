@@ -797,14 +797,15 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
 
     Auto mode (``neurons="auto"`` and/or ``bricks="auto"``) needs a target
     (default 3 % of the maximum density).  For each brick grid on the ladder
-    AUTO_BRICKS (just the given grid when bricks is fixed) it doubles the
-    neurons along AUTO_NEURONS (just the given count when fixed) until a fit
-    meets the target, skipping every candidate whose render cost
+    AUTO_BRICKS, finest first (just the given grid when bricks is fixed), it
+    doubles the neurons along AUTO_NEURONS (just the given count when fixed)
+    until a fit meets the target, skipping every candidate whose render cost
     (neurons x mean non-empty bricks crossed by an axis-aligned ray) is not
-    below the best found so far; ties go to fewer stored floats.  Each
-    candidate fit stops as soon as it meets the target, stalls, or reaches
-    AUTO_MAX_ITER iterations (so the search does not depend on the machine's
-    speed while the budget lasts), and gets at most half the remaining budget.  The cheapest candidate that met the
+    below the best found so far; ties go to fewer stored floats.  Each grid
+    gets an equal share of the remaining budget, each candidate at most half
+    of its grid's share; a candidate stops as soon as it meets the target,
+    stalls, or reaches AUTO_MAX_ITER iterations (so the search does not depend
+    on the machine's speed while the budget lasts).  The cheapest candidate that met the
     target wins; if none did, the one with the lowest RMSE is returned and
     ``meta['target_met']`` is False.
     """
@@ -854,9 +855,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
         extra["auto_search"] = search
     clock.stage = "done"
     clock.tick(force=True)
-    proxy = _build_proxy(volume, prob, params, info, extra)
-    proxy.meta["history"] = [(round(a, 3), b) for a, b in info["history"][:: max(1, len(info["history"]) // 200)]]
-    return proxy
+    hist = info["history"]
+    extra["history"] = [[round(t, 3), r] for t, r in hist[:: max(1, len(hist) // 200)]]   # (elapsed s, est. rmse)
+    return _build_proxy(volume, prob, params, info, extra)
 
 
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method):
@@ -864,28 +865,34 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     probe = _Problem(volume, None, 1, rng)     # cheap: only for the max density
     if target_rmse is None:
         target_rmse = 0.03 * probe.y_scale
-    grids = AUTO_BRICKS if bricks == "auto" else (bricks,)
+    # Finest grid first: small nets on small bricks fit fast and usually meet
+    # the target early, which bounds the cost every later candidate must beat.
+    grids = tuple(reversed(AUTO_BRICKS)) if bricks == "auto" else (bricks,)
     ladder = AUTO_NEURONS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),)
     best = None       # (cost, floats, prob, params, info)
     fallback = None
     tried = []
-    for g in grids:
+    seen = set()
+    for gi, g in enumerate(grids):
         prob = _Problem(volume, g, max_samples, np.random.default_rng(seed))
-        if best is not None and tuple(prob.grid) == tuple(best[2].grid):
+        if tuple(prob.grid) in seen:
             continue
+        seen.add(tuple(prob.grid))
         crossed = max(prob.bricks_crossed(), 1.0)
+        # each grid gets an equal share of what is left
+        grid_end = time.perf_counter() + clock.left() / (len(grids) - gi)
         for H in ladder:
             cost = H * crossed
             floats = _proxy_floats(len(prob.bricks), H)
             if best is not None and (cost, floats) >= best[:2]:
                 break
-            left = clock.left()
+            left = min(clock.left(), grid_end - time.perf_counter())
             if left <= 0.05:
                 break
             clock.stage = f"auto bricks={prob.grid} neurons={H}"
             m = _pick_method(method, H)
-            params, info = _fit_one(torch, volume, prob, H, left / 2, target_rmse, dev, seed, dt, clock, m,
-                                    max_iter=AUTO_MAX_ITER[m])
+            params, info = _fit_one(torch, volume, prob, H, left / 2 if len(ladder) > 1 else left, target_rmse,
+                                    dev, seed, dt, clock, m, max_iter=AUTO_MAX_ITER[m])
             tried.append(dict(bricks=list(prob.grid), neurons=H, render_cost=cost, floats=floats,
                               rmse=info["rmse"], met=bool(info["rmse"] <= target_rmse),
                               seconds=info["train_seconds"]))

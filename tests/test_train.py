@@ -261,6 +261,17 @@ def test_same_seed_gives_identical_parameters():
     assert not np.array_equal(a.nets[0].W1, c.nets[0].W1)
 
 
+def test_fitted_proxy_survives_save_and_load(tmp_path):
+    from qnet_addon.proxy import load_proxy
+    vol = _volume(_two_blobs())
+    p = fit(vol, neurons=6, bricks=2, seconds=30, max_iter=4)
+    p.save(tmp_path / "p.npz")
+    q = load_proxy(tmp_path / "p.npz")
+    idx, _ = _tight_voxels(vol)
+    np.testing.assert_array_equal(q.density_index(idx), p.density_index(idx))
+    assert q.meta["training"] == p.meta["training"] and q.meta["method"] == p.meta["method"]
+
+
 # ---------------------------------------------------------------- auto mode
 def test_auto_mode_meets_target_and_uses_fewer_neurons_for_easier_volume():
     # one wide blob (met with 16 neurons when measured) vs two narrow ones (>= 64)
