@@ -289,6 +289,23 @@ def test_auto_mode_meets_target_and_uses_fewer_neurons_for_easier_volume():
     assert [t["neurons"] for t in tried] == list(train.AUTO_NEURONS[:len(tried)])
 
 
+def test_auto_bricks_picks_the_cheapest_candidate_that_met_the_target():
+    vol = _volume(_two_blobs())
+    target = 0.05 * float(vol.density.max())
+    p = fit(vol, neurons="auto", bricks="auto", seconds=30, target_rmse=target, seed=0)
+    tried = p.meta["auto_search"]["tried"]
+    met = [t for t in tried if t["met"]]
+    assert p.meta["target_met"] is True and met
+    cheapest = min(met, key=lambda t: (t["render_cost"], t["floats"]))
+    assert (p.meta["bricks"], p.meta["neurons"]) == (cheapest["bricks"], cheapest["neurons"])
+    assert _rmse(p, vol) <= target
+    # pruning: a candidate is only tried when it is cheaper than every success before it
+    for i, t in enumerate(tried):
+        earlier = [(u["render_cost"], u["floats"]) for u in tried[:i] if u["met"]]
+        if earlier:
+            assert (t["render_cost"], t["floats"]) < min(earlier)
+
+
 def test_target_rmse_stops_early():
     vol = _volume(_blob())
     p = fit(vol, neurons=32, seconds=60, target_rmse=0.015)
