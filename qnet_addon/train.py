@@ -486,7 +486,7 @@ class _Trainer:
         B, H = self.B, self.H
         N = self.U.shape[1]
         P = 5 * H + 1 if full else 4 * H
-        chunk = max(256, (1 << 21) // max(1, B * P))
+        chunk = max(256, (1 << 20) // max(1, B * P))
         mu = torch.full((B,), 1e-3, dtype=torch.float64, device=self.dev)
         if full:
             loss = self.data_loss(self.W1, self.b1, self.w2, self.b2).double()
