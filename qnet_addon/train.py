@@ -792,8 +792,21 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     max_samples: training-sample budget (see the module docstring); default
              DEFAULT_MAX_SAMPLES["single"] for one net, ["bricked"] for bricks.
     progress(dict(iteration, loss, rmse, elapsed, eta, stage)) is called at
-    least every 0.1 s of work; ``cancel`` (callable or threading.Event) is
-    polled at least once per optimiser step and raises FitCancelled.
+    every stage change and then at most every PROGRESS_INTERVAL (0.1 s); the
+    work between two polls is chunked so the longest gap measured on the plume
+    was 0.20 s (512-neuron L-BFGS) / 0.13 s (bricked LM).  ``rmse`` is the
+    sampled estimate in density units, ``eta`` the budget left.  ``cancel``
+    (callable or threading.Event) is polled at the same points (every
+    optimiser step and inside it) and raises FitCancelled (measured 6-90 ms
+    after the event was set).
+
+    The returned proxy's ``meta["training"]`` holds the error over every voxel
+    centre of the tight bounds, in float64 and original units (mse, rmse,
+    max_abs, rmse_rel = rmse / max density).  Empty bricks get no net; as
+    proxy.Proxy (format v1) wants one net per grid cell when ``brick_grid`` is
+    set, a bricked proxy with empty bricks has ``brick_grid=None`` and the grid
+    in ``meta["bricks"]``.  Tiny CPU problems run with one torch thread
+    (restored afterwards).
 
     Auto mode (``neurons="auto"`` and/or ``bricks="auto"``) needs a target
     (default 3 % of the maximum density).  For each brick grid on the ladder
@@ -805,8 +818,8 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     gets an equal share of the remaining budget, each candidate at most half
     of its grid's share; a candidate stops as soon as it meets the target,
     stalls, or reaches AUTO_MAX_ITER iterations (so the search does not depend
-    on the machine's speed while the budget lasts).  The cheapest candidate that met the
-    target wins; if none did, the one with the lowest RMSE is returned and
+    on the machine's speed while the budget lasts).  The cheapest candidate
+    that met the target wins; if none did, the one with the lowest RMSE is returned and
     ``meta['target_met']`` is False.
     """
     # One-time imports are not counted in ``seconds``; only the L-BFGS/Adam
