@@ -102,8 +102,9 @@ def march_fixed(volume, origins, directions, n_samples, method="midpoint", seed=
     ``origins``/``directions``: world rays (..., 3), any direction length.
     ``n_samples``: samples per ray (N), spread over the ray's clipped interval.
     ``method``: "midpoint" (deterministic) or "jitter" (one uniform sample per
-    stratum from ``numpy.random.default_rng(seed)``, drawn in ray order, so
-    the same inputs and seed give the same result bit for bit).
+    stratum from ``numpy.random.default_rng(seed)``, drawn in ray order over
+    the rays that hit the box, so the same inputs and seed give the same
+    result whatever ``chunk_samples`` is).
     Returns tau (...) float64 in world units.
     """
     n_samples = _check(n_samples, method)

@@ -59,32 +59,34 @@ SAMPLES = os.path.join(ROOT, "samples")
 
 MODES = {
     "full": dict(
-        resolution=(320, 240), repeats=5,
+        resolution=(320, 240), repeats=7,
         nets=[16, 32, 64, 128, 256, 512, 1024],
-        net_seconds={16: 10, 32: 12, 64: 15, 128: 20, 256: 30, 512: 60, 1024: 90},
+        net_seconds={16: 10, 32: 12, 64: 15, 128: 20, 256: 30, 512: 75, 1024: 120},
         bricks=[((2, 2, 2), 16), ((2, 2, 2), 32), ((2, 2, 2), 64), ((4, 4, 4), 16), ((4, 4, 4), 32),
                 ((4, 4, 4), 64)],
-        brick_seconds=25, max_iter=None,
+        brick_seconds=35, max_iter=None, fit_subprocess=True,
         fixed_n=[8, 16, 32, 64, 128], down=[2, 4],
-        tt_step=2.5, tt_resolution=(160, 120), tt_axes=["X", "Y", "Z", "ZSIN"],
+        tt_step=2.5, tt_repeats=3, tt_resolution=(160, 120), tt_axes=["X", "Y", "Z", "ZSIN"],
         pixels=[(80, 60), (160, 120), (320, 240), (640, 480), (1280, 960)],
         voxel_up=[1, 2, 4], workers=[1, 2, 4], schedules=["static", "dynamic"], pool_resolution=(640, 480),
+        chunks=[4096, 32768],
         gpu_resolution=(1920, 1080),
-        blender_ladder=[(1, 16.0), (1, 4.0), (1, 1.0), (4, 1.0), (16, 0.5), (64, 0.25)], blender_max=4,
-        blender_min=3,
+        blender_ladder=[(1, 64.0), (1, 32.0), (1, 16.0), (1, 4.0), (1, 1.0), (4, 1.0), (16, 0.5)], blender_max=6,
+        blender_min=5,
     ),
     "quick": dict(
         resolution=(160, 120), repeats=3,
         nets=[16, 64, 256],
         net_seconds={16: 6, 64: 8, 256: 12},
         bricks=[((2, 2, 2), 16), ((4, 4, 4), 16)],
-        brick_seconds=8, max_iter=None,
+        brick_seconds=8, max_iter=None, fit_subprocess=True,
         fixed_n=[8, 16, 32, 64, 128], down=[2, 4],
-        tt_step=30.0, tt_resolution=(80, 60), tt_axes=["X", "Y", "Z", "ZSIN"],
+        tt_step=30.0, tt_repeats=2, tt_resolution=(80, 60), tt_axes=["X", "Y", "Z", "ZSIN"],
         pixels=[(80, 60), (160, 120), (320, 240)],
         voxel_up=[1, 2], workers=[1, 2], schedules=["static", "dynamic"], pool_resolution=(320, 240),
+        chunks=[4096, 32768],
         gpu_resolution=(1920, 1080),
-        blender_ladder=[(1, 16.0), (1, 4.0), (16, 0.5)], blender_max=3, blender_min=2,
+        blender_ladder=[(1, 32.0), (1, 16.0), (1, 4.0), (1, 1.0)], blender_max=4, blender_min=3,
     ),
     "tiny": dict(
         resolution=(32, 24), repeats=1,
@@ -93,9 +95,9 @@ MODES = {
         bricks=[((2, 2, 2), 2)],
         brick_seconds=5, max_iter=3, max_samples=4096,
         fixed_n=[8, 16], down=[2],
-        tt_step=180.0, tt_resolution=(32, 24), tt_axes=["X", "ZSIN"],
+        tt_step=180.0, tt_repeats=1, tt_resolution=(32, 24), tt_axes=["X", "ZSIN"],
         pixels=[(16, 12), (32, 24)],
-        voxel_up=[1, 2], workers=[1], schedules=["dynamic"], pool_resolution=(32, 24),
+        voxel_up=[1, 2], workers=[1], schedules=["dynamic"], pool_resolution=(32, 24), chunks=[4096],
         gpu_resolution=(64, 36),
         blender_ladder=[(1, 4.0)], blender_max=1, blender_min=1,
     ),
@@ -228,23 +230,82 @@ def _proxy_label(p):
 # 1. Pareto
 # --------------------------------------------------------------------------
 
-def fit_models(vol, cfg, quiet=False):
+def _fit_child(vol_path, out_path, seconds, kw):
+    """Child-process body of a guarded fit: load the volume, fit, save the proxy and the fit's wall time."""
+    from .train import fit
+    from .volume import Volume
+
+    vol = Volume.load(vol_path)
+    t0 = time.perf_counter()
+    p = fit(vol, seconds=seconds, seed=0, **kw)
+    wall = time.perf_counter() - t0
+    p.meta["report_fit_wall_s"] = wall
+    p.save(out_path)
+
+
+def _fit_guarded(fit, vol, seconds, quiet, subprocess_dir=None, **kw):
+    """``fit`` with a watchdog.  In a child process (``subprocess_dir`` given) the fit is killed once it runs
+    past 3x its budget + 30 s; in-process it is cancelled then (if the optimiser polls).  Returns
+    (proxy or None, wall seconds of the fit itself)."""
+    limit = 3.0 * seconds + 30.0
+    if subprocess_dir is not None:
+        import multiprocessing
+
+        from .proxy import load_proxy
+
+        vol_path = os.path.join(subprocess_dir, "volume.npz")
+        if not os.path.exists(vol_path):
+            vol.save(vol_path)
+        out_path = os.path.join(subprocess_dir, f"proxy_{len(os.listdir(subprocess_dir))}.npz")
+        ctx = multiprocessing.get_context("spawn")
+        t0 = time.perf_counter()
+        proc = ctx.Process(target=_fit_child, args=(vol_path, out_path, seconds, kw), daemon=True)
+        proc.start()
+        proc.join(limit + 30.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+            _log(f"fit {kw} killed after {time.perf_counter() - t0:.0f} s (budget {seconds} s): skipped", quiet)
+            return None, time.perf_counter() - t0
+        if proc.exitcode != 0 or not os.path.exists(out_path):
+            _log(f"fit {kw} failed in its child process (exit {proc.exitcode}): skipped", quiet)
+            return None, time.perf_counter() - t0
+        p = load_proxy(out_path)
+        return p, float(p.meta.get("report_fit_wall_s", time.perf_counter() - t0))
+
+    from .train import FitCancelled
+
+    t0 = time.perf_counter()
+    try:
+        return fit(vol, seconds=seconds, seed=0, cancel=lambda: time.perf_counter() - t0 > limit, **kw), \
+            time.perf_counter() - t0
+    except FitCancelled:
+        _log(f"fit {kw} cancelled after {time.perf_counter() - t0:.0f} s (budget {seconds} s): skipped", quiet)
+        return None, time.perf_counter() - t0
+
+
+def fit_models(vol, cfg, quiet=False, skipped=None):
     """Every proxy of the Pareto plot: [(kind, params, proxy, fit wall seconds)]."""
     from .train import fit
 
     out = []
-    for n in cfg["nets"]:
-        t0 = time.perf_counter()
-        p = fit(vol, neurons=n, seconds=cfg["net_seconds"][n], seed=0, max_iter=cfg["max_iter"],
-                max_samples=cfg.get("max_samples"))
-        out.append(("qnet", {"neurons": n, "bricks": [1, 1, 1]}, p, time.perf_counter() - t0))
-        _log(f"fit single {n}: {out[-1][3]:.1f} s, rmse {p.meta['training']['rmse']:.4f}", quiet)
-    for grid, n in cfg["bricks"]:
-        t0 = time.perf_counter()
-        p = fit(vol, neurons=n, bricks=grid, seconds=cfg["brick_seconds"], seed=0, max_iter=cfg["max_iter"],
-                max_samples=cfg.get("max_samples"))
-        out.append(("qnet_bricked", {"neurons": n, "bricks": list(grid)}, p, time.perf_counter() - t0))
-        _log(f"fit bricks {grid} x {n}: {out[-1][3]:.1f} s, rmse {p.meta['training']['rmse']:.4f}", quiet)
+    tmp = tempfile.mkdtemp(prefix="qnet_report_fits_") if cfg.get("fit_subprocess") else None
+    jobs = [("qnet", n, None, cfg["net_seconds"][n]) for n in cfg["nets"]]
+    jobs += [("qnet_bricked", n, grid, cfg["brick_seconds"]) for grid, n in cfg["bricks"]]
+    for kind, n, grid, secs in jobs:
+        kw = dict(neurons=n, max_iter=cfg["max_iter"], max_samples=cfg.get("max_samples"))
+        if grid is not None:
+            kw["bricks"] = grid
+        p, wall = _fit_guarded(fit, vol, secs, quiet, subprocess_dir=tmp, **kw)
+        params = {"neurons": n, "bricks": list(grid) if grid else [1, 1, 1]}
+        if p is None:
+            if skipped is not None:
+                skipped.append(dict(kind=kind, params=params, seconds_budget=secs, seconds_wall=wall))
+            continue
+        out.append((kind, params, p, wall))
+        _log(f"fit {kind} {params}: {wall:.1f} s, rmse {p.meta['training']['rmse']:.4f}", quiet)
+    if tmp:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
@@ -413,23 +474,37 @@ def run_turntables(vol, cam, proxy, cfg, out_dir, quiet=False):
     base = cam.with_resolution(w, h)
     centre, dist = fit_distance(vol.world_corners("trilinear"), base)
 
+    reps = int(cfg.get("tt_repeats", 1))
+    steps_log = []
+
     def render_view(c):
+        # the fastest of ``reps`` renders of each method (robust on a loaded machine), and the DDA's
+        # cell count (its cost, free of timing noise)
         o, d, tn, tf = c.rays()
-        t0 = time.perf_counter()
-        tq = proxy.optical_depth(o, d, t_min=tn, t_max=tf)
-        t1 = time.perf_counter()
-        td = march(vol, o, d, interpolation="trilinear", t_min=tn, t_max=tf)
-        t2 = time.perf_counter()
-        return {"dda": td, "qnet": tq, "dda_s": t2 - t1, "qnet_s": t1 - t0}
+        qs, ds = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            tq = proxy.optical_depth(o, d, t_min=tn, t_max=tf)
+            t1 = time.perf_counter()
+            td, st = march(vol, o, d, interpolation="trilinear", t_min=tn, t_max=tf, return_steps=True)
+            t2 = time.perf_counter()
+            qs.append(t1 - t0)
+            ds.append(t2 - t1)
+        steps_log.append(int(st.sum()))
+        return {"dda": td, "qnet": tq, "dda_s": min(ds), "qnet_s": min(qs)}
 
     tt_dir = os.path.join(out_dir, "turntable")
     res = {"resolution": [w, h], "step_deg": cfg["tt_step"], "centre": list(map(float, centre)),
-           "distance": float(dist), "model": _proxy_label(proxy), "axes": {}}
+           "distance": float(dist), "model": _proxy_label(proxy), "axes": {}, "repeats_per_view": reps,
+           "timing": f"per view: the fastest of {reps} renders of each method (dda_steps: cells the DDA visited)"}
     for axis in cfg["tt_axes"]:
         t0 = time.perf_counter()
+        steps_log.clear()
         r = run_turntable(base, centre, dist, axis, render_view, tt_dir, step_deg=cfg["tt_step"], write_images=False)
         recs = [{k: r_[k] for k in ("angle_deg", "elevation_deg", "qnet_s", "dda_s", "speedup", "mre_0.1",
                                      "mre_std_0.1", "T_err_p99", "n_pixels")} for r_ in r.records]
+        for rec, st in zip(recs, steps_log):
+            rec["dda_steps"] = st
         res["axes"][axis] = {"views": recs, "mean": r.mean(), "seconds": time.perf_counter() - t0,
                              "csv": os.path.relpath(r.csv_path, out_dir),
                              "plots": {k: os.path.relpath(v, out_dir) for k, v in r.plot_paths.items()}}
@@ -445,13 +520,24 @@ def run_turntables(vol, cam, proxy, cfg, out_dir, quiet=False):
                ylabel="time per view [ms]", path=os.path.join(out_dir, "turntable_time.png"), size=(960, 540))
     line_chart(eser, title=f"Q-Net error vs view angle ({res['model']})", xlabel="angle [deg]",
                ylabel="MRE (slack 0.1)", path=os.path.join(out_dir, "turntable_error.png"), size=(960, 540))
-    res["plots"] = {"time": "turntable_time.png", "error": "turntable_error.png"}
+    sser = [{"label": f"{axis}", "x": [v["angle_deg"] for v in a["views"]], "y": [v["dda_steps"] for v in a["views"]]}
+            for axis, a in res["axes"].items()]
+    line_chart(sser, title=f"DDA cells visited vs view angle, {w}x{h} (cost without timing noise)",
+               xlabel="angle [deg]", ylabel="cells visited per frame", path=os.path.join(out_dir, "turntable_steps.png"),
+               size=(960, 540))
+    res["plots"] = {"time": "turntable_time.png", "error": "turntable_error.png", "steps": "turntable_steps.png"}
     # DDA cost near multiples of 45 degrees against the rest (per axis)
     for axis, a in res["axes"].items():
         near = [v["dda_s"] for v in a["views"] if min(v["angle_deg"] % 45, 45 - v["angle_deg"] % 45) < 1e-6
                 and v["angle_deg"] % 90 != 0]
         on90 = [v["dda_s"] for v in a["views"] if v["angle_deg"] % 90 == 0]
         a["dda_s_at_odd45_median"] = float(np.median(near)) if near else None
+        sn = [v["dda_steps"] for v in a["views"] if min(v["angle_deg"] % 45, 45 - v["angle_deg"] % 45) < 1e-6
+              and v["angle_deg"] % 90 != 0]
+        s9 = [v["dda_steps"] for v in a["views"] if v["angle_deg"] % 90 == 0]
+        a["dda_steps_at_odd45_mean"] = float(np.mean(sn)) if sn else None
+        a["dda_steps_at_90_mean"] = float(np.mean(s9)) if s9 else None
+        a["dda_steps_range"] = [int(min(v["dda_steps"] for v in a["views"])), int(max(v["dda_steps"] for v in a["views"]))]
         a["dda_s_at_90_median"] = float(np.median(on90)) if on90 else None
         qs = [v["qnet_s"] for v in a["views"]]
         ds = [v["dda_s"] for v in a["views"]]
@@ -529,19 +615,22 @@ def run_pool(vol, cam, proxy, cfg, quiet=False):
                 o, d, tn, tf = c.rays()
                 return proxy.optical_depth(o, d, t_min=tn, t_max=tf)
         _, t_in, _ = timed(f, cfg["repeats"])
-        rows.append({"method": method, "workers": 0, "schedule": "in-process", "wall_s": t_in, "render_s": t_in,
-                     "setup_s": 0.0})
+        rows.append({"method": method, "workers": 0, "schedule": "in-process", "chunk": None, "wall_s": t_in,
+                     "render_s": t_in, "setup_s": 0.0})
+        combos = [(sch, ch) for sch in cfg["schedules"] for ch in cfg.get("chunks", [4096])
+                  if sch == "dynamic" or ch == cfg.get("chunks", [4096])[0]]
         for wk in cfg["workers"]:
-            for sch in cfg["schedules"]:
+            for sch, ch in combos:
                 walls, renders, setups = [], [], []
                 for _ in range(max(1, min(cfg["repeats"], 3))):
                     r = pool.render(c, method, volume=vol, proxy=proxy, interpolation="trilinear", workers=wk,
-                                    schedule=sch)
+                                    schedule=sch, chunk=ch)
                     walls.append(r.timings["wall_s"])
                     renders.append(r.timings["render_s"])
                     setups.append(r.timings["setup_s"])
-                rows.append({"method": method, "workers": wk, "schedule": sch, "wall_s": statistics.median(walls),
-                             "render_s": statistics.median(renders), "setup_s": statistics.median(setups)})
+                rows.append({"method": method, "workers": wk, "schedule": sch, "chunk": ch,
+                             "wall_s": statistics.median(walls), "render_s": statistics.median(renders),
+                             "setup_s": statistics.median(setups)})
         _log(f"pool {method} done", quiet)
     return {"available": True, "resolution": [w, h], "rows": rows,
             "note": "wall_s = the whole pool.render call (spawned worker processes start each call); "
@@ -569,12 +658,16 @@ def plot_scaling(sc, out_dir):
     if pool.get("available"):
         series = []
         for method in ("dda", "qnet"):
-            for sch in sorted({r["schedule"] for r in pool["rows"] if r["workers"] > 0}):
-                rs = [r for r in pool["rows"] if r["method"] == method and r["schedule"] == sch]
-                series.append({"label": f"{method} {sch} (render)", "x": [r["workers"] for r in rs],
+            combos = sorted({(r["schedule"], r.get("chunk") or 0) for r in pool["rows"] if r["workers"] > 0})
+            for sch, ch in combos:
+                rs = [r for r in pool["rows"] if r["method"] == method and r["schedule"] == sch
+                      and (r.get("chunk") or 0) == ch]
+                series.append({"label": f"{method} {sch} chunk {ch} (render)", "x": [r["workers"] for r in rs],
                                "y": [r["render_s"] * 1e3 for r in rs]})
-                series.append({"label": f"{method} {sch} (wall)", "x": [r["workers"] for r in rs],
-                               "y": [r["wall_s"] * 1e3 for r in rs]})
+            rs = [r for r in pool["rows"] if r["method"] == method and r["schedule"] == combos[0][0]
+                  and (r.get("chunk") or 0) == combos[0][1]]
+            series.append({"label": f"{method} {combos[0][0]} chunk {combos[0][1]} (wall, with start-up)",
+                           "x": [r["workers"] for r in rs], "y": [r["wall_s"] * 1e3 for r in rs]})
         line_chart(series, title=f"pool: time vs workers, {pool['resolution'][0]}x{pool['resolution'][1]}",
                    xlabel="worker processes", ylabel="time [ms] (log)", path=os.path.join(out_dir, "scaling_pool.png"),
                    ylog=True, size=(800, 480))
@@ -757,6 +850,15 @@ def _g(v, nd=3):
     return f"{v:.{nd}g}"
 
 
+def _steps(a, key):
+    v = a.get(key)
+    if v is None:
+        return "–"
+    if isinstance(v, list):
+        return f"{v[0]}–{v[1]}"
+    return f"{v:.0f}"
+
+
 def headline_table(pareto):
     lines = ["| method | floats | fit s (budget) | train RMSE | frame ms | vs exact DDA | MRE 0.1 | T err p99 |",
              "|---|---|---|---|---|---|---|---|"]
@@ -768,6 +870,72 @@ def headline_table(pareto):
         lines.append(f"| {p['label']} | {p['floats']} | {fit_s} | {rmse} | {_ms(p['time_s'])} | "
                      f"{sp:.2f}x | {_g(p['error']['mre_0.1'])} | {_g(p['error']['T_err_p99'])} |")
     return "\n".join(lines)
+
+
+def _bundled_cycles(sample, frame):
+    path = os.path.join(SAMPLES, sample, f"cycles_T_f{int(frame):04d}.json")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            js = json.load(fh)
+        js["file"] = os.path.relpath(path, ROOT)
+        return js
+    except (OSError, ValueError):
+        return None
+
+
+def findings(fig):
+    """Plain statements computed from the figures (no interpretation beyond the numbers)."""
+    out = []
+    pts = fig["pareto"]["points"]
+    ref = next(p for p in pts if p["label"] == "DDA trilinear (exact)")
+    nets = [p for p in pts if p["family"].startswith("qnet")]
+    others = [p for p in pts if not p["family"].startswith("qnet")]
+    faster = [p for p in nets if p["time_s"] < ref["time_s"]]
+    out.append(f"{len(faster)} of {len(nets)} Q-Net proxies render this view faster than the exact trilinear DDA "
+               f"({_ms(ref['time_s'])} ms)" + (": " + ", ".join(f"{p['label']} ({p['speedup_vs_exact_dda']:.2f}x, "
+                                                               f"MRE {_g(p['error']['mre_0.1'])})" for p in faster)
+                                               if faster else "") + ".")
+    on_front = [p["label"] for p in nets if p["label"] in fig["pareto_front"]["mre_0.1"]]
+    out.append("Q-Net points on the time/MRE Pareto front: " + (", ".join(on_front) if on_front else "none") + ".")
+    for p in sorted(nets, key=lambda q: q["time_s"])[:3]:
+        better = [q for q in others if q["error"]["mre_0.1"] <= p["error"]["mre_0.1"]]
+        if better:
+            q = min(better, key=lambda q: q["time_s"])
+            out.append(f"{p['label']} (MRE {_g(p['error']['mre_0.1'])}, {_ms(p['time_s'])} ms): the fastest baseline "
+                       f"at least as accurate is {q['label']} (MRE {_g(q['error']['mre_0.1'])}, {_ms(q['time_s'])} ms).")
+    sc = fig.get("scaling") or {}
+    vx = sc.get("voxels") or []
+    if len(vx) >= 2:
+        a, b = vx[0], vx[-1]
+        out.append(f"Voxels x{b['voxels'] / a['voxels']:.0f} (grid upsampled {b['factor']}x): DDA time x"
+                   f"{b['dda_trilinear_s'] / a['dda_trilinear_s']:.2f} (cells visited x"
+                   f"{b['dda_cell_steps'] / a['dda_cell_steps']:.2f}); the same proxy's time x"
+                   f"{b['qnet_s'] / a['qnet_s']:.2f} (its work does not depend on the grid).")
+    px = sc.get("pixels") or []
+    if px:
+        r = px[-1]
+        out.append(f"At {r['width']}x{r['height']}: Q-Net {r['qnet_s'] / r['pixels'] * 1e9:.0f} ns/pixel, trilinear DDA "
+                   f"{r['dda_trilinear_s'] / r['pixels'] * 1e9:.0f} ns/pixel, nearest DDA "
+                   f"{r['dda_nearest_s'] / r['pixels'] * 1e9:.0f} ns/pixel.")
+    tt = fig.get("turntable") or {}
+    for axis, a in (tt.get("axes") or {}).items():
+        if a.get("dda_steps_at_odd45_mean") and a.get("dda_steps_at_90_mean"):
+            out.append(f"Turntable {axis}: DDA cells visited {a['dda_steps_range'][0]}–{a['dda_steps_range'][1]} "
+                       f"over the orbit, mean {a['dda_steps_at_odd45_mean']:.0f} at odd multiples of 45° against "
+                       f"{a['dda_steps_at_90_mean']:.0f} at multiples of 90°; Q-Net time "
+                       f"{_ms(a['qnet_s_range'][0])}–{_ms(a['qnet_s_range'][1])} ms, DDA time "
+                       f"{_ms(a['dda_s_range'][0])}–{_ms(a['dda_s_range'][1])} ms.")
+    b = fig.get("blender") or {}
+    if b.get("available") and b.get("matching"):
+        mt = b["matching"]
+        bv = fig["best_value"]
+        out.append(f"Cycles (CPU) reaches the best-value net's MRE ({_g(bv['error']['mre_0.1'])}) at {mt['samples']} "
+                   f"spp, step rate {mt['step_rate']:g}: {mt['render_s']} s render, {mt['wall_s']:.1f} s wall, "
+                   f"against {_ms(bv['time_s'])} ms for the net.")
+    g = fig.get("gpu") or {}
+    if not g.get("available"):
+        out.append("No GPU here: no GPU figures.")
+    return out
 
 
 def write_summary(fig, out_dir):
@@ -785,23 +953,33 @@ def write_summary(fig, out_dir):
              f"Error against the exact trilinear DDA (the field Blender renders).", "",
              "## Time against error (headline)", "", headline_table(p), "",
              f"Pareto front (time vs MRE 0.1): {', '.join(fig['pareto_front']['mre_0.1'])}.", "",
+             "What the numbers say (computed from this run):", ""] + [f"* {t}" for t in findings(fig)] + ["",
              f"Best-value single net (lowest MRE x time): **{bv['label']}**, {_ms(bv['time_s'])} ms, "
              f"MRE {_g(bv['error']['mre_0.1'])}, {bv['speedup_vs_exact_dda']:.2f}x the exact DDA's speed.", "",
-             "![pareto](pareto.png)", ""]
+             "Notes: the exact DDA runs in a compiled (numba) kernel; Q-Net's closed form and the fixed-step "
+             "marchers are vectorised NumPy (torch for the GPU section). Q-Net fit times are wall-clock budgets "
+             "(time-limited fits, seed 0), so the larger nets got fewer iterations per parameter.", "",
+             "![pareto](pareto.png)", "", "![pareto, transmittance p99](pareto_T_p99.png)", ""]
     tt = fig.get("turntable")
     if tt:
         lines += [f"## Turntable ({tt['model']} vs trilinear DDA, {tt['resolution'][0]}x{tt['resolution'][1]}, "
                   f"step {tt['step_deg']:g} deg)", "",
-                  "| axis | views | Q-Net ms (min–max) | DDA ms (min–max) | DDA ms at 90° multiples | DDA ms at odd 45° | mean MRE 0.1 | mean speed-up |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| axis | views | Q-Net ms (min–max) | DDA ms (min–max) | DDA ms at 90° multiples | DDA ms at odd 45° "
+                  "| DDA cells (min–max) | DDA cells at 90° / odd 45° | mean MRE 0.1 | mean speed-up |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for axis, a in tt["axes"].items():
             mq, md = a["mean"], a
             lines.append(f"| {axis} | {len(a['views'])} | {_ms(a['qnet_s_range'][0])}–{_ms(a['qnet_s_range'][1])} | "
                          f"{_ms(a['dda_s_range'][0])}–{_ms(a['dda_s_range'][1])} | "
                          f"{_ms(md['dda_s_at_90_median']) if md['dda_s_at_90_median'] else '–'} | "
                          f"{_ms(md['dda_s_at_odd45_median']) if md['dda_s_at_odd45_median'] else '–'} | "
+                         f"{_steps(md, 'dda_steps_range')} | {_steps(md, 'dda_steps_at_90_mean')} / "
+                         f"{_steps(md, 'dda_steps_at_odd45_mean')} | "
                          f"{_g(mq.get('mre_0.1'))} | {_g(mq.get('speedup'))}x |")
-        lines += ["", "![turntable time](turntable_time.png)", ""]
+        lines += ["", f"Times {tt.get('timing', 'per view: a single render of each method')}; noisy on a shared machine.", "",
+                  "![turntable time](turntable_time.png)", "", "![turntable error](turntable_error.png)", ""]
+        if "steps" in tt.get("plots", {}):
+            lines += ["![turntable cells](turntable_steps.png)", ""]
     sc = fig.get("scaling")
     if sc:
         lines += ["## Scaling", "", "| pixels | Q-Net ms | DDA trilinear ms | DDA nearest ms |", "|---|---|---|---|"]
@@ -816,12 +994,15 @@ def write_summary(fig, out_dir):
         pool = sc.get("pool") or {}
         if pool.get("available"):
             lines += ["", f"Pool ({pool['resolution'][0]}x{pool['resolution'][1]}; {pool['note']})", "",
-                      "| method | workers | schedule | wall ms | render ms |", "|---|---|---|---|---|"]
+                      "| method | workers | schedule | chunk | wall ms | render ms |", "|---|---|---|---|---|---|"]
             for r in pool["rows"]:
-                lines.append(f"| {r['method']} | {r['workers']} | {r['schedule']} | {_ms(r['wall_s'])} | {_ms(r['render_s'])} |")
+                lines.append(f"| {r['method']} | {r['workers']} | {r['schedule']} | {r.get('chunk') or '–'} | "
+                             f"{_ms(r['wall_s'])} | {_ms(r['render_s'])} |")
         else:
             lines += ["", f"Pool: {pool.get('note', 'pending')}"]
-        lines.append("")
+        lines += ["", "![pixels](scaling_pixels.png)", "", "![voxels](scaling_voxels.png)", ""]
+        if pool.get("available"):
+            lines += ["![pool](scaling_pool.png)", ""]
     mem = fig.get("memory")
     if mem:
         d5 = mem["dissertation_500_neurons"]
@@ -836,7 +1017,7 @@ def write_summary(fig, out_dir):
             lines.append(f"| {r['label']} | {r['floats']} | {r['ratio_vs_cropped_grid']:.1f}x | "
                          f"{(str(round(r['ratio_vs_domain_grid'], 1)) + 'x') if r['ratio_vs_domain_grid'] else '–'} | "
                          f"{_g(r['mre_0.1'])} |")
-        lines.append("")
+        lines += ["", "![memory](memory.png)", ""]
     g = fig.get("gpu") or {}
     lines += ["## GPU", ""]
     if g.get("available"):
@@ -860,6 +1041,11 @@ def write_summary(fig, out_dir):
                              f"{_g(r['mre_0.1'])} | {_g(r['T_err_p99'])} |")
             else:
                 lines.append(f"| {r['samples']} | {r['step_rate']:g} | – | – | {r.get('error')} | |")
+        ref = _bundled_cycles(fig["input"]["sample"], fig["input"]["frame"])
+        if ref:
+            lines += ["", f"For scale: the bundled reference render (`{ref['file']}`: {ref['samples']} spp, step rate "
+                          f"{ref['volume_step_rate']:.2g}, {ref['resolution_x']}x{ref['resolution_y']}) took "
+                          f"{ref['render_seconds']} s of Cycles render time when it was made (not re-timed here)."]
         mt = b.get("matching")
         if mt:
             lines += ["", f"Cycles reaches the net's error at {mt['samples']} spp, step rate {mt['step_rate']:g}: "
@@ -889,6 +1075,10 @@ def build_parser():
     ap.add_argument("--frame", type=int, default=40)
     ap.add_argument("--no-blender", action="store_true", help="skip the Cycles section")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--resummarise", action="store_true",
+                    help="only rewrite summary.md (and --docs) from an existing --out/figures.json")
+    ap.add_argument("--docs", metavar="PATH", help="also write a copy of summary.md there (e.g. docs/report.md), "
+                    "with the image links pointing into --out")
     return ap
 
 
@@ -907,7 +1097,8 @@ def run(mode="full", out="report", sample="plume", frame=40, blender=True, quiet
         fig["sections_s"][name] = time.perf_counter() - t0
         return r
 
-    models = section("fits", lambda: fit_models(vol, cfg, quiet))
+    fig["fits_skipped"] = []
+    models = section("fits", lambda: fit_models(vol, cfg, quiet, fig["fits_skipped"]))
     pareto, tau_ref = section("pareto", lambda: run_pareto(vol, cam, cfg, models, quiet))
     fig["pareto"] = pareto
     fig["pareto_front"] = {k: front(pareto["points"], k) for k in HEADLINE_KEYS}
@@ -941,11 +1132,30 @@ def run(mode="full", out="report", sample="plume", frame=40, blender=True, quiet
     return fig
 
 
+def write_docs_copy(out_dir, path):
+    """summary.md copied to ``path`` with its relative image links re-pointed at ``out_dir``."""
+    import re
+
+    with open(os.path.join(out_dir, "summary.md"), encoding="utf-8") as fh:
+        text = fh.read()
+    rel = os.path.relpath(os.path.abspath(out_dir), os.path.dirname(os.path.abspath(path))).replace(os.sep, "/")
+    text = re.sub(r"\]\((?!https?:|/)([^)]+)\)", lambda m: f"]({rel}/{m.group(1)})", text)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(text)
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
     try:
-        run(mode, args.out, args.sample, args.frame, blender=not args.no_blender, quiet=args.quiet)
+        if args.resummarise:
+            with open(os.path.join(args.out, "figures.json"), encoding="utf-8") as fh:
+                write_summary(json.load(fh), args.out)
+        else:
+            run(mode, args.out, args.sample, args.frame, blender=not args.no_blender, quiet=args.quiet)
+        if args.docs:
+            write_docs_copy(args.out, args.docs)
     except QNetError as exc:
         print(str(exc), file=sys.stderr)
         return 2

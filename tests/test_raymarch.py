@@ -68,6 +68,8 @@ def test_seeds_reproducible_and_distinct():
     np.testing.assert_array_equal(march_fixed(vol, o, d, 16, seed=1), march_fixed(vol, o, d, 16, seed=2))
     np.testing.assert_allclose(march_fixed(vol, o, d, 16, chunk_samples=17), march_fixed(vol, o, d, 16),
                                rtol=1e-13, atol=0)
+    # the jitter is drawn in ray order, so the chunk size does not change it either
+    np.testing.assert_allclose(march_fixed(vol, o, d, 16, "jitter", seed=3, chunk_samples=40), a, rtol=1e-13, atol=0)
 
 
 def test_misses_clip_multiplier_shape_and_units():
