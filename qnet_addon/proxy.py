@@ -142,7 +142,8 @@ class Proxy:
             raise ProxyError("A proxy needs at least one Net.")
         if self.brick_grid is not None:
             self.brick_grid = tuple(int(v) for v in self.brick_grid)
-            if len(self.brick_grid) != 3 or int(np.prod(self.brick_grid)) != len(self.nets):
+            # Empty bricks are stored as nothing: at most one net per brick.
+            if len(self.brick_grid) != 3 or min(self.brick_grid) < 1 or int(np.prod(self.brick_grid)) < len(self.nets):
                 raise ProxyError(f"brick_grid {self.brick_grid} does not match the {len(self.nets)} nets of the proxy.")
         # meta is kept JSON-pure (tuples -> lists, numpy scalars -> Python) so
         # that a saved and re-loaded proxy has an equal meta.

@@ -759,13 +759,6 @@ def _build_proxy(volume, prob, params, info, extra_meta):
         library_version=__version__))
     args = dict(index_to_world=np.array(volume.index_to_world, dtype=np.float64),
                 shape=tuple(int(v) for v in prob.source_shape), nets=nets, meta=meta)
-    if grid is not None and prob.empty:
-        # proxy.Proxy (format v1) insists on one net per brick; empty bricks
-        # are stored as nothing, so the grid lives in meta["bricks"] instead.
-        try:
-            return Proxy(brick_grid=grid, **args)
-        except QNetError:
-            grid = None
     return Proxy(brick_grid=grid, **args)
 
 

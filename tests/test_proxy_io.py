@@ -175,5 +175,10 @@ def test_invalid_nets_are_refused():
     with pytest.raises(ProxyError):
         Net(W1=np.zeros((3, 3)), b1=np.zeros(3), w2=np.zeros(3), b2=0, lo=[0] * 3, hi=[1, 0, 1])
     rng = np.random.default_rng(9)
+    two = [_net(rng, 2, [0] * 3, [1] * 3), _net(rng, 2, [1, 0, 0], [2, 1, 1])]
+    with pytest.raises(ProxyError):  # more nets than bricks
+        Proxy(np.eye(4), (2, 2, 2), two, brick_grid=(1, 1, 1))
     with pytest.raises(ProxyError):
-        Proxy(np.eye(4), (2, 2, 2), [_net(rng, 2, [0] * 3, [1] * 3)], brick_grid=(2, 1, 1))
+        Proxy(np.eye(4), (2, 2, 2), two, brick_grid=(2, 0, 1))
+    # Fewer nets than bricks: empty bricks are stored as nothing.
+    assert Proxy(np.eye(4), (2, 2, 2), two[:1], brick_grid=(2, 1, 1)).brick_grid == (2, 1, 1)

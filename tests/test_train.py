@@ -141,6 +141,7 @@ def test_bricked_mode_skips_empty_bricks_and_partitions_the_bounds():
     # exactly the bricks holding smoke have nets: the two opposite corners
     assert len(p.nets) == 2
     assert p.meta["bricks"] == [2, 2, 2] and p.meta["bricks_empty"] == 6
+    assert p.brick_grid == (2, 2, 2) and len(p.nets) == 2
     boxes = [(n.lo, n.hi) for n in p.nets]
     for blo, bhi in boxes:
         assert np.all(blo >= lo) and np.all(bhi <= hi)
