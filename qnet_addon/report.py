@@ -239,8 +239,12 @@ def _fit_child(vol_path, out_path, seconds, kw):
     t0 = time.perf_counter()
     p = fit(vol, seconds=seconds, seed=0, **kw)
     wall = time.perf_counter() - t0
-    p.meta["report_fit_wall_s"] = wall
-    p.save(out_path)
+    # pickled, not Proxy.save: a bricked proxy with empty bricks does not survive save/load_proxy
+    # ("brick_grid (4, 4, 4) does not match the 60 nets of the proxy")
+    import pickle
+
+    with open(out_path, "wb") as fh:
+        pickle.dump((p, wall), fh)
 
 
 def _fit_guarded(fit, vol, seconds, quiet, subprocess_dir=None, **kw):
@@ -251,12 +255,10 @@ def _fit_guarded(fit, vol, seconds, quiet, subprocess_dir=None, **kw):
     if subprocess_dir is not None:
         import multiprocessing
 
-        from .proxy import load_proxy
-
         vol_path = os.path.join(subprocess_dir, "volume.npz")
         if not os.path.exists(vol_path):
             vol.save(vol_path)
-        out_path = os.path.join(subprocess_dir, f"proxy_{len(os.listdir(subprocess_dir))}.npz")
+        out_path = os.path.join(subprocess_dir, f"proxy_{len(os.listdir(subprocess_dir))}.pickle")
         ctx = multiprocessing.get_context("spawn")
         t0 = time.perf_counter()
         proc = ctx.Process(target=_fit_child, args=(vol_path, out_path, seconds, kw), daemon=True)
@@ -270,8 +272,11 @@ def _fit_guarded(fit, vol, seconds, quiet, subprocess_dir=None, **kw):
         if proc.exitcode != 0 or not os.path.exists(out_path):
             _log(f"fit {kw} failed in its child process (exit {proc.exitcode}): skipped", quiet)
             return None, time.perf_counter() - t0
-        p = load_proxy(out_path)
-        return p, float(p.meta.get("report_fit_wall_s", time.perf_counter() - t0))
+        import pickle
+
+        with open(out_path, "rb") as fh:
+            p, wall = pickle.load(fh)
+        return p, float(wall)
 
     from .train import FitCancelled
 
@@ -961,7 +966,9 @@ def write_summary(fig, out_dir):
              "(time-limited fits, seed 0), so the larger nets got fewer iterations per parameter.", "",
              "![pareto](pareto.png)", "", "![pareto, transmittance p99](pareto_T_p99.png)", ""]
     tt = fig.get("turntable")
-    if tt:
+    if tt and tt.get("error"):
+        lines += ["## Turntable", "", f"Failed: {tt['error']}", ""]
+    if tt and tt.get("axes"):
         lines += [f"## Turntable ({tt['model']} vs trilinear DDA, {tt['resolution'][0]}x{tt['resolution'][1]}, "
                   f"step {tt['step_deg']:g} deg)", "",
                   "| axis | views | Q-Net ms (min–max) | DDA ms (min–max) | DDA ms at 90° multiples | DDA ms at odd 45° "
@@ -981,7 +988,9 @@ def write_summary(fig, out_dir):
         if "steps" in tt.get("plots", {}):
             lines += ["![turntable cells](turntable_steps.png)", ""]
     sc = fig.get("scaling")
-    if sc:
+    if sc and sc.get("error"):
+        lines += ["## Scaling", "", f"Failed: {sc['error']}", ""]
+    if sc and sc.get("pixels"):
         lines += ["## Scaling", "", "| pixels | Q-Net ms | DDA trilinear ms | DDA nearest ms |", "|---|---|---|---|"]
         for r in sc["pixels"]:
             lines.append(f"| {r['width']}x{r['height']} | {_ms(r['qnet_s'])} | {_ms(r['dda_trilinear_s'])} | "
@@ -1091,9 +1100,20 @@ def run(mode="full", out="report", sample="plume", frame=40, blender=True, quiet
     fig["input"] = {"sample": sample, "frame": info.get("frame", frame), "blend": os.path.relpath(info["blend"], ROOT),
                     "grid_shape": list(vol.density.shape), "camera_resolution": list(cam.image_size())}
 
-    def section(name, fn):
+    def section(name, fn, fallback=None):
+        # a failing later section is recorded (and the rest of the report still written); the fits and the
+        # Pareto section are the report's core and propagate their errors
         t0 = time.perf_counter()
-        r = fn()
+        try:
+            r = fn()
+        except Exception as exc:
+            if fallback is None:
+                raise
+            import traceback
+
+            traceback.print_exc()
+            r = dict(fallback, error=f"{type(exc).__name__}: {exc}")
+            _log(f"section {name} failed: {r['error']}", quiet)
         fig["sections_s"][name] = time.perf_counter() - t0
         return r
 
@@ -1106,17 +1126,21 @@ def run(mode="full", out="report", sample="plume", frame=40, blender=True, quiet
     fig["best_value"] = {k: bv[k] for k in ("label", "time_s", "error", "floats", "speedup_vs_exact_dda")}
     proxy = next(p for kind, params, p, _ in models if kind == "qnet" and _proxy_label(p) == bv["label"])
     pngs = list(plot_pareto(pareto, out).values())
-    fig["turntable"] = section("turntable", lambda: run_turntables(vol, cam, proxy, cfg, out, quiet))
+    fig["turntable"] = section("turntable", lambda: run_turntables(vol, cam, proxy, cfg, out, quiet),
+                               {"axes": {}, "plots": {}})
     pngs += list(fig["turntable"]["plots"].values())
     for a in fig["turntable"]["axes"].values():
         pngs += list(a["plots"].values())
-    fig["scaling"] = section("scaling", lambda: run_scaling(vol, cam, proxy, cfg, quiet))
-    pngs += list(plot_scaling(fig["scaling"], out).values())
+    fig["scaling"] = section("scaling", lambda: run_scaling(vol, cam, proxy, cfg, quiet),
+                             {"model": _proxy_label(proxy), "pixels": [], "voxels": [], "pool": None})
+    if fig["scaling"]["pixels"]:
+        pngs += list(plot_scaling(fig["scaling"], out).values())
     fig["memory"] = run_memory(vol, info, pareto)
     pngs += list(plot_memory(fig["memory"], out).values())
-    fig["gpu"] = section("gpu", lambda: run_gpu(vol, cam, proxy, cfg, quiet))
+    fig["gpu"] = section("gpu", lambda: run_gpu(vol, cam, proxy, cfg, quiet), {"available": False, "note": "failed"})
     if blender:
-        fig["blender"] = section("blender", lambda: run_blender(info, cfg, tau_ref, bv["error"]["mre_0.1"], quiet))
+        fig["blender"] = section("blender", lambda: run_blender(info, cfg, tau_ref, bv["error"]["mre_0.1"], quiet),
+                                 {"available": False, "note": "the Cycles section failed"})
     else:
         fig["blender"] = {"available": False, "note": "Skipped (--no-blender)."}
     fig["machine"]["load_average_end"] = _load()
