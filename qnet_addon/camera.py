@@ -358,46 +358,17 @@ class CameraSpec:
         the left.  The visible segment of each ray is ``t_near <= t <= t_far``.
         """
         w, h = self._size(width, height)
-        spec = self if (w, h) == self.image_size() else self.with_resolution(w, h)
-        xmin, xmax, ymin, ymax = spec.view_plane()
-        u = (np.arange(w, dtype=np.float64) + 0.5) / w
-        v = (np.arange(h, dtype=np.float64) + 0.5) / h
-        x = xmin + u * (xmax - xmin)                # left -> right, (W,)
-        y = ymax - v * (ymax - ymin)                # top -> bottom, (H,)
-        rot, pos = spec._rotation_position()
-        # World-space image of camera-local (x, y, z) per component, shape (H, W, 3).
-        z = -1.0 if spec.type == "PERSP" else -spec.clip_start
-        world = np.empty((h, w, 3), dtype=np.float64)
-        for k in range(3):
-            world[..., k] = (x[None, :] * rot[k, 0] + y[:, None] * rot[k, 1]) + z * rot[k, 2]
-        if spec.type == "PERSP":
-            # Camera-local point (x, y, -1) has depth 1, so a unit ray reaches depth D at
-            # t = D * |world vector|: clipping by depth, as Blender does.
-            norm = np.sqrt(np.einsum("hwk,hwk->hw", world, world))
-            directions = world
-            directions /= norm[..., None]
-            origins = np.empty_like(directions)
-            origins[...] = pos
-            t_near = spec.clip_start * norm
-            t_far = spec.clip_end * norm
-        else:
-            origins = world
-            origins += pos
-            axis = -rot[:, 2] / np.linalg.norm(rot[:, 2])
-            directions = np.empty_like(origins)
-            directions[...] = axis
-            t_near = np.zeros((h, w))
-            t_far = np.full((h, w), spec.clip_end - spec.clip_start)
-        return origins, directions, t_near, t_far
+        o, d, t_near, t_far = self.rays_for_pixels(0, w * h, width, height)
+        return o.reshape(h, w, 3), d.reshape(h, w, 3), t_near.reshape(h, w), t_far.reshape(h, w)
 
     def rays_for_pixels(self, start, stop, width=None, height=None):
         """The rays of the flat pixel indices ``start <= i < stop`` (row-major, row 0 at the top).
 
         Pixel ``i`` is ``[row, col] = divmod(i, W)`` of :meth:`rays` with the same
-        ``width``/``height``; every value is computed with the same floating-point
-        operations in the same order, so the result equals the matching slice of
-        ``rays()`` (reshaped to ``(H*W, ...)``) bit for bit.  Render workers use it
-        to make the rays of their own pixels only.
+        ``width``/``height``: :meth:`rays` is this over the whole image, so the
+        result equals the matching slice of ``rays()`` (reshaped to ``(H*W, ...)``)
+        bit for bit.  Render workers use it to make the rays of their own pixels
+        only.
 
         Returns ``(origins, directions, t_near, t_far)`` of shapes (n, 3), (n, 3),
         (n,), (n,), float64, with ``n = stop - start``.
@@ -414,7 +385,8 @@ class CameraSpec:
                 f"pixels; give 0 <= start <= stop <= {total}.")
         spec = self if (w, h) == self.image_size() else self.with_resolution(w, h)
         xmin, xmax, ymin, ymax = spec.view_plane()
-        # Same per-axis coordinates as rays(): computed for the whole axis, then picked.
+        # Per-axis coordinates, computed for the whole axis and then picked, so a
+        # pixel's values never depend on the range asked for.
         u = (np.arange(w, dtype=np.float64) + 0.5) / w
         v = (np.arange(h, dtype=np.float64) + 0.5) / h
         x = xmin + u * (xmax - xmin)

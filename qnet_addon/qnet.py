@@ -655,6 +655,26 @@ def _lattice_box_integrals(W1, b1, edges):
     return out
 
 
+def _cells_in_box(net, shape):
+    """Per axis, the grid cells [i-0.5, i+0.5] that overlap the net's box and the
+    overlap interval: three (cells, a, b) tuples, or None when none overlap."""
+    axes = []
+    for j in range(3):
+        lo, hi = net.lo[j], net.hi[j]
+        first = max(0, int(math.floor(lo + 0.5)))
+        last = min(shape[j] - 1, int(math.ceil(hi - 0.5)))
+        if last < first:
+            return None
+        cells = np.arange(first, last + 1)
+        a = np.maximum(cells - 0.5, lo)
+        b = np.minimum(cells + 0.5, hi)
+        keep = b > a
+        if not keep.any():
+            return None
+        axes.append((cells[keep], a[keep], b[keep]))
+    return axes
+
+
 def proxy_cell_averages(proxy, shape):
     """Exact averages of the proxy density over the cells [i-0.5, i+0.5]^3 of a grid of ``shape``.
 
@@ -662,20 +682,8 @@ def proxy_cell_averages(proxy, shape):
     shape = tuple(int(v) for v in shape)
     out = np.zeros(shape)
     for net in proxy.nets:
-        axes = []
-        for j in range(3):
-            lo, hi = net.lo[j], net.hi[j]
-            first = max(0, int(math.floor(lo + 0.5)))
-            last = min(shape[j] - 1, int(math.ceil(hi - 0.5)))
-            if last < first:
-                axes = None
-                break
-            cells = np.arange(first, last + 1)
-            a = np.maximum(cells - 0.5, lo)
-            b = np.minimum(cells + 0.5, hi)
-            keep = b > a
-            axes.append((cells[keep], a[keep], b[keep]))
-        if axes is None or any(ax[0].size == 0 for ax in axes):
+        axes = _cells_in_box(net, shape)
+        if axes is None:
             continue
         scale = 2.0 / (net.hi - net.lo)
         # consecutive kept cells share faces: the edges of a rectilinear lattice (u coords)
@@ -695,20 +703,8 @@ def _proxy_cell_averages_per_cell(proxy, shape):
     shape = tuple(int(v) for v in shape)
     out = np.zeros(shape)
     for net in proxy.nets:
-        axes = []
-        for j in range(3):
-            lo, hi = net.lo[j], net.hi[j]
-            first = max(0, int(math.floor(lo + 0.5)))
-            last = min(shape[j] - 1, int(math.ceil(hi - 0.5)))
-            if last < first:
-                axes = None
-                break
-            cells = np.arange(first, last + 1)
-            a = np.maximum(cells - 0.5, lo)
-            b = np.minimum(cells + 0.5, hi)
-            keep = b > a
-            axes.append((cells[keep], a[keep], b[keep]))
-        if axes is None or any(ax[0].size == 0 for ax in axes):
+        axes = _cells_in_box(net, shape)
+        if axes is None:
             continue
         ci, cj, ck = np.meshgrid(axes[0][0], axes[1][0], axes[2][0], indexing="ij")
         lo_b = np.stack(np.meshgrid(axes[0][1], axes[1][1], axes[2][1], indexing="ij"), -1).reshape(-1, 3)
