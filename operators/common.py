@@ -27,6 +27,16 @@ def is_batch(context):
     return bpy.app.background or context.window is None
 
 
+def poll_ok(cls, *problems):
+    """An operator's poll result for ``problems`` (sentences, or None/"" for none):
+    False with Blender's poll message set to the first one, so the tooltip says why."""
+    for problem in problems:
+        if problem:
+            cls.poll_message_set(problem)
+            return False
+    return True
+
+
 def no_job_running(cls):
     job = jobs.active()
     if job is not None:

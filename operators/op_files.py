@@ -8,7 +8,7 @@ from bpy.types import Operator
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from . import state, work
-from .common import sentence
+from .common import poll_ok, sentence
 
 
 class QNET_OT_export_model(Operator, ExportHelper):
@@ -22,11 +22,7 @@ class QNET_OT_export_model(Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        msg = state.model_problem(context)
-        if msg:
-            cls.poll_message_set(msg)
-            return False
-        return True
+        return poll_ok(cls, state.model_problem(context))
 
     def execute(self, context):
         obj = state.resolve_domain(context)
@@ -51,11 +47,7 @@ class QNET_OT_import_model(Operator, ImportHelper):
 
     @classmethod
     def poll(cls, context):
-        msg = state.domain_problem(context)
-        if msg:
-            cls.poll_message_set(msg)
-            return False
-        return True
+        return poll_ok(cls, state.domain_problem(context))
 
     def execute(self, context):
         from ..qnet_addon.proxy import load_proxy

@@ -8,7 +8,7 @@ from bpy.props import EnumProperty, IntProperty, StringProperty
 from bpy.types import Operator
 
 from . import jobs, state, work
-from .common import JobOperatorMixin, no_job_running, sentence
+from .common import JobOperatorMixin, no_job_running, poll_ok, sentence
 
 
 def _fmt_s(v):
@@ -23,11 +23,7 @@ class QNET_OT_read_source(Operator):
 
     @classmethod
     def poll(cls, context):
-        msg = state.domain_problem(context)
-        if msg:
-            cls.poll_message_set(msg)
-            return False
-        return True
+        return poll_ok(cls, state.domain_problem(context))
 
     def execute(self, context):
         obj = state.resolve_domain(context)
@@ -58,14 +54,8 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
 
     @classmethod
     def poll(cls, context):
-        msg = state.domain_problem(context)
-        if msg:
-            cls.poll_message_set(msg)
-            return False
-        if not state.torch_available():
-            cls.poll_message_set("Fitting needs PyTorch; install it from the Q-Net panel")
-            return False
-        return no_job_running(cls)
+        no_torch = None if state.torch_available() else "Fitting needs PyTorch; install it from the Q-Net panel"
+        return poll_ok(cls, state.domain_problem(context), no_torch) and no_job_running(cls)
 
     def prepare(self, context):
         obj = state.resolve_domain(context)
@@ -147,11 +137,7 @@ class QNET_OT_render(JobOperatorMixin, Operator):
 
     @classmethod
     def poll(cls, context):
-        for msg in (state.domain_problem(context), state.camera_problem(context)):
-            if msg:
-                cls.poll_message_set(msg)
-                return False
-        return no_job_running(cls)
+        return poll_ok(cls, state.domain_problem(context), state.camera_problem(context)) and no_job_running(cls)
 
     def prepare(self, context):
         s = state.settings(context)

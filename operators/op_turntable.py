@@ -17,7 +17,7 @@ from bpy.types import Operator
 from mathutils import Matrix
 
 from . import state, work
-from .common import JobOperatorMixin, no_job_running, sentence
+from .common import JobOperatorMixin, no_job_running, poll_ok, sentence
 
 
 def turntable_task(spec, frame, cam_dict, model_text, settings, axis, distance, step, out_dir, progress, cancel,
@@ -135,11 +135,8 @@ class QNET_OT_turntable(JobOperatorMixin, Operator):
 
     @classmethod
     def poll(cls, context):
-        for msg in (state.domain_problem(context), state.camera_problem(context), state.model_problem(context)):
-            if msg:
-                cls.poll_message_set(msg)
-                return False
-        return no_job_running(cls)
+        return (poll_ok(cls, state.domain_problem(context), state.camera_problem(context), state.model_problem(context))
+                and no_job_running(cls))
 
     def prepare(self, context):
         s = state.settings(context)
