@@ -954,7 +954,8 @@ def write_summary(fig, out_dir):
              f"in {fig['elapsed_s'] / 60:.1f} min on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(fig['finished']))}. "
              f"Sample: {fig['input']['sample']} frame {fig['input']['frame']}, its camera at {w}x{h}, grid "
              f"{'x'.join(map(str, p['grid_shape']))} ({p['voxels']} voxels). Every time is a median of {p['repeats']} "
-             f"after a warm-up, in one process on this machine; the machine was shared, so the times are noisy. "
+             f"after a warm-up, in one process on this machine, on one thread for every method (the compiled DDA "
+             f"included), so the times compare per core; the pool section measures several workers. "
              f"Error against the exact trilinear DDA (the field Blender renders).", "",
              "## Time against error (headline)", "", headline_table(p), "",
              f"Pareto front (time vs MRE 0.1): {', '.join(fig['pareto_front']['mre_0.1'])}.", "",
@@ -1096,6 +1097,12 @@ def run(mode="full", out="report", sample="plume", frame=40, blender=True, quiet
     t_start = time.perf_counter()
     os.makedirs(out, exist_ok=True)
     fig = {"mode": mode, "config": cfg, "machine": machine_info(), "started": time.time(), "sections_s": {}}
+    # Compare per core: the numba DDA would otherwise use every core while the NumPy
+    # closed form and marchers use one.  The pool section measures several workers.
+    from . import dda as _dda
+    if _dda._numba is not None:
+        _dda._numba.set_num_threads(1)
+    fig["machine"]["timing_threads"] = 1
     vol, cam, info = load_sample(sample, frame)
     fig["input"] = {"sample": sample, "frame": info.get("frame", frame), "blend": os.path.relpath(info["blend"], ROOT),
                     "grid_shape": list(vol.density.shape), "camera_resolution": list(cam.image_size())}
