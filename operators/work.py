@@ -153,15 +153,14 @@ def python_executable():
     """The Python interpreter to run workers with (``sys.executable`` unless it is Blender itself)."""
     import sys
 
-    exe = sys.executable or ""
-    if "blender" not in os.path.basename(exe).lower() and exe:
-        return exe
-    ver = f"{sys.version_info[0]}.{sys.version_info[1]}"
-    for cand in (os.path.join(sys.prefix, "bin", f"python{ver}"), os.path.join(sys.prefix, "bin", "python3"),
-                 os.path.join(sys.prefix, "bin", "python.exe"), os.path.join(sys.prefix, "python.exe")):
-        if os.path.isfile(cand):
-            return cand
-    raise QNetError("Cannot find Blender's Python interpreter to run the fit in; reinstall Blender.")
+    from ..qnet_addon.pool import blender_python
+
+    if "blender" not in os.path.basename(sys.executable or "").lower() and sys.executable:
+        return sys.executable
+    exe = blender_python()
+    if exe is None:
+        raise QNetError("Cannot find Blender's Python interpreter to run the fit in; reinstall Blender.")
+    return exe
 
 
 def fit_in_process(vol, kwargs, progress, cancel):

@@ -255,7 +255,7 @@ def _start_guard(start_method):
     added_path = root is not None and root not in sys.path
     saved_env = {k: os.environ.get(k) for k in _THREAD_ENV}
     saved_exe = mp_spawn.get_executable()
-    exe = _python_executable()
+    exe = blender_python()
     try:
         sys.modules["__main__"] = stub
         if added_path:
@@ -281,8 +281,9 @@ def _start_guard(start_method):
             mp_spawn.set_executable(saved_exe)
 
 
-def _python_executable():
-    """A Python interpreter to spawn when ``sys.executable`` is the Blender binary, else None."""
+def blender_python():
+    """The Python interpreter bundled with Blender when ``sys.executable`` is the Blender
+    binary itself (older releases), else None: ``sys.executable`` can run workers."""
     exe = sys.executable or ""
     if "blender" not in os.path.basename(exe).lower():
         return None
