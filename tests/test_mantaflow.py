@@ -290,6 +290,9 @@ def test_volume_npz_round_trip_and_foreign_files(tmp_path):
     with pytest.raises(VolumeError, match="could not be read as a volume .npz"):
         Volume.load(tmp_path / "junk.npz")
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(p).st_mode & 0o777 == 0o666 & ~umask  # like a plain open(), not mkstemp's 0600
 
 
 # ------------------------------------------------------------------ bpy side
