@@ -4,6 +4,7 @@ or synchronously (batch), show progress, cancel with Esc, report one sentence.""
 import threading
 
 import bpy
+from bpy.props import IntProperty
 
 from . import jobs
 from .state import tag_redraw
@@ -25,6 +26,15 @@ def sentence(exc):
 
 def is_batch(context):
     return bpy.app.background or context.window is None
+
+
+class ImageSizeProps:
+    """Operator properties for an image size override, shared by render and turntable."""
+
+    width: IntProperty(name="Width", default=0, min=0, options={'SKIP_SAVE'},
+                       description="Image width in pixels (0: scene size x the panel's percentage)")
+    height: IntProperty(name="Height", default=0, min=0, options={'SKIP_SAVE'},
+                        description="Image height in pixels (0: scene size x the panel's percentage)")
 
 
 def poll_ok(cls, *problems):

@@ -4,11 +4,11 @@ import json
 import os
 
 import bpy
-from bpy.props import EnumProperty, IntProperty, StringProperty
+from bpy.props import EnumProperty, StringProperty
 from bpy.types import Operator
 
 from . import jobs, state, work
-from .common import JobOperatorMixin, no_job_running, poll_ok, sentence
+from .common import ImageSizeProps, JobOperatorMixin, no_job_running, poll_ok, sentence
 
 
 def _fmt_s(v):
@@ -114,7 +114,7 @@ _PATH_OPTIONS = _path_options()
 _METHODS = {'QNET': ("qnet",), 'DDA': ("dda",), 'BOTH': ("qnet", "dda")}
 
 
-class QNET_OT_render(JobOperatorMixin, Operator):
+class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
     bl_idname = "qnet.render"
     bl_label = "Render Optical Depth"
     bl_description = "Render optical depth from the active camera with Q-Net, DDA or both, in the background"
@@ -130,10 +130,6 @@ class QNET_OT_render(JobOperatorMixin, Operator):
     filepath: StringProperty(
         name="File Path", default="", subtype='FILE_PATH', options=_PATH_OPTIONS,
         description="Also save the results as OpenEXR here ('//' = the .blend's folder, '#' = frame digits)")
-    width: IntProperty(name="Width", default=0, min=0, options={'SKIP_SAVE'},
-                       description="Image width in pixels (0: scene size x the panel's percentage)")
-    height: IntProperty(name="Height", default=0, min=0, options={'SKIP_SAVE'},
-                        description="Image height in pixels (0: scene size x the panel's percentage)")
 
     @classmethod
     def poll(cls, context):

@@ -12,12 +12,12 @@ import os
 import time
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import EnumProperty, FloatProperty, StringProperty
 from bpy.types import Operator
 from mathutils import Matrix
 
 from . import state, work
-from .common import JobOperatorMixin, no_job_running, poll_ok, sentence
+from .common import ImageSizeProps, JobOperatorMixin, no_job_running, poll_ok, sentence
 
 
 def turntable_task(spec, frame, cam_dict, model_text, settings, axis, distance, step, out_dir, progress, cancel,
@@ -108,7 +108,7 @@ def _set_pose(obj, pose):
         setattr(obj, k, v)
 
 
-class QNET_OT_turntable(JobOperatorMixin, Operator):
+class QNET_OT_turntable(ImageSizeProps, JobOperatorMixin, Operator):
     bl_idname = "qnet.turntable"
     bl_label = "Run Turntable"
     bl_description = ("Orbit the camera round the smoke, render Q-Net and DDA at every step and write images, "
@@ -128,10 +128,6 @@ class QNET_OT_turntable(JobOperatorMixin, Operator):
                         description="Degrees between views (0: the panel's setting, 2.5 by default)")
     directory: StringProperty(name="Output", default="", subtype='DIR_PATH', options={'SKIP_SAVE'},
                               description="Output folder (empty: the panel's setting)")
-    width: IntProperty(name="Width", default=0, min=0, options={'SKIP_SAVE'},
-                       description="Image width in pixels (0: scene size x the panel's percentage)")
-    height: IntProperty(name="Height", default=0, min=0, options={'SKIP_SAVE'},
-                        description="Image height in pixels (0: scene size x the panel's percentage)")
 
     @classmethod
     def poll(cls, context):
