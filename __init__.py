@@ -4,17 +4,24 @@
 The core lives in ``qnet_addon`` (never imports bpy); ``operators`` translates
 Blender state into core calls; ``ui`` draws.  Dependencies point one way:
 ui -> operators -> qnet_addon.
-"""
-from . import operators, ui
 
-_MODULES = (operators, ui)
+The bpy layer is imported in register(), not at import time, so importing this
+file outside Blender (e.g. pytest collecting the repository root as a package,
+whatever the checkout folder is called) has no side effects and cannot fail.
+"""
+
+
+def _modules():
+    from . import operators, ui
+
+    return (operators, ui)
 
 
 def register():
-    for module in _MODULES:
+    for module in _modules():
         module.register()
 
 
 def unregister():
-    for module in reversed(_MODULES):
+    for module in reversed(_modules()):
         module.unregister()
