@@ -594,11 +594,12 @@ def test_modal_flow_progress_finish_and_escape(ext, tmp_path, monkeypatch):
     assert reports[-1][0] == {'INFO'} and "Rendered 'Domain' frame 38 at 32x24" in reports[-1][1]
     np.testing.assert_allclose(pixels(bpy, "OD DDA")[::-1, :, 0], core_dda(bpy), rtol=1e-6)
     # A turntable: the camera follows the finished views, Esc keeps them, and the camera is put back exactly.
+    # 36 views, so Esc after the second one always lands mid-run, however fast the machine is.
     cam = bpy.context.scene.camera
     pose = (tuple(cam.location), tuple(cam.rotation_euler), tuple(cam.scale))
     seen = []
     op, reports = _modal_operator("QNET_OT_turntable", bpy, module="op_turntable", axis='Z', distance=0.0,
-                                  step=45.0, directory=str(tmp_path / "tt_modal"), width=W, height=H)
+                                  step=10.0, directory=str(tmp_path / "tt_modal"), width=W, height=H)
     real_describe = op.describe
     op.describe = lambda job: (real_describe(job), seen.append(tuple(cam.location)))[0]
     ctx = _Context(bpy)
@@ -613,7 +614,7 @@ def test_modal_flow_progress_finish_and_escape(ext, tmp_path, monkeypatch):
     assert any(loc != pose[0] for loc in seen)                         # it did move along
     assert (tuple(cam.location), tuple(cam.rotation_euler), tuple(cam.scale)) == pose
     tt = ext_mod("state").load_json(bpy.context.scene.qnet.last_turntable)
-    assert tt["cancelled"] and 2 <= tt["views"] < 8 and tt["total"] == 8
+    assert tt["cancelled"] and 2 <= tt["views"] < 36 and tt["total"] == 36
     no_leaks()
 
 
