@@ -25,8 +25,8 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from qnet_addon import dda  # noqa: E402
-from qnet_addon.volume import Volume  # noqa: E402
+from qnet_addon.integrators import dda  # noqa: E402
+from qnet_addon.io.volume import Volume  # noqa: E402
 
 AIM_STEPS_PER_S = 50e6
 
@@ -36,7 +36,7 @@ AIM_STEPS_PER_S = 50e6
 # --------------------------------------------------------------------------
 
 def load_plume(sample_dir, frame=None):
-    from qnet_addon.mantaflow import DomainSpec, load_domain_volume
+    from qnet_addon.io.mantaflow import DomainSpec, load_domain_volume
     with open(os.path.join(sample_dir, "scene.json")) as f:
         scene = json.load(f)
     with open(os.path.join(sample_dir, "blender_truth.json")) as f:
@@ -71,7 +71,7 @@ def synthetic_volume(n=64):
 def camera_rays(cam, scale):
     """(origins, directions, t_near, t_far) for the camera at ``scale`` x its resolution."""
     try:
-        from qnet_addon.camera import CameraSpec
+        from qnet_addon.io.camera import CameraSpec
     except ImportError:
         CameraSpec = None
     w = int(cam["resolution_x"] * cam.get("resolution_percentage", 100) // 100 * scale)
@@ -81,7 +81,7 @@ def camera_rays(cam, scale):
         known = {f.name for f in dataclasses.fields(CameraSpec)}
         spec = CameraSpec.from_dict({k: v for k, v in cam.items() if k in known})
         o, d, tn, tf = spec.rays(w, h)
-        return o, d, tn, tf, "qnet_addon.camera.CameraSpec"
+        return o, d, tn, tf, "qnet_addon.io.camera.CameraSpec"
     # fallback: pinhole, horizontal sensor fit, looking down the camera's -Z
     m = np.asarray(cam["matrix_world"], dtype=np.float64)
     rot = m[:3, :3] / np.linalg.norm(m[:3, :3], axis=0)

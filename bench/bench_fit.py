@@ -7,7 +7,7 @@
 the sample's scene.json unless --frame is given), a .vdb or a volume .npz
 (keys density + index_to_world, or density + matrix_world as in samples/*/).
 
-1. Method comparison: every method in qnet_addon.train.METHODS with the SAME
+1. Method comparison: every method in qnet_addon.fitting.train.METHODS with the SAME
    time budget, seed and volume, in single-net mode (--single-neurons) and in
    bricked mode (--bricks, --brick-neurons), float32; then float32 vs float64
    for the two best methods of each mode.
@@ -30,7 +30,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 from qnet_addon import Volume  # noqa: E402
-from qnet_addon.train import METHODS, fit  # noqa: E402
+from qnet_addon.fitting.train import METHODS, fit  # noqa: E402
 
 
 def load(path, frame=None):
@@ -128,7 +128,7 @@ def main(argv=None):
                     seconds=a.compare_seconds, seed=a.seed, **nk)
     if not a.skip_cancel:
         import threading
-        from qnet_addon.train import FitCancelled
+        from qnet_addon.fitting.train import FitCancelled
         print("\n== cancel latency (single net, done-neurons, default method) ==")
         ev = threading.Event()
         stamp = {}

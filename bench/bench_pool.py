@@ -45,7 +45,7 @@ if ROOT not in sys.path:
 import numpy as np  # noqa: E402
 
 from qnet_addon import pool  # noqa: E402
-from qnet_addon.camera import CameraSpec  # noqa: E402
+from qnet_addon.io.camera import CameraSpec  # noqa: E402
 from qnet_addon.cli import load_input  # noqa: E402
 from qnet_addon.proxy import Net, Proxy  # noqa: E402
 from qnet_addon.render import render_dda  # noqa: E402

@@ -132,7 +132,7 @@ def main(argv=None):
     if not args.no_dda:
         try:
             from qnet_addon import march
-            from qnet_addon.volume import Volume
+            from qnet_addon.io.volume import Volume
             for n in res:
                 p = make_proxy(n, args.hidden, world)
                 rng = np.random.default_rng(2)
@@ -199,7 +199,7 @@ def main(argv=None):
 
 
 def chord_lengths(proxy, o, d):
-    from qnet_addon.qnet import _rays_to_index, clip_rays_to_box
+    from qnet_addon.proxy.closed_form import _rays_to_index, clip_rays_to_box
     _, xo, xd, _, _, _ = _rays_to_index(proxy, o, d)
     lo, hi = proxy.bounds_index()
     t0, t1, hit = clip_rays_to_box(xo, xd, lo, hi)

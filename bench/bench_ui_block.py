@@ -1,7 +1,7 @@
 """How long Blender's main thread is blocked while the extension fits or renders.
 
-Runs the operators' own background jobs (``operators.jobs.BackgroundJob``
-around ``operators.work.fit_task`` / ``render_task``) on the plume sample in
+Runs the operators' own background jobs (``qnet_addon.jobs.BackgroundJob``
+around ``qnet_addon.tasks.fit_task`` / ``render_task``) on the plume sample in
 the PyPI ``bpy`` module and, on the main thread, polls them every
 ``--interval`` seconds as the modal operator's timer does, recording the gap
 between successive polls.  For contrast it times the same fit run
@@ -57,8 +57,8 @@ def main(argv=None):
     import bpy
     mod = load_extension()
     mod.register()
-    jobs = sys.modules[f"{PKG}.operators.jobs"]
-    work = sys.modules[f"{PKG}.operators.work"]
+    jobs = sys.modules[f"{PKG}.qnet_addon.jobs"]
+    work = sys.modules[f"{PKG}.qnet_addon.tasks"]
     state = sys.modules[f"{PKG}.operators.state"]
     tmp = tempfile.mkdtemp()
     shutil.copytree(os.path.join(ROOT, "samples", "plume"), os.path.join(tmp, "plume"),

@@ -9,7 +9,14 @@ behind.
 """
 import bpy
 
-from . import common, jobs, op_deps, op_files, op_jobs, op_turntable, state, work
+from . import common
+from ..qnet_addon import jobs
+from . import op_deps
+from . import op_files
+from . import op_jobs
+from . import op_turntable
+from . import state
+from ..qnet_addon import tasks as work
 
 CLASSES = (
     *state.CLASSES,

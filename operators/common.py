@@ -6,7 +6,8 @@ import threading
 import bpy
 from bpy.props import IntProperty
 
-from . import jobs
+from ..qnet_addon import jobs
+from ..qnet_addon.errors import is_cancel
 from .state import tag_redraw
 
 
@@ -110,7 +111,7 @@ class JobOperatorMixin:
             result = task(lambda info: None, threading.Event())
         except Exception as exc:  # noqa: BLE001 -- every failure becomes one report
             self.cleanup(context)
-            if jobs._is_cancel_error(exc):
+            if is_cancel(exc):
                 self.report({'WARNING'}, f"The {self.job_kind} was cancelled; previous results are unchanged.")
             else:
                 self.report({'ERROR'}, sentence(exc))

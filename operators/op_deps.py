@@ -9,7 +9,8 @@ import threading
 import bpy
 from bpy.types import Operator
 
-from . import jobs, state
+from ..qnet_addon import jobs
+from . import state
 from .common import no_job_running
 
 TORCH_SPEC = "torch==2.13.0"

@@ -7,7 +7,8 @@ from bpy.props import EnumProperty, StringProperty
 from bpy.types import Operator
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from . import state, work
+from . import state
+from ..qnet_addon import tasks as work
 from .common import poll_ok, sentence
 
 
@@ -94,7 +95,7 @@ class QNET_OT_save_results(Operator, ExportHelper):
         return True
 
     def execute(self, context):
-        from ..qnet_addon.imageio import write_exr
+        from ..qnet_addon.io.imageio import write_exr
 
         ch = {}
         keys = {'ALL': ("qnet", "dda", "error"), 'QNET': ("qnet",), 'DDA': ("dda",), 'ERROR': ("error",)}[self.which]

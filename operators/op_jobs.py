@@ -7,7 +7,9 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 from bpy.types import Operator
 
-from . import jobs, state, work
+from ..qnet_addon import jobs
+from . import state
+from ..qnet_addon import tasks as work
 from .common import ImageSizeProps, JobOperatorMixin, no_job_running, poll_ok, sentence
 
 
@@ -168,7 +170,7 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
         images = result["images"]
         # Write the file first: a bad path must leave the previous images intact too.
         if self.filepath:
-            from ..qnet_addon.imageio import write_exr
+            from ..qnet_addon.io.imageio import write_exr
             path = work.expand_frame_path(self.filepath, self._frame, state.blend_dir())
             try:
                 os.makedirs(os.path.dirname(path) or ".", exist_ok=True)

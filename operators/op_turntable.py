@@ -16,7 +16,8 @@ from bpy.props import EnumProperty, FloatProperty, StringProperty
 from bpy.types import Operator
 from mathutils import Matrix
 
-from . import state, work
+from . import state
+from ..qnet_addon import tasks as work
 from .common import ImageSizeProps, JobOperatorMixin, no_job_running, poll_ok, sentence
 
 
@@ -24,7 +25,7 @@ def turntable_task(spec, frame, cam_dict, model_text, settings, axis, distance, 
                    views_out=None):
     """Run the core turntable; a cancelled run returns the views it finished."""
     from ..qnet_addon import turntable
-    from ..qnet_addon.camera import CameraSpec
+    from ..qnet_addon.io.camera import CameraSpec
 
     progress({"stage": "reading", "fraction": 0.0})
     vol = work.load_volume(spec, frame)
@@ -80,8 +81,8 @@ def _run(turntable, base, centre, distance, axis, render_view, out_dir, step, se
         out = {"records": res.records, "csv": res.csv_path, "plots": dict(res.plot_paths),
                "cancelled": bool(res.cancelled), "total": res.total_views}
     except Exception as exc:  # noqa: BLE001
-        from .jobs import _is_cancel_error
-        if not (_is_cancel_error(exc) or cancel.is_set()):
+        from ..qnet_addon.errors import is_cancel
+        if not (is_cancel(exc) or cancel.is_set()):
             raise
         # Cancelled inside a view: the core wrote the CSV and plots of the finished views.
         csv_path = os.path.join(out_dir, f"turntable_{axis}.csv")

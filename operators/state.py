@@ -22,8 +22,8 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorPro
                        PointerProperty, StringProperty)
 from bpy.types import PropertyGroup
 
-from .domain_state import domain_spec_dict, find_fluid_domain_modifier, find_smoke_domains
-from .scene_state import camera_spec_dict
+from ..qnet_addon.io.blender_domain import domain_spec_dict, find_fluid_domain_modifier, find_smoke_domains
+from ..qnet_addon.io.blender_camera import camera_spec_dict
 
 IMAGE_NAMES = {"qnet": "OD Q-Net", "dda": "OD DDA", "error": "OD Error"}
 

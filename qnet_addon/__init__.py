@@ -16,20 +16,20 @@ world units along ``origin + t * direction`` for t >= 0.
 __version__ = "0.1.0"
 
 from .errors import QNetError, VolumeError  # noqa: E402
-from .volume import Volume  # noqa: E402
+from .io.volume import Volume  # noqa: E402
 
 
 def __getattr__(name):
     # Lazy so that ``import qnet_addon`` stays cheap (numba, torch) and so that
     # modules being developed do not break the import of the others.
     if name == "march":
-        from .dda import march
+        from .integrators.dda import march
         return march
     if name == "CameraSpec":
-        from .camera import CameraSpec
+        from .io.camera import CameraSpec
         return CameraSpec
     if name == "fit":
-        from .train import fit
+        from .fitting.train import fit
         return fit
     if name in ("Proxy", "load_proxy"):
         from . import proxy

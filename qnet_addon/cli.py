@@ -7,7 +7,6 @@ Sub-commands::
     render         INPUT -o tau.exr|tau.npy  (camera from the .blend or --camera-json)
                    --method dda|qnet|both [--model model.npz]
     fit            INPUT -o model.npz [--neurons N|auto] [--bricks B|auto] [--seconds S]
-    bench          [--quick|--tiny] [--out report/]   (the speed-against-error report)
 
 Errors are reported as one sentence on stderr with exit status 2; nothing is
 written unless the command succeeds.
@@ -36,7 +35,7 @@ def _resolution(text):
 
 def load_input(path, frame=None, domain=None, grid="density", camera=None):
     """A Volume and (when the input carries one) a camera dict from a .npz, .vdb or .blend."""
-    from .volume import Volume
+    from .io.volume import Volume
 
     ext = os.path.splitext(path)[1].lower()
     if not os.path.exists(path):
@@ -46,8 +45,8 @@ def load_input(path, frame=None, domain=None, grid="density", camera=None):
     if ext == ".vdb":
         return Volume.from_vdb(path, grid), None, {}
     if ext == ".blend":
-        from .blend import extract
-        from .mantaflow import DomainSpec, load_domain_volume
+        from .io.blend import extract
+        from .io.mantaflow import DomainSpec, load_domain_volume
 
         scene = extract(path, frame=frame, domain=domain, camera=camera)
         spec = DomainSpec.from_dict(scene["domain"])
@@ -70,8 +69,8 @@ def volume_summary(vol):
 
 
 def _write_image(path, tau):
-    from .imageio import write_exr
-    from .volume import atomic_write
+    from .io.imageio import write_exr
+    from .io.volume import atomic_write
 
     ext = os.path.splitext(path)[1].lower()
     if ext == ".exr":
@@ -92,8 +91,8 @@ def cmd_export_volume(args):
 
 
 def cmd_export_camera(args):
-    from .blend import extract
-    from .camera import CameraSpec
+    from .io.blend import extract
+    from .io.camera import CameraSpec
 
     scene = extract(args.input, frame=args.frame, camera=args.camera)
     cam = CameraSpec.from_dict(scene["camera"])
@@ -117,7 +116,7 @@ def _neurons(text):
 
 
 def cmd_fit(args):
-    from .train import fit
+    from .fitting.train import fit
 
     t0 = time.perf_counter()
     vol, _, info = load_input(args.input, args.frame, args.domain, args.grid)
@@ -155,8 +154,8 @@ def _suffixed(path, tag):
 
 
 def cmd_render(args):
-    from .camera import CameraSpec
-    from .imageio import transmittance_preview, write_png
+    from .io.camera import CameraSpec
+    from .io.imageio import transmittance_preview, write_png
     from .render import render_dda
 
     t0 = time.perf_counter()
@@ -225,7 +224,6 @@ def build_parser():
     p = argparse.ArgumentParser(prog="python -m qnet_addon", description="Q-Net Optical Depth core: exact and neural optical depth through smoke.")
     p.add_argument("--version", action="version", version=f"qnet_addon {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("bench", help="regenerate the speed-against-error report (python -m qnet_addon bench --help)")
 
     def common(sp):
         sp.add_argument("input", help=".blend (smoke domain), .vdb or volume .npz")
@@ -281,9 +279,9 @@ def build_parser():
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:
-        # The speed-against-error report has its own options (see qnet_addon/report.py).
-        from .report import main as report_main
-        return report_main(argv[1:])
+        print("error: the speed-against-error report is not part of the core (it needs the repository's "
+              "samples/); run `python bench/report.py --help` from a source checkout.", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

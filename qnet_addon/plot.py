@@ -741,7 +741,7 @@ def _draw_legend(c, ax, series, fs, markers, marker_r):
 
 def _finish(img, ax, path, return_axes):
     if path is not None:
-        from .imageio import write_png
+        from .io.imageio import write_png
         write_png(path, img)
     return (img, ax) if return_axes else img
 

@@ -53,7 +53,7 @@ import time
 import types
 from dataclasses import dataclass, field
 
-from .errors import QNetError
+from .errors import QNetError, RenderCancelled, WorkerDied
 
 __all__ = ["render", "RenderPool", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
            "METHODS", "SHM_PREFIX"]
@@ -72,12 +72,6 @@ _PROGRESS_EVERY_S = 0.1
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-class RenderCancelled(QNetError):
-    """The render was cancelled by the caller; no image was produced."""
-
-
-class WorkerDied(QNetError):
-    """A worker process ended without finishing (killed, crashed, out of memory)."""
 
 
 @dataclass
@@ -144,7 +138,7 @@ def _whole(name, value, minimum=1):
 
 
 def _as_camera(camera, resolution):
-    from .camera import CameraSpec
+    from .io.camera import CameraSpec
 
     if isinstance(camera, dict):
         camera = CameraSpec.from_dict(camera)
@@ -322,7 +316,7 @@ def _error_from_worker(kind, message):
 
     cls = getattr(errors, kind, None)
     if kind == "CameraError":
-        from .camera import CameraError as cls
+        from .io.camera import CameraError as cls
     elif kind == "ProxyError":
         from .proxy import ProxyError as cls
     if not (isinstance(cls, type) and issubclass(cls, QNetError)):
@@ -348,7 +342,7 @@ class _Job:
         self.camera = _as_camera(camera, resolution)
         self.width, self.height = self.camera.image_size()
         self.n_pix = self.width * self.height
-        from .dda import INTERPOLATIONS
+        from .integrators.dda import INTERPOLATIONS
 
         if interpolation not in INTERPOLATIONS:
             raise QNetError(f"Unknown interpolation {interpolation!r}; use 'nearest' or 'trilinear'.")
@@ -771,7 +765,7 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
 
     import numpy as np
 
-    from .camera import CameraSpec
+    from .io.camera import CameraSpec
 
     hook = cfg.get("hook") or {}
     job = cfg["job"]
@@ -788,8 +782,8 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
         segs.append(shm)
         img = np.ndarray((len(methods), n_pix), dtype=np.float64, buffer=shm.buf)
         if "dda" in methods:
-            from . import dda
-            from .volume import Volume
+            from .integrators import dda
+            from .io.volume import Volume
 
             if dda._numba is not None:
                 with contextlib.suppress(Exception):

@@ -5,8 +5,8 @@ import time
 
 import numpy as np
 
-from .camera import CameraSpec
-from .dda import march
+from .io.camera import CameraSpec
+from .integrators.dda import march
 from .errors import QNetError, VolumeError
 
 

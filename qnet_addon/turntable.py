@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .camera import CameraSpec
+from .io.camera import CameraSpec
 from .errors import QNetError
 from .metrics import SLACKS, relative_error_map, summary as metrics_summary
 
@@ -288,7 +288,7 @@ def _csv_text(records):
 
 
 def _write_csv(path, records):
-    from .volume import atomic_write
+    from .io.volume import atomic_write
     data = _csv_text(records).encode("utf-8")
     atomic_write(path, lambda f: f.write(data))
 
@@ -332,7 +332,7 @@ def _auto_vmax(dda, qnet, slack):
 
 
 def _error_image(dda, qnet, slack, vmax):
-    from .imageio import transmittance_preview
+    from .io.imageio import transmittance_preview
     from .metrics import colormap, overlay
     from .plot import colorbar
     e = relative_error_map(qnet, dda, slack)
@@ -409,7 +409,7 @@ class TurntableRun:
         for k in CSV_COLUMNS[9:]:
             rec[k] = m[k]
         if self.write_images:
-            from .imageio import write_exr, write_png
+            from .io.imageio import write_exr, write_png
             stem = os.path.join(self.img_dir, view_stem(ang, self._decimals))
             paths = {"angle_deg": float(ang), "dda": stem + "_dda.exr", "qnet": stem + "_qnet.exr",
                      "error": stem + "_error.png"}

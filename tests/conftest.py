@@ -24,18 +24,6 @@ SAMPLES = os.path.join(ROOT, "samples")
 _exit_status = {}
 
 
-def bpy_layer_module(name):
-    """A plain-sibling module of ``operators/`` (domain_state, scene_state), imported
-    without running the extension's package __init__ -- the way blend_extract.py
-    loads them in the CLI's child process."""
-    import importlib
-
-    path = os.path.join(ROOT, "operators")
-    if path not in sys.path:
-        sys.path.append(path)
-    return importlib.import_module(name)
-
-
 def pytest_sessionfinish(session, exitstatus):
     _exit_status["code"] = int(exitstatus)
 

@@ -1,6 +1,6 @@
 """An independent brute-force optical-depth integrator, used only by the tests.
 
-It shares no code with :mod:`qnet_addon.dda` and uses a different algorithm:
+It shares no code with :mod:`qnet_addon.integrators.dda` and uses a different algorithm:
 instead of walking cell to cell, each ray collects *every* parameter value at
 which it crosses a cell plane, sorts them, and integrates piece by piece.  All
 arithmetic is done in ``numpy.longdouble`` (80-bit extended precision on

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLES
-from qnet_addon.camera import CameraSpec
+from qnet_addon.io.camera import CameraSpec
 from qnet_addon.cli import load_input
 from qnet_addon.render import render_dda
 

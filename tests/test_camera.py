@@ -13,18 +13,16 @@ import pathlib
 import numpy as np
 import pytest
 
-from qnet_addon.camera import CameraError, CameraSpec
+from qnet_addon.io.camera import CameraError, CameraSpec
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EPS32 = float(np.finfo(np.float32).eps)
 
 
 def _load_scene_state():
-    spec = importlib.util.spec_from_file_location(
-        "_qnet_test_scene_state", ROOT / "operators" / "scene_state.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from qnet_addon.io import blender_camera
+
+    return blender_camera
 
 
 def identity_spec(**kw):

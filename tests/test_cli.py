@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, SAMPLES
-from qnet_addon.imageio import exr_bytes, png_bytes, write_exr
-from qnet_addon.vdb import _bundled_site_packages
+from qnet_addon.io.imageio import exr_bytes, png_bytes, write_exr
+from qnet_addon.io.vdb import _bundled_site_packages
 
 PLUME = os.path.join(SAMPLES, "plume", "plume.blend")
 FRAME = 40

@@ -18,10 +18,10 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from reference import box_chord, nearest_index, reference_tau, trilinear_field  # noqa: E402
 
-from qnet_addon import dda  # noqa: E402
-from qnet_addon.dda import march  # noqa: E402
+from qnet_addon.integrators import dda  # noqa: E402
+from qnet_addon.integrators.dda import march  # noqa: E402
 from qnet_addon.errors import QNetError, VolumeError  # noqa: E402
-from qnet_addon.volume import Volume  # noqa: E402
+from qnet_addon.io.volume import Volume  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RTOL, ATOL = 1e-9, 1e-12
@@ -748,7 +748,7 @@ PLUME = ROOT / "samples" / "plume"
 
 
 def _plume_volume():
-    from qnet_addon.mantaflow import DomainSpec, load_domain_volume
+    from qnet_addon.io.mantaflow import DomainSpec, load_domain_volume
     scene = json.loads((PLUME / "scene.json").read_text())
     truth = json.loads((PLUME / "blender_truth.json").read_text())
     frame = int(scene.get("frame_most_smoke", scene["frames_kept"][0]))

@@ -46,10 +46,13 @@ def test_build_and_validate(built_zip):
     assert r.returncode == 0, r.stdout + r.stderr
     names = zipfile.ZipFile(built_zip).namelist()
     for need in ("blender_manifest.toml", "__init__.py", "operators/__init__.py", "ui/panel.py",
-                 "qnet_addon/__init__.py", "qnet_addon/train.py"):
+                 "qnet_addon/__init__.py", "qnet_addon/fitting/train.py", "qnet_addon/io/blend_child.py",
+                 "qnet_addon/integrators/__init__.py", "qnet_addon/proxy/closed_form.py"):
         assert need in names
     for name in names:
-        assert not name.startswith(("tests/", "samples/", "bench/", ".git", ".venv/", "tools/"))
+        assert not name.startswith(("tests/", "samples/", "bench/", "report/", "docs/", ".git", ".venv/", "tools/"))
+        # The speed-against-error report and its bench drivers are not shipped (they need samples/).
+        assert "report" not in os.path.basename(name) and "bench" not in name
         assert "__pycache__" not in name and not name.endswith((".pyc", ".blend", ".bin", ".zip"))
     manifest = zipfile.ZipFile(built_zip).read("blender_manifest.toml").decode()
     assert 'id = "qnet_optical_depth"' in manifest and 'blender_version_min = "4.2.0"' in manifest
@@ -134,7 +137,7 @@ def test_install_use_uninstall_leaves_nothing(blender, built_zip, tmp_path):
         tt = json.loads(sc.qnet.last_turntable)
         assert tt["views"] == 2
         op_deps = sys.modules[f"{addon}.operators.op_deps"]
-        jobs = sys.modules[f"{addon}.operators.jobs"]
+        jobs = sys.modules[f"{addon}.qnet_addon.jobs"]
         # Disable first: unregister must leave nothing behind while the files are still installed.
         assert bpy.ops.preferences.addon_disable(module=addon) == {'FINISHED'}
         assert _qnet_types(bpy) == [] and not hasattr(bpy.types.Scene, "qnet")

@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 
 from qnet_addon import Volume, march
+from qnet_addon.io import blender_domain
 from qnet_addon.errors import CacheError, QNetError, VolumeError
-from qnet_addon.mantaflow import DomainSpec, MantaConfig, domain_box, load_domain_volume
-from qnet_addon.vdb import openvdb_module
+from qnet_addon.io.mantaflow import DomainSpec, MantaConfig, domain_box, load_domain_volume
+from qnet_addon.io.vdb import openvdb_module
 
-from conftest import SAMPLES, bpy_layer_module
+from conftest import SAMPLES
 
 SAMPLE_NAMES = ["plume", "cloud", "adaptive"]
 
@@ -299,8 +300,8 @@ def test_volume_npz_round_trip_and_foreign_files(tmp_path):
 
 def test_domain_settings_collected_in_blender_match_the_extractor(blender):
     """The operators' in-process path and the CLI's child-process path agree."""
-    domain_spec_dict = bpy_layer_module("domain_state").domain_spec_dict
-    from qnet_addon.blend import extract
+    domain_spec_dict = blender_domain.domain_spec_dict
+    from qnet_addon.io.blend import extract
 
     bpy = blender
     path = os.path.join(SAMPLES, "adaptive", "adaptive.blend")
@@ -322,7 +323,7 @@ def test_domain_settings_collected_in_blender_match_the_extractor(blender):
 
 
 def test_not_a_domain_and_no_domain(blender):
-    domain_spec_dict = bpy_layer_module("domain_state").domain_spec_dict
+    domain_spec_dict = blender_domain.domain_spec_dict
 
     bpy = blender
     mesh = bpy.data.meshes.new("m")
@@ -335,7 +336,7 @@ def test_not_a_domain_and_no_domain(blender):
 
 
 def test_extractor_errors_are_one_sentence(blender, tmp_path):
-    from qnet_addon.blend import extract
+    from qnet_addon.io.blend import extract
 
     bpy = blender
     cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))

@@ -85,8 +85,12 @@ def with_model(bpy, tmp_path, frame=38):
     return dom
 
 
+_CORE_MODULES = {"jobs": "qnet_addon.jobs", "work": "qnet_addon.tasks"}
+
+
 def ext_mod(name):
-    return sys.modules[f"{PKG}.operators.{name}"]
+    """A module of the installed extension: the bpy layer's, or the core's job/task modules."""
+    return sys.modules[f"{PKG}.{_CORE_MODULES.get(name, 'operators.' + name)}"]
 
 
 def no_leaks():
@@ -98,7 +102,7 @@ def no_leaks():
 def core_dda(bpy, frame=38):
     """The core's own DDA image (row 0 = top) for the open file's camera at W x H."""
     state, work = ext_mod("state"), ext_mod("work")
-    from qnet_addon.camera import CameraSpec
+    from qnet_addon.io.camera import CameraSpec
     from qnet_addon.render import render_dda
     vol = work.load_volume(state.domain_spec(bpy.data.objects["Domain"]), frame)
     cam = CameraSpec.from_dict(state.camera_spec(bpy.context))
@@ -658,7 +662,7 @@ def test_killed_fit_worker_is_reported(ext, tmp_path):
     def killer():
         end = time.monotonic() + 60
         while time.monotonic() < end and not killed:
-            for pid in _children_running("fit_worker.py"):
+            for pid in _children_running("worker.py"):
                 time.sleep(0.5)
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
@@ -672,7 +676,7 @@ def test_killed_fit_worker_is_reported(ext, tmp_path):
     assert killed
     assert "The fit worker process ended unexpectedly (exit code -9)" in msg
     assert bpy.data.objects["Domain"].qnet.data == before
-    assert _children_running("fit_worker.py") == []
+    assert _children_running("worker.py") == []
     no_leaks()
 
 

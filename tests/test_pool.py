@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from qnet_addon import pool
-from qnet_addon.camera import CameraError, CameraSpec
+from qnet_addon.io.camera import CameraError, CameraSpec
 from qnet_addon.errors import QNetError, VolumeError
 from qnet_addon.proxy import Net, Proxy
 from qnet_addon.render import render_dda
-from qnet_addon.volume import Volume
+from qnet_addon.io.volume import Volume
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -257,8 +257,8 @@ sys.modules["fake_blender_marker"] = types.ModuleType("fake_blender_marker")
 sys.path.insert(0, {tmp!r})
 import numpy as np
 from fakeext.qnet_addon import pool
-from fakeext.qnet_addon.volume import Volume
-from fakeext.qnet_addon.camera import CameraSpec
+from fakeext.qnet_addon.io.volume import Volume
+from fakeext.qnet_addon.io.camera import CameraSpec
 from fakeext.qnet_addon.render import render_dda
 assert "qnet_addon" not in sys.modules
 vol = Volume(np.ones((3, 3, 3), np.float32), np.eye(4))

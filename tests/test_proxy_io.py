@@ -8,7 +8,7 @@ import pytest
 import qnet_addon
 from qnet_addon.errors import QNetError
 from qnet_addon.proxy import Net, Proxy, ProxyError, load_proxy
-from qnet_addon.volume import Volume
+from qnet_addon.io.volume import Volume
 
 
 def _net(rng, h, lo, hi, scale=1.0, shift=0.0):

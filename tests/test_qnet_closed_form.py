@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from qnet_addon import qnet
+from qnet_addon.proxy import closed_form as qnet
 from qnet_addon.proxy import Net, Proxy
 
 REL, ABS = 1e-6, 1e-9

@@ -1,11 +1,11 @@
-"""Fixed-step ray marching and grid resampling (qnet_addon.raymarch): the report's baselines."""
+"""Fixed-step ray marching and grid resampling (qnet_addon.integrators.raymarch): the report's baselines."""
 import numpy as np
 import pytest
 
-from qnet_addon.dda import march
+from qnet_addon.integrators.dda import march
 from qnet_addon.errors import QNetError
-from qnet_addon.raymarch import downsample, march_fixed, upsample
-from qnet_addon.volume import Volume
+from qnet_addon.integrators.raymarch import downsample, march_fixed, upsample
+from qnet_addon.io.volume import Volume
 
 
 def _blob(n=16, sigma2=18.0, centre=(7.3, 8.1, 7.7), dtype=np.float64):

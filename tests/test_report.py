@@ -7,7 +7,7 @@ import zlib
 import numpy as np
 import pytest
 
-from qnet_addon import report
+from bench import report
 
 SECTIONS = ("machine", "config", "input", "pareto", "pareto_front", "best_value", "turntable", "scaling", "memory",
             "gpu", "blender", "files", "elapsed_s", "sections_s")

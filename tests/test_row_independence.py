@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from qnet_addon import Volume, march
-from qnet_addon.dda import available_backends
+from qnet_addon.integrators.dda import available_backends
 from qnet_addon.proxy import Net, Proxy
 
 

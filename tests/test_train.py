@@ -1,4 +1,4 @@
-"""Tests of qnet_addon.train: fitting sigmoid-MLP proxies with PyTorch.
+"""Tests of qnet_addon.fitting.train: fitting sigmoid-MLP proxies with PyTorch.
 
 Tiny grids, short fits, fixed seeds; iteration caps (max_iter) wherever a
 result must not depend on the machine's speed.
@@ -12,8 +12,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from qnet_addon import QNetError, Volume  # noqa: E402
-from qnet_addon import train  # noqa: E402
-from qnet_addon.train import FitCancelled, fit  # noqa: E402
+from qnet_addon.fitting import train  # noqa: E402
+from qnet_addon.fitting.train import FitCancelled, fit  # noqa: E402
 
 
 def _grid(n=16):

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from qnet_addon import turntable as tt
-from qnet_addon.camera import CameraSpec
+from qnet_addon.io.camera import CameraSpec
 from qnet_addon.errors import QNetError
 from qnet_addon.metrics import SLACKS, summary
 from qnet_addon.render import render_dda
-from qnet_addon.volume import Volume
+from qnet_addon.io.volume import Volume
 
 from test_plot import png_info
 

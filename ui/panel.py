@@ -4,7 +4,7 @@ import bpy
 from bpy.types import Panel
 
 from ..operators import jobs, state
-from ..operators.domain_state import find_fluid_domain_modifier
+from ..qnet_addon.io.blender_domain import find_fluid_domain_modifier
 
 
 

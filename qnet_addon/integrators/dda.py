@@ -36,8 +36,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import QNetError, VolumeError
-from .linalg import transform_points, transform_vectors
+from ..errors import QNetError, VolumeError
+from ..linalg import transform_points, transform_vectors
 
 INTERPOLATIONS = ("nearest", "trilinear")
 

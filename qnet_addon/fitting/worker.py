@@ -2,9 +2,9 @@
 
 A separate process keeps the fit (and the multi-second ``import torch``) from
 holding Blender's GIL, so the UI never stalls.  Run as a plain script by
-``operators.work.fit_task``; it never imports bpy::
+``qnet_addon.tasks.fit_task``; it never imports bpy::
 
-    python fit_worker.py EXTENSION_ROOT JOB_DIR
+    python worker.py EXTENSION_ROOT JOB_DIR
 
 ``JOB_DIR`` holds ``volume.npz`` (density, index_to_world), ``meta.json`` (the
 volume's meta) and ``kwargs.json`` (keyword arguments of ``fit``).  The
@@ -46,8 +46,8 @@ def main(argv):
     try:
         import numpy as np
 
-        from qnet_addon.train import fit
-        from qnet_addon.volume import Volume
+        from qnet_addon.fitting.train import fit
+        from qnet_addon.io.volume import Volume
 
         threads = int(os.environ.get("QNET_TORCH_THREADS", "0") or 0)
         if threads > 0:

@@ -61,7 +61,7 @@ import time
 
 import numpy as np
 
-from .errors import QNetError
+from ..errors import FitCancelled, FitError, QNetError
 
 METHODS = ("vp-lm", "lm", "vp-lbfgs", "lbfgs", "adam")
 DEFAULT_METHOD = "vp-lm"
@@ -81,12 +81,6 @@ AUTO_BRICKS = ((1, 1, 1), (2, 2, 2), (3, 3, 3), (4, 4, 4), (6, 6, 6))
 AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
 
 
-class FitCancelled(QNetError):
-    """The fit was cancelled by the caller."""
-
-
-class FitError(QNetError):
-    """A volume or a setting that cannot be fitted."""
 
 
 class _OutOfTime(Exception):
@@ -735,8 +729,8 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
 
 
 def _build_proxy(volume, prob, params, info, extra_meta):
-    from . import __version__
-    from .proxy import Net, Proxy
+    from .. import __version__
+    from ..proxy import Net, Proxy
     W1, b1, w2, b2 = params
     nets = []
     for i, b in enumerate(prob.bricks):

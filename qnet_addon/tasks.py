@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from ..qnet_addon.errors import QNetError
-from .jobs import JobCancelled
+from .errors import QNetError
+from .errors import JobCancelled
 
 # One cached volume: re-reading the same frame for fit, render and turntable is
 # the common case.  Guarded because jobs run in threads.
@@ -40,7 +40,7 @@ def clear_cache():
 
 def load_volume(spec_dict, frame):
     """The cropped density volume of ``frame`` (cached by domain settings + frame)."""
-    from ..qnet_addon.mantaflow import DomainSpec, load_domain_volume
+    from .io.mantaflow import DomainSpec, load_domain_volume
 
     key = json.dumps(spec_dict, sort_keys=True) + f"#{int(frame)}"
     with _CACHE_LOCK:
@@ -80,7 +80,7 @@ def model_to_text(proxy):
 
 
 def model_from_text(text):
-    from ..qnet_addon.proxy import ProxyError, load_proxy
+    from .proxy import ProxyError, load_proxy
 
     try:
         raw = base64.b64decode(text.encode("ascii"), validate=True)
@@ -153,7 +153,7 @@ def python_executable():
     """The Python interpreter to run workers with (``sys.executable`` unless it is Blender itself)."""
     import sys
 
-    from ..qnet_addon.pool import blender_python
+    from .pool import blender_python
 
     if "blender" not in os.path.basename(sys.executable or "").lower() and sys.executable:
         return sys.executable
@@ -173,10 +173,10 @@ def fit_in_process(vol, kwargs, progress, cancel):
     import sys
     import tempfile
 
-    from ..qnet_addon.proxy import load_proxy
+    from .proxy import load_proxy
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fit_worker.py")
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fitting", "worker.py")
     env = dict(os.environ)
     # Whatever this process can import (PyTorch in Blender's or the extension's site-packages), the worker can.
     env["QNET_EXTRA_PATH"] = os.pathsep.join(p for p in WORKER_PATHS + list(sys.path) if p and os.path.isdir(p))
@@ -265,7 +265,7 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
     else the core's single-process DDA and closed-form Q-Net.
     """
     try:
-        from ..qnet_addon import pool
+        from . import pool
     except ImportError:
         pool = None
     if pool is not None:
@@ -287,7 +287,7 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
         stats.update(renderer="pool", workers=r.workers, schedule=r.schedule, chunk=r.chunk,
                      wall_s=t.get("wall_s"), setup_s=t.get("setup_s"), render_s=t.get("render_s"))
         return dict(r.images), timings, stats
-    from ..qnet_addon.render import camera_rays, check_renderable, render_dda
+    from .render import camera_rays, check_renderable, render_dda
 
     images, timings = {}, {}
     for i, m in enumerate(methods):
@@ -310,7 +310,7 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
 
 def error_overlay(tau, tau_ref, slack=0.1, vmax=0.1, alpha=0.65, colormap="magma"):  # legend: state.LEGEND_MAP
     """Colour-mapped relative error blended over the reference transmittance: (H, W, 3)."""
-    from ..qnet_addon import metrics
+    from . import metrics
 
     rel = metrics.error_maps(tau, tau_ref, slack)["relative_error"]
     rgb = metrics.colormap(rel, 0.0, vmax, colormap)
@@ -319,8 +319,8 @@ def error_overlay(tau, tau_ref, slack=0.1, vmax=0.1, alpha=0.65, colormap="magma
 
 def render_task(spec_dict, frame, camera_dict, model_text, settings, progress, cancel):
     """Read the frame, check the model, render the chosen methods, compare them."""
-    from ..qnet_addon import metrics
-    from ..qnet_addon.camera import CameraSpec
+    from . import metrics
+    from .io.camera import CameraSpec
 
     methods = settings["methods"]
     progress({"stage": "reading", "fraction": 0.0})

@@ -17,7 +17,7 @@ import sys
 
 import numpy as np
 
-from .errors import VolumeError
+from ..errors import VolumeError
 
 _MODULE = None
 

@@ -1,7 +1,7 @@
 """Read scene state out of a .blend without importing bpy in this process.
 
 The CLI and headless users may hand the core a ``.blend``.  The core never
-imports bpy, so the bpy layer's ``operators/blend_extract.py`` runs in a child
+imports bpy, so ``io/blend_child.py`` runs in a child
 process (with this interpreter, which must have the bpy module) and returns
 the smoke domain and camera as JSON.  The child is isolated: a bpy process
 that aborts at exit cannot take this one down, and no state leaks.
@@ -14,9 +14,11 @@ import subprocess
 import sys
 import tempfile
 
-from .errors import QNetError
+from ..errors import QNetError
 
-EXTRACTOR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "operators", "blend_extract.py")
+#: The child's entry point (a module of the core, run with ``-m``).
+EXTRACTOR = "qnet_addon.io.blend_child"
+_CORE_PARENT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def extract(blend, frame=None, domain=None, camera=None, timeout=300):
@@ -24,11 +26,9 @@ def extract(blend, frame=None, domain=None, camera=None, timeout=300):
     blend = os.fspath(blend)
     if not os.path.exists(blend):
         raise QNetError(f"The file {blend!r} does not exist; check the path.")
-    if not os.path.exists(EXTRACTOR):
-        raise QNetError(f"Reading .blend files needs the extension's operators/blend_extract.py next to qnet_addon (looked at {EXTRACTOR!r}).")
     with tempfile.TemporaryDirectory(prefix="qnet-blend-") as tmp:
         out = os.path.join(tmp, "scene.json")
-        cmd = [sys.executable, EXTRACTOR, os.path.abspath(blend), "--out", out]
+        cmd = [sys.executable, "-m", EXTRACTOR, os.path.abspath(blend), "--out", out]
         if frame is not None:
             cmd += ["--frame", str(int(frame))]
         if domain:
@@ -36,7 +36,8 @@ def extract(blend, frame=None, domain=None, camera=None, timeout=300):
         if camera:
             cmd += ["--camera", camera]
         try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [_CORE_PARENT, os.environ.get("PYTHONPATH")])))
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         except subprocess.TimeoutExpired:
             raise QNetError(f"Reading {blend!r} took longer than {timeout} s; check the file opens in Blender.") from None
         if not os.path.exists(out):

@@ -18,20 +18,14 @@ import queue
 import threading
 import time
 
+from .errors import JobCancelled, is_cancel  # noqa: F401  (JobCancelled: what job targets raise)
+
 RUNNING, DONE, CANCELLED, FAILED = "RUNNING", "DONE", "CANCELLED", "FAILED"
 
 _JOBS = []
 _LOCK = threading.Lock()
 
 
-class JobCancelled(Exception):
-    """Raised by a job target (or mapped from the core's own cancel errors)."""
-
-
-def _is_cancel_error(exc):
-    name = type(exc).__name__
-    return isinstance(exc, JobCancelled) or name in ("FitCancelled", "RenderCancelled", "TurntableCancelled") \
-        or "Cancelled" in name
 
 
 class BackgroundJob:
@@ -65,7 +59,7 @@ class BackgroundJob:
         try:
             result = self._target(self._report, self.cancel_event)
         except BaseException as exc:  # noqa: BLE001 -- everything goes back to the main thread
-            kind = "cancelled" if (_is_cancel_error(exc) or self.cancel_event.is_set()) else "error"
+            kind = "cancelled" if (is_cancel(exc) or self.cancel_event.is_set()) else "error"
             self._queue.put((kind, exc))
         else:
             # A target that returns despite a cancel request returns what it finished (a turntable's views).

@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import CacheError, VolumeError
+from ..errors import CacheError, VolumeError
 from .vdb import read_grid_dense
 from .volume import Volume
 

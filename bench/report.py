@@ -1,4 +1,6 @@
-"""Speed against error: the report (``python -m qnet_addon.report [--quick] [--tiny] [--out report/]``).
+"""Speed against error: the report (``python bench/report.py [--quick] [--tiny] [--out report/]``).
+
+It lives in ``bench/``, outside the shipped core, because it needs ``samples/``.
 
 Runs on a bundled sample (default: the plume, frame 40, its own camera) and
 writes into ``--out``:
@@ -14,7 +16,7 @@ repeats):
 1. **pareto**: time against error for one view.  Q-Net single nets, bricked
    proxies, the exact DDA (trilinear = the reference, nearest), fixed-step
    marching of the trilinear field (midpoint and jittered, N samples per
-   ray, :mod:`qnet_addon.raymarch`) and the DDA on grids down-sampled 2x and
+   ray, :mod:`qnet_addon.integrators.raymarch`) and the DDA on grids down-sampled 2x and
    4x.  Error against the exact trilinear DDA at full resolution: MRE with
    slack 0.1 and the 99th percentile of the transmittance error.
 2. **turntable**: time and error against view angle (axes X, Y, Z, ZSIN) for
@@ -50,8 +52,11 @@ import time
 
 import numpy as np
 
-from . import metrics
-from .errors import QNetError
+if __package__ in (None, ""):   # run as a script: the repository root holds qnet_addon
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from qnet_addon import metrics  # noqa: E402
+from qnet_addon.errors import QNetError  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -201,8 +206,8 @@ def _log(msg, quiet=False):
 
 def load_sample(name="plume", frame=40):
     """(volume, CameraSpec, info) of a bundled sample."""
-    from .camera import CameraSpec
-    from .cli import load_input
+    from qnet_addon.io.camera import CameraSpec
+    from qnet_addon.cli import load_input
 
     path = os.path.join(SAMPLES, name, name + ".blend")
     vol, cam, info = load_input(path, frame)
@@ -232,8 +237,8 @@ def _proxy_label(p):
 
 def _fit_child(vol_path, out_path, seconds, kw):
     """Child-process body of a guarded fit: load the volume, fit, save the proxy and the fit's wall time."""
-    from .train import fit
-    from .volume import Volume
+    from qnet_addon.fitting.train import fit
+    from qnet_addon.io.volume import Volume
 
     vol = Volume.load(vol_path)
     t0 = time.perf_counter()
@@ -278,7 +283,7 @@ def _fit_guarded(fit, vol, seconds, quiet, subprocess_dir=None, **kw):
             p, wall = pickle.load(fh)
         return p, float(wall)
 
-    from .train import FitCancelled
+    from qnet_addon.fitting.train import FitCancelled
 
     t0 = time.perf_counter()
     try:
@@ -291,7 +296,7 @@ def _fit_guarded(fit, vol, seconds, quiet, subprocess_dir=None, **kw):
 
 def fit_models(vol, cfg, quiet=False, skipped=None):
     """Every proxy of the Pareto plot: [(kind, params, proxy, fit wall seconds)]."""
-    from .train import fit
+    from qnet_addon.fitting.train import fit
 
     out = []
     tmp = tempfile.mkdtemp(prefix="qnet_report_fits_") if cfg.get("fit_subprocess") else None
@@ -344,8 +349,8 @@ def timed_many(fns, repeats, warmup=1):
 
 
 def run_pareto(vol, cam, cfg, models, quiet=False):
-    from .dda import march
-    from .raymarch import downsample, march_fixed
+    from qnet_addon.integrators.dda import march
+    from qnet_addon.integrators.raymarch import downsample, march_fixed
 
     w, h = cfg["resolution"]
     camr = cam.with_resolution(w, h)
@@ -444,7 +449,7 @@ def _short(p):
 
 
 def plot_pareto(pareto, out_dir):
-    from .plot import scatter_chart
+    from qnet_addon.plot import scatter_chart
 
     paths = {}
     for key, name, ylabel in (("mre_0.1", "pareto.png", "MRE (slack 0.1)"),
@@ -471,9 +476,9 @@ def plot_pareto(pareto, out_dir):
 # --------------------------------------------------------------------------
 
 def run_turntables(vol, cam, proxy, cfg, out_dir, quiet=False):
-    from .dda import march
-    from .plot import line_chart
-    from .turntable import fit_distance, run_turntable
+    from qnet_addon.integrators.dda import march
+    from qnet_addon.plot import line_chart
+    from qnet_addon.turntable import fit_distance, run_turntable
 
     w, h = cfg["tt_resolution"]
     base = cam.with_resolution(w, h)
@@ -556,8 +561,8 @@ def run_turntables(vol, cam, proxy, cfg, out_dir, quiet=False):
 # --------------------------------------------------------------------------
 
 def run_scaling(vol, cam, proxy, cfg, quiet=False):
-    from .dda import march
-    from .raymarch import upsample
+    from qnet_addon.integrators.dda import march
+    from qnet_addon.integrators.raymarch import upsample
 
     rep = cfg["repeats"]
     out = {"model": _proxy_label(proxy), "pixels": [], "voxels": [], "pool": None}
@@ -602,7 +607,7 @@ def run_scaling(vol, cam, proxy, cfg, quiet=False):
 
 def run_pool(vol, cam, proxy, cfg, quiet=False):
     try:
-        from . import pool
+        from qnet_addon import pool
     except Exception as exc:  # pragma: no cover - the pool is part of the library
         return {"available": False, "note": f"qnet_addon.pool could not be imported ({exc})."}
     w, h = cfg["pool_resolution"]
@@ -613,7 +618,7 @@ def run_pool(vol, cam, proxy, cfg, quiet=False):
         if method == "dda":
             def f():
                 o, d, tn, tf = c.rays()
-                from .dda import march
+                from qnet_addon.integrators.dda import march
                 return march(vol, o, d, interpolation="trilinear", t_min=tn, t_max=tf)
         else:
             def f():
@@ -643,7 +648,7 @@ def run_pool(vol, cam, proxy, cfg, quiet=False):
 
 
 def plot_scaling(sc, out_dir):
-    from .plot import line_chart
+    from qnet_addon.plot import line_chart
 
     px = sc["pixels"]
     line_chart([{"label": "Q-Net " + sc["model"].replace("Q-Net ", ""), "x": [p["pixels"] for p in px],
@@ -705,7 +710,7 @@ def run_memory(vol, info, pareto):
 
 
 def plot_memory(mem, out_dir):
-    from .plot import scatter_chart
+    from qnet_addon.plot import scatter_chart
 
     series = []
     for fam, (label, color, marker) in FAMILY_STYLE.items():
@@ -733,7 +738,7 @@ def run_gpu(vol, cam, proxy, cfg, quiet=False):
         return {"available": False,
                 "note": "No GPU on this machine (torch.cuda.is_available() is False): the GPU section was not run. "
                         "Every time in this report is CPU."}
-    from .raymarch import march_fixed
+    from qnet_addon.integrators.raymarch import march_fixed
     w, h = cfg["gpu_resolution"]
     c = cam.with_resolution(w, h)
     o, d, tn, tf = c.rays()
@@ -751,7 +756,7 @@ def run_gpu(vol, cam, proxy, cfg, quiet=False):
         tr = proxy.optical_depth(o, d, t_min=tn, t_max=tf)
         res["rows"].append({"method": f"{_proxy_label(proxy)} torch cuda (all rays batched)", "time_s": t,
                             "max_abs_vs_numpy": float(np.max(np.abs(tq - tr)))})
-        from .dda import march
+        from qnet_addon.integrators.dda import march
         ref = march(vol, o, d, interpolation="trilinear", t_min=tn, t_max=tf)
         for n in (64, 256):
             tm, t, _ = timed(sync_wrap(lambda n=n: march_fixed(vol, o, d, n, t_min=tn, t_max=tf, backend="torch",
@@ -950,7 +955,7 @@ def write_summary(fig, out_dir):
     bv = fig["best_value"]
     lines = [f"# Speed against error ({fig['mode']} mode)", "",
              machine_line(m), "",
-             f"Generated by `python -m qnet_addon.report{'' if fig['mode'] == 'full' else ' --' + fig['mode']}` "
+             f"Generated by `python bench/report.py{'' if fig['mode'] == 'full' else ' --' + fig['mode']}` "
              f"in {fig['elapsed_s'] / 60:.1f} min on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(fig['finished']))}. "
              f"Sample: {fig['input']['sample']} frame {fig['input']['frame']}, its camera at {w}x{h}, grid "
              f"{'x'.join(map(str, p['grid_shape']))} ({p['voxels']} voxels). Every time is a median of {p['repeats']} "
@@ -1076,7 +1081,7 @@ def write_summary(fig, out_dir):
 # --------------------------------------------------------------------------
 
 def build_parser():
-    ap = argparse.ArgumentParser(prog="python -m qnet_addon.report", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python bench/report.py", description=__doc__.split("\n\n")[0])
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="smaller sizes and budgets (a few minutes)")
     g.add_argument("--tiny", action="store_true", help="toy sizes for the test suite (well under a minute)")
@@ -1099,7 +1104,7 @@ def run(mode="full", out="report", sample="plume", frame=40, blender=True, quiet
     fig = {"mode": mode, "config": cfg, "machine": machine_info(), "started": time.time(), "sections_s": {}}
     # Compare per core: the numba DDA would otherwise use every core while the NumPy
     # closed form and marchers use one.  The pool section measures several workers.
-    from . import dda as _dda
+    from qnet_addon.integrators import dda as _dda
     if _dda._numba is not None:
         _dda._numba.set_num_threads(1)
     fig["machine"]["timing_threads"] = 1

@@ -54,7 +54,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from .linalg import matmul3, rowdot, transform_points, transform_vectors
+from ..linalg import matmul3, rowdot, transform_points, transform_vectors
 
 _CHUNK_ELEMENTS = 1 << 15   # rays x hidden units per chunk (256 kB temporaries stay in cache)
 _TINY_DELTA = 1e-3          # below: midpoint series of the mean sigmoid
@@ -426,7 +426,7 @@ def _rays_to_index(proxy, origins, directions, t_min=None, t_max=None):
     d = np.asarray(directions, dtype=np.float64)
     o, d = np.broadcast_arrays(o, d)
     if o.shape[-1] != 3:
-        from .proxy import ProxyError
+        from ..errors import ProxyError
         raise ProxyError(f"Ray origins and directions must have a last axis of size 3, got shape {o.shape}.")
     shape = o.shape[:-1]
     o = o.reshape(-1, 3)

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import __version__
-from .errors import QNetError
-from .volume import atomic_write
+from .. import __version__
+from ..errors import ProxyError, QNetError
+from ..io.volume import atomic_write
 
 FORMAT_MARKER = "qnet-proxy"
 FORMAT_VERSION = 1
@@ -39,8 +39,6 @@ _ARRAY_KEYS = ("index_to_world", "shape", "brick_grid", "hidden", "W1", "b1", "w
 _CHUNK_ELEMENTS = 1 << 20
 
 
-class ProxyError(QNetError):
-    """A proxy file or proxy object that cannot be used."""
 
 
 def _sigmoid(z):
@@ -218,23 +216,23 @@ class Proxy:
         or torch.float64, default float64).
         """
         if backend == "numpy":
-            from .qnet import proxy_optical_depth
+            from .closed_form import proxy_optical_depth
             return proxy_optical_depth(self, origins, directions, density_multiplier, t_min=t_min, t_max=t_max)
         if backend == "torch":
-            from .qnet_torch import proxy_optical_depth_torch
+            from .torch_twin import proxy_optical_depth_torch
             return proxy_optical_depth_torch(self, origins, directions, density_multiplier,
                                              device=device, dtype=dtype, t_min=t_min, t_max=t_max)
         raise ProxyError(f"Unknown optical-depth backend {backend!r}; use 'numpy' or 'torch'.")
 
     def total_mass(self) -> float:
         """Exact integral of the density over all boxes, in world units (volume x density)."""
-        from .qnet import proxy_total_mass
+        from .closed_form import proxy_total_mass
         return proxy_total_mass(self)
 
     def cell_averages(self, shape=None) -> np.ndarray:
         """Exact averages of the density over voxel cells [i-0.5, i+0.5]^3 of
         a grid of ``shape`` (default: the source shape) in index coordinates."""
-        from .qnet import proxy_cell_averages
+        from .closed_form import proxy_cell_averages
         return proxy_cell_averages(self, self.shape if shape is None else shape)
 
     # ------------------------------------------------------------------ I/O

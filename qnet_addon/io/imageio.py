@@ -10,7 +10,7 @@ import zlib
 
 import numpy as np
 
-from .errors import QNetError
+from ..errors import QNetError
 from .volume import atomic_write
 
 

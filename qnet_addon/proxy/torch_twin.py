@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .qnet import _TINY_DELTA, _rays_to_index
+from .closed_form import _TINY_DELTA, _rays_to_index
 
 # rays x hidden units per chunk: large on a GPU, cache-sized on a CPU
 _CHUNK_GPU = 1 << 22
@@ -22,7 +22,7 @@ def _torch():
     try:
         import torch
     except Exception as exc:  # ImportError, or a broken CUDA build
-        from .proxy import ProxyError
+        from ..errors import ProxyError
         raise ProxyError(f"The torch backend needs PyTorch, which could not be imported ({exc}); "
                          "use backend='numpy' or install torch.") from None
     return torch
@@ -116,7 +116,7 @@ def _brick_intervals_torch(proxy, tnets, xo, xd, s_lo, s_hi):
     """Torch version of :class:`qnet._BrickPlanes`: one t per ray and face plane,
     then each box's interval from two columns per axis."""
     torch = _torch()
-    from .qnet import _BrickPlanes
+    from .closed_form import _BrickPlanes
     bp = _BrickPlanes(proxy.nets)
     tiny = 1e-300 if xd.dtype == torch.float64 else 1e-37
     T = []

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .errors import QNetError
+from ..errors import CameraError, QNetError
 
 __all__ = ["CameraError", "CameraSpec", "CAMERA_KIND", "CAMERA_VERSION"]
 
@@ -62,11 +62,6 @@ _FITS = ("AUTO", "HORIZONTAL", "VERTICAL")
 _MARKER_KEYS = ("kind", "version")
 
 
-class CameraError(QNetError):
-    """A camera description that cannot be used; the message says what to fix.
-
-    (``QNetError`` is a ``ValueError``.)
-    """
 
 
 def _identity():

@@ -1,8 +1,10 @@
 """Read a .blend's smoke domain and camera into JSON, for the bpy-free core's CLI.
 
-Run by ``qnet_addon.blend.extract`` as ``python blend_extract.py FILE.blend
---out OUT.json [--frame N] [--domain NAME] [--camera NAME]`` in a separate
-process that has the bpy module.  It never evaluates the fluid modifiers (they
+Run by :func:`qnet_addon.io.blend.extract` as ``python -m qnet_addon.io.blend_child
+FILE.blend --out OUT.json [--frame N] [--domain NAME] [--camera NAME]`` in a
+separate process that has the bpy module.  It is the one file of the core that
+imports bpy, only inside that child process; no core module imports it (a test
+checks both).  It never evaluates the fluid modifiers (they
 are switched off before the frame is set), and it leaves with ``os._exit`` so
 a bpy process can never turn a finished job into a crash at interpreter exit.
 """
@@ -12,10 +14,7 @@ import os
 import sys
 import traceback
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-import domain_state  # noqa: E402  (plain sibling import; see module docstrings)
-import scene_state  # noqa: E402
+from . import blender_camera, blender_domain
 
 
 def _extract(args):
@@ -40,15 +39,15 @@ def _extract(args):
         obj = bpy.data.objects.get(args.domain)
         if obj is None:
             raise ValueError(f"There is no object named {args.domain!r} in {os.path.basename(args.blend)}; "
-                             f"smoke domains here: {[o.name for o in domain_state.find_smoke_domains(scene)]}.")
+                             f"smoke domains here: {[o.name for o in blender_domain.find_smoke_domains(scene)]}.")
     else:
-        domains = domain_state.find_smoke_domains(scene)
+        domains = blender_domain.find_smoke_domains(scene)
         if not domains:
             raise ValueError(f"{os.path.basename(args.blend)} has no fluid domain object; add a smoke domain and bake it.")
         active = bpy.context.view_layer.objects.active
         obj = active if active in domains else domains[0]
     # The modifier was switched off above; its settings are still readable.
-    domain = domain_state.domain_spec_dict(obj, bpy.data.filepath)
+    domain = blender_domain.domain_spec_dict(obj, bpy.data.filepath)
 
     if args.camera:
         cam = bpy.data.objects.get(args.camera)
@@ -58,7 +57,7 @@ def _extract(args):
         cam = scene.camera
         if cam is None:
             raise ValueError(f"Scene {scene.name!r} in {os.path.basename(args.blend)} has no active camera; set one (Scene properties > Camera).")
-    camera = scene_state.camera_spec_dict(cam, scene)
+    camera = blender_camera.camera_spec_dict(cam, scene)
     return {"blend": os.path.abspath(args.blend), "scene": scene.name, "frame": int(frame),
             "blender_version": bpy.app.version_string, "domain": domain, "camera": camera}
 

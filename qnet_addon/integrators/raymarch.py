@@ -38,8 +38,8 @@ from __future__ import annotations
 import numpy as np
 
 from .dda import _as_rays, _lengths, clip_to_box
-from .errors import QNetError
-from .volume import Volume
+from ..errors import QNetError
+from ..io.volume import Volume
 
 __all__ = ["march_fixed", "downsample", "upsample", "METHODS", "sample_trilinear"]
 

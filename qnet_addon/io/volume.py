@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import VolumeError
+from ..errors import VolumeError
 
 NPZ_KEYS = ("density", "index_to_world")
 
