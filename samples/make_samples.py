@@ -4,7 +4,7 @@ Run with the Blender binary (Debian's Blender 3.4.1 was used):
 
     blender -b --factory-startup --python samples/make_samples.py -- [--only NAME] [--keep N]
 
-For every scene NAME in (plume, cloud, adaptive) this writes
+For every scene NAME in (plume, cloud, adaptive, smoke64, smoke128, smoke256) this writes
 
     samples/NAME/NAME.blend          the scene (domain cache_directory = "//NAME_cache")
     samples/NAME/NAME_cache/         the REPLAY cache, only the last few frames kept
@@ -256,6 +256,51 @@ def build_adaptive(cache_abs):
     return dom, ds, [src]
 
 
+def _smoke_ladder(cache_abs, base_res):
+    """Production-resolution smoke: two emitters with noise x2 in an axis-aligned domain, the
+    same simulation at every rung of the ladder (only ``resolution_max`` differs), so frame times
+    can be compared against voxels across (64, 128, 256 for base 32, 64, 128)."""
+    sc = reset()
+    sc.render.resolution_x = 640
+    sc.render.resolution_y = 360
+    dom = add_cube("Domain")
+    dom.location = (0.0, 0.0, 1.0)
+    dom.scale = (1.0, 0.7, 1.0)            # thinner in depth: 256 x 180 x 256 noise voxels at the top rung
+    ds = make_domain(dom, base_res, cache_abs, use_noise=True, noise_scale=2, use_adaptive_domain=False,
+                     use_dissolve_smoke=True, dissolve_speed=60, use_dissolve_smoke_log=True,
+                     vorticity=0.15, alpha=1.0, beta=0.8)
+    ds.noise_strength = 1.2
+    flows = []
+    for name, loc, r, vel in (("Emitter", (-0.35, 0.08, 0.08), 0.2, (0.2, 0.0, 0.35)),
+                              ("Emitter2", (0.4, -0.15, 0.08), 0.15, (-0.15, 0.1, 0.5))):
+        src = add_primitive(bpy.ops.mesh.primitive_cylinder_add, name, vertices=32,
+                            radius=r, depth=0.1, location=loc)
+        make_flow(src, density=1.0, temperature=1.0, volume_density=1.0, surface_distance=1.0,
+                  use_initial_velocity=True, velocity_coord=vel)
+        flows.append(src)
+    add_camera("Camera", (1.3, -4.5, 1.2), (0.0, 0.0, 0.95), lens=35.0)
+    return dom, ds, flows
+
+
+#: The resolution ladder; KEEP overrides ``--keep`` (the 256 rung is most of the repository's size).
+KEEP = {"smoke64": 2, "smoke128": 2, "smoke256": 2}
+
+
+@scene
+def build_smoke64(cache_abs):
+    return _smoke_ladder(cache_abs, 32)
+
+
+@scene
+def build_smoke128(cache_abs):
+    return _smoke_ladder(cache_abs, 64)
+
+
+@scene
+def build_smoke256(cache_abs):
+    return _smoke_ladder(cache_abs, 128)
+
+
 # --------------------------------------------------------------------------- bake / save
 
 
@@ -478,7 +523,7 @@ def main():
     names = only or list(SCENES)
     for name in names:
         t0 = time.time()
-        blend, info = bake(name, keep)
+        blend, info = bake(name, KEEP.get(name, keep) if only is None or '--keep' not in argv else keep)
         truth = read_back(blend, name, info)
         out_dir = os.path.dirname(blend)
         info["domain_resolution_per_frame"] = {f: v["domain_resolution"]

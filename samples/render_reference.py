@@ -46,6 +46,16 @@ SCENE_DEFAULTS = {
     "plume": {"frames": [38, 40], "samples": 128, "max_steps": 2048},
     "cloud": {"frames": [38, 40], "samples": 128, "max_steps": 2048},
     "adaptive": {"frames": [38, 40], "samples": 64, "max_steps": 1024},
+    # The production-resolution ladder (noise x2; 64, 128 and 256 voxels across), rendered at its
+    # camera's own 640x360 with 16 samples and step rate 0.25 (more samples or a finer step
+    # changed the 64 rung by < 1e-4).  A render at 25 % of the camera differed from the exact
+    # trilinear integral by ~10x more (p99 5.7e-3 against 6.6e-4 at full size, the cause not found),
+    # so the references are at full size.  The 256 rung's density grid is ~45 MB as float32, so its
+    # blender_density npz is not kept (its cache is the truth there).
+    "smoke64": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25},
+    "smoke128": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25},
+    "smoke256": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25,
+                 "density_npz": False},
 }
 DEFAULT_STEP_RATE = 0.1
 
@@ -246,7 +256,7 @@ def density_npz(path, ob, ds):
 # --------------------------------------------------------------------------- modes
 
 
-def render_scene(name, frames, samples, step_rate, tag, res, max_steps):
+def render_scene(name, frames, samples, step_rate, tag, res, max_steps, keep_density=True):
     d = os.path.join(HERE, name)
     info = json.load(open(os.path.join(d, "scene.json")))
     bpy.ops.wm.open_mainfile(filepath=os.path.join(d, name + ".blend"))
@@ -265,7 +275,7 @@ def render_scene(name, frames, samples, step_rate, tag, res, max_steps):
         ev = dom.evaluated_get(dg)
         ds = ev.modifiers["Fluid"].domain_settings
         # a tagged (trial) render leaves the committed density grids alone
-        npz_dir = tmpdir if tag else d
+        npz_dir = tmpdir if (tag or not keep_density) else d
         dsum, dmax, shape = density_npz(os.path.join(npz_dir, "blender_density_f%04d.npz" % f),
                                         ev, ds)
         rows, W, H, secs = render_T(sc, tmpdir, "%s_%04d" % (name, f))
@@ -351,14 +361,17 @@ def main():
                 json.dump(res, fh, indent=1)
         return
     names = opts["only"].split(",") if opts["only"] else list(SCENE_DEFAULTS)
-    res = tuple(int(v) for v in opts["res"].split("x")) if opts["res"] else None
     for name in names:
         dflt = SCENE_DEFAULTS[name]
+        res = tuple(int(v) for v in opts["res"].split("x")) if opts["res"] else dflt.get("res")
+        step_rate = float(opts["step-rate"]) if opts["step-rate"] != DEFAULT_STEP_RATE else \
+            dflt.get("step_rate", DEFAULT_STEP_RATE)
         frames = ([int(v) for v in opts["frames"].split(",")] if opts["frames"]
                   else dflt["frames"])
         samples = int(opts["samples"] or dflt["samples"])
         max_steps = int(opts["max-steps"] or dflt["max_steps"])
-        render_scene(name, frames, samples, step_rate, opts["tag"], res, max_steps)
+        render_scene(name, frames, samples, step_rate, opts["tag"], res, max_steps,
+                     keep_density=dflt.get("density_npz", True))
 
 
 if __name__ == "__main__":
