@@ -110,7 +110,7 @@ class QNET_OT_save_results(Operator, ExportHelper):
             else:
                 a = state.read_image(name)
                 if a is not None:
-                    ch["Y" if self.which != 'ALL' else work.METHOD_NAMES[key].replace("-", "")] = a
+                    ch["Y" if self.which != 'ALL' else work.method_label(key).replace("-", "")] = a
         if not ch:
             self.report({'ERROR'}, "There is no such result image yet; render first.")
             return {'CANCELLED'}

@@ -113,7 +113,6 @@ def _path_options():
 
 
 _PATH_OPTIONS = _path_options()
-_METHODS = {'QNET': ("qnet",), 'DDA': ("dda",), 'BOTH': ("qnet", "dda")}
 
 
 class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
@@ -125,10 +124,7 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
 
     method: EnumProperty(
         name="Method", default='SETTINGS', options={'SKIP_SAVE'},
-        items=[('SETTINGS', "Panel Setting", "Use the method chosen in the panel"),
-               ('QNET', "Q-Net", "Closed-form optical depth of the fitted model"),
-               ('DDA', "DDA", "Exact optical depth through the voxel grid"),
-               ('BOTH', "Both", "Both methods, and their error overlay")])
+        items=[('SETTINGS', "Panel Setting", "Use the method chosen in the panel")] + state.METHOD_ITEMS)
     filepath: StringProperty(
         name="File Path", default="", subtype='FILE_PATH', options=_PATH_OPTIONS,
         description="Also save the results as OpenEXR here ('//' = the .blend's folder, '#' = frame digits)")
@@ -140,7 +136,7 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
     def prepare(self, context):
         s = state.settings(context)
         method = s.method if self.method == 'SETTINGS' else self.method
-        methods = _METHODS[method]
+        methods = state.methods_of(method)
         obj = state.resolve_domain(context)
         try:
             spec = state.domain_spec(obj)
@@ -148,7 +144,7 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
         except ValueError as exc:
             self.report({'ERROR'}, sentence(exc))
             return None
-        if "qnet" in methods and not obj.qnet.data:
+        if state.needs_model(method) and not obj.qnet.data:
             self.report({'ERROR'}, f"'{obj.name}' has no Q-Net model yet; fit one (Fit Model) or import one, "
                                    "or render with DDA.")
             return None
@@ -187,7 +183,7 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
         summary = work.render_summary(result)
         summary["values"] = "transmittance" if self._transmittance else "tau"
         context.scene.qnet.last_render = json.dumps(summary)
-        t = ", ".join(f"{work.METHOD_NAMES[m]} {v:.3f} s" for m, v in summary["timings"].items())
+        t = ", ".join(f"{work.method_label(m)} {v:.3f} s" for m, v in summary["timings"].items())
         msg = f"Rendered '{self._target}' frame {self._frame} at {summary['size'][0]}x{summary['size'][1]}: {t}"
         if "metrics" in summary:
             k = f"{summary['slack']:g}"

@@ -22,10 +22,33 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorPro
                        PointerProperty, StringProperty)
 from bpy.types import PropertyGroup
 
+from ..qnet_addon import integrators
 from ..qnet_addon.io.blender_domain import domain_spec_dict, find_fluid_domain_modifier, find_smoke_domains
 from ..qnet_addon.io.blender_camera import camera_spec_dict
 
 IMAGE_NAMES = {"qnet": "OD Q-Net", "dda": "OD DDA", "error": "OD Error"}
+
+
+def _method_items():
+    """The panel's methods from the integrator registry (baselines left out), plus Both."""
+    items = [(m.upper(), label, desc) for m, label, desc in integrators.method_items()]
+    ref, approx = (integrators.get(m).label for m in integrators.COMPARE)
+    return items + [('BOTH', "Both", f"{approx} and {ref}, and their error overlay")]
+
+
+#: EnumProperty items of the render method and the interpolation, from the registry.
+METHOD_ITEMS = _method_items()
+INTERPOLATION_ITEMS = [(f.upper(), label, desc) for f, label, desc in integrators.field_items("dda")]
+
+
+def methods_of(identifier):
+    """The core's method names for a Method enum identifier ('DDA', 'BOTH', ...)."""
+    return integrators.expand_methods(identifier.lower())
+
+
+def needs_model(identifier):
+    """Whether the Method enum value renders from a fitted proxy."""
+    return any(integrators.get(m).source == "proxy" for m in methods_of(identifier))
 
 
 def _poll_domain(self, obj):
@@ -79,15 +102,9 @@ class QNET_PG_settings(PropertyGroup):
         name="Device", default='CPU',
         items=[('CPU', "CPU", "Train on the CPU"), ('CUDA', "CUDA", "Train on an NVIDIA GPU (CUDA build of PyTorch)")])
     # ---------------------------------------------------------------- render
-    method: EnumProperty(
-        name="Method", default='BOTH',
-        items=[('QNET', "Q-Net", "Closed-form optical depth of the fitted model"),
-               ('DDA', "DDA", "Exact optical depth through the voxel grid"),
-               ('BOTH', "Both", "Both methods, and their error overlay")])
-    interpolation: EnumProperty(
-        name="Interpolation", default='TRILINEAR',
-        items=[('TRILINEAR', "Trilinear", "Exact integral of the trilinear field (what Blender renders)"),
-               ('NEAREST', "Nearest", "Voxels as constant cells")])
+    method: EnumProperty(name="Method", default='BOTH', items=METHOD_ITEMS)
+    interpolation: EnumProperty(name="Interpolation", default=integrators.DEFAULT_FIELD.upper(),
+                                items=INTERPOLATION_ITEMS)
     resolution_percentage: IntProperty(
         name="Resolution", default=25, min=1, max=400, subtype='PERCENTAGE',
         description="Percentage of the scene's render size")

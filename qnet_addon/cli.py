@@ -5,7 +5,7 @@ Sub-commands::
     export-volume  INPUT -o volume.npz      (.blend + domain + frame, or .vdb + grid)
     export-camera  FILE.blend -o camera.json
     render         INPUT -o tau.exr|tau.npy  (camera from the .blend or --camera-json)
-                   --method dda|qnet|both [--model model.npz]
+                   --method dda|qnet|both|... [--model model.npz] [--backend NAME|METHOD=NAME]
     fit            INPUT -o model.npz [--neurons N|auto] [--bricks B|auto] [--seconds S]
 
 Errors are reported as one sentence on stderr with exit status 2; nothing is
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from . import __version__
+from . import __version__, integrators
 from .errors import QNetError
 
 
@@ -153,10 +153,22 @@ def _suffixed(path, tag):
     return f"{stem}_{tag}{ext}"
 
 
+def _backend(values):
+    """``--backend numba`` (every method) or ``--backend dda=numba --backend qnet=torch``."""
+    if not values:
+        return None
+    plain = [v for v in values if "=" not in v]
+    if plain and len(values) > 1:
+        raise QNetError("Give --backend once as a name, or once per method as METHOD=NAME (e.g. dda=numba).")
+    if plain:
+        return plain[0]
+    return dict(v.split("=", 1) for v in values)
+
+
 def cmd_render(args):
     from .io.camera import CameraSpec
     from .io.imageio import transmittance_preview, write_png
-    from .render import render_dda
+    from .render import check_model_matches, check_renderable, render_both, render_method
 
     t0 = time.perf_counter()
     vol, cam_dict, info = load_input(args.input, args.frame, args.domain, args.grid, args.camera)
@@ -170,32 +182,32 @@ def cmd_render(args):
     if resolution is None and args.percentage is not None:
         w, h = camera.image_size()
         resolution = (max(1, round(w * args.percentage / 100)), max(1, round(h * args.percentage / 100)))
+    both = args.method in integrators.ALIASES
+    chosen = integrators.resolve(integrators.expand_methods(args.method), _backend(args.backend))
     proxy = None
-    if args.method in ("qnet", "both"):
+    if any(e.source == "proxy" for e in chosen.values()):
         if not args.model:
             raise QNetError(f"--method {args.method} needs --model MODEL.npz; fit one with `python -m qnet_addon fit`.")
         from .proxy import load_proxy
         proxy = load_proxy(args.model)
     elif args.model:
-        raise QNetError("--model is only used with --method qnet or both.")
+        raise QNetError(f"--model is only used with a method that renders a fitted model, not --method {args.method}.")
     t1 = time.perf_counter()
     images = {}
-    if args.method == "dda":
-        tau, rinfo = render_dda(vol, camera, args.interpolation, args.density_multiplier, resolution,
-                                allow_inside=args.allow_inside)
-        images[args.output] = tau
-        shown = tau
-    elif args.method == "qnet":
-        from .render import check_model_matches, check_renderable, render_qnet
-        check_renderable(vol, args.allow_inside, camera)
-        check_model_matches(proxy, vol)
-        tau, rinfo = render_qnet(proxy, camera, args.density_multiplier, resolution)
+    if not both:
+        (entry,) = chosen.values()
+        if entry.source == "proxy":
+            check_renderable(vol, args.allow_inside, camera, entry.field())
+            check_model_matches(proxy, vol)
+        tau, rinfo = render_method(entry.method, vol if entry.source == "volume" else proxy, camera,
+                                   args.interpolation, args.density_multiplier, resolution,
+                                   allow_inside=args.allow_inside, backend=entry.backend)
         images[args.output] = tau
         shown = tau
     else:
-        from .render import render_both
         taus, maps, rinfo = render_both(vol, proxy, camera, args.interpolation, args.density_multiplier, resolution,
-                                        allow_inside=args.allow_inside, slack=args.slack)
+                                        allow_inside=args.allow_inside, slack=args.slack,
+                                        backend={m: e.backend for m, e in chosen.items()})
         images[_suffixed(args.output, "qnet")] = taus["qnet"]
         images[_suffixed(args.output, "dda")] = taus["dda"]
         images[_suffixed(args.output, "relerr")] = maps["relative_error"]
@@ -208,7 +220,7 @@ def cmd_render(args):
     if args.preview:
         write_png(args.preview, transmittance_preview(shown))
         outputs.append(args.preview)
-        if args.method == "both":
+        if both:
             from .metrics import colormap, overlay
             rel = maps["relative_error"]
             heat = overlay(transmittance_preview(taus["dda"]), colormap(rel, 0.0, max(float(rel.max()), 1e-6), "magma"),
@@ -250,9 +262,13 @@ def build_parser():
     sp.add_argument("-o", "--output", required=True, help="tau image: .exr (channel Y) or .npy (float32, row 0 = top)")
     sp.add_argument("--camera-json", help="camera spec JSON (default: the .blend's scene camera)")
     sp.add_argument("--camera", help="camera object name in the .blend")
-    sp.add_argument("--method", default="dda", choices=["dda", "qnet", "both"])
-    sp.add_argument("--interpolation", default="trilinear", choices=["nearest", "trilinear"],
-                    help="voxel interpretation (default trilinear: what Blender renders)")
+    sp.add_argument("--method", default="dda", choices=[*integrators.methods(), *integrators.ALIASES],
+                    help="integrator (default dda; both: dda and qnet side by side, with error maps)")
+    sp.add_argument("--backend", action="append", metavar="NAME|METHOD=NAME",
+                    help="backend of the method (default: the best available here), e.g. numpy, or "
+                         "dda=numba with --method both; repeat for several methods")
+    sp.add_argument("--interpolation", default=None, choices=integrators.fields_of("volume"),
+                    help=f"voxel interpretation (default {integrators.DEFAULT_FIELD}: what Blender renders)")
     sp.add_argument("--resolution", type=_resolution, help="override the image size, e.g. 320x240")
     sp.add_argument("--percentage", type=float, help="scale the camera's own resolution by this percentage")
     sp.add_argument("--density-multiplier", type=float, default=1.0)

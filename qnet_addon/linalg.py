@@ -8,6 +8,24 @@ elementwise forms whose rounding depends on the row alone.
 """
 import numpy as np
 
+from .errors import QNetError
+
+
+def as_rays(origins, directions):
+    """World rays as float64 ``(N, 3)`` origins and directions plus the broadcast
+    ray shape ``(...)``; one sentence for a wrong last axis or a NaN/inf ray."""
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    if o.shape[-1:] != (3,) or d.shape[-1:] != (3,):
+        raise QNetError(f"Ray origins and directions must have a last axis of length 3, got {o.shape} and {d.shape}.")
+    o, d = np.broadcast_arrays(o, d)
+    shape = o.shape[:-1]
+    o = o.reshape(-1, 3)
+    d = d.reshape(-1, 3)
+    if not (np.all(np.isfinite(o)) and np.all(np.isfinite(d))):
+        raise QNetError("Some ray origins or directions are NaN or infinite; pass finite rays.")
+    return o, d, shape
+
 
 def matmul3(a, b):
     """``a @ b`` for ``a`` (N, 3) and ``b`` (3, H), row-independent."""

@@ -58,7 +58,15 @@ from .errors import QNetError, RenderCancelled, WorkerDied
 __all__ = ["render", "RenderPool", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
            "METHODS", "SHM_PREFIX"]
 
-METHODS = ("dda", "qnet")
+
+def __getattr__(name):
+    # METHODS follows the integrator registry (backends registered later count too).
+    if name == "METHODS":
+        from . import integrators
+        return integrators.methods()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 #: Every shared memory segment this module creates is named with this prefix.
 SHM_PREFIX = "qnet_"
 START_METHODS = ("spawn", "fork")
@@ -79,7 +87,7 @@ class RenderResult:
     """What :func:`render` returns.
 
     ``images``: ``{"dda": (H, W) float64, "qnet": (H, W) float64}`` for the
-    methods asked for.  ``timings`` (seconds): ``wall_s`` (the whole call),
+    methods asked for (any method of :mod:`.integrators` whose entries are ``per_ray``).  ``timings`` (seconds): ``wall_s`` (the whole call),
     ``setup_s`` (call start until every worker was ready: checks, shared
     memory, process start, imports, kernel load), ``first_ready_s`` (until
     the first worker was ready), ``render_s`` (all workers ready until the
@@ -88,8 +96,10 @@ class RenderResult:
     workers, ``worker_busy_s`` (wall time in chunks), ``worker_cpu_s`` (CPU time in
     the chunk loop; below busy time when the machine is oversubscribed) and
     ``worker_startup_s`` per worker.
-    ``stats``: ``rays``, ``rays_hit`` and ``voxel_steps`` (DDA; None without
-    it), ``chunks_per_worker``, ``pixels_per_worker``, ``chunks``.
+    ``stats``: ``rays``, ``rays_hit`` and ``voxel_steps`` (from the methods that
+    count cell steps, e.g. the DDA; None without one), ``chunks_per_worker``,
+    ``pixels_per_worker``, ``chunks``.  ``meta``: ``interpolation``,
+    ``backends`` ``{method: backend}``, ``density_multiplier``, ``pool_pids``.
     """
 
     images: dict
@@ -110,25 +120,9 @@ class RenderResult:
 # --------------------------------------------------------------------------
 
 def _parse_methods(methods):
-    if isinstance(methods, str):
-        items = ["dda", "qnet"] if methods == "both" else [methods]
-    else:
-        try:
-            items = list(methods)
-        except TypeError:
-            items = [methods]
-    out = []
-    for m in items:
-        if m == "both":
-            out.extend(METHODS)
-        elif m in METHODS:
-            out.append(m)
-        else:
-            raise QNetError(f"Unknown render method {m!r}; use 'dda', 'qnet' or 'both'.")
-    out = tuple(m for m in METHODS if m in out)
-    if not out:
-        raise QNetError("No render method was given; use 'dda', 'qnet' or 'both'.")
-    return out
+    from . import integrators
+
+    return integrators.expand_methods(methods)
 
 
 def _whole(name, value, minimum=1):
@@ -337,16 +331,21 @@ class _Job:
     """The checked arguments of one render."""
 
     def __init__(self, camera, methods, volume, proxy, interpolation, density_multiplier, resolution,
-                 schedule, chunk, cancel, progress, allow_inside, hook):
+                 schedule, chunk, cancel, progress, allow_inside, hook, backend=None):
+        from . import integrators
+
         self.methods = _parse_methods(methods)
+        self.entries = integrators.resolve(self.methods, backend)
+        for e in self.entries.values():
+            if not e.per_ray:
+                raise QNetError(f"The {e.label} does not give each ray its own result independently of the "
+                                "others, so a split render would differ from a whole one; render it in one "
+                                "process (render.render_method).")
         self.camera = _as_camera(camera, resolution)
         self.width, self.height = self.camera.image_size()
         self.n_pix = self.width * self.height
-        from .integrators.dda import INTERPOLATIONS
-
-        if interpolation not in INTERPOLATIONS:
-            raise QNetError(f"Unknown interpolation {interpolation!r}; use 'nearest' or 'trilinear'.")
-        self.interpolation = interpolation
+        self.interpolation = integrators.get_field(interpolation).name   # None: the default field
+        self.fields = {m: e.field(self.interpolation) for m, e in self.entries.items()}
         if isinstance(density_multiplier, bool) or not isinstance(density_multiplier, numbers.Real) or \
                 not math.isfinite(float(density_multiplier)):
             raise QNetError(f"The density multiplier is {density_multiplier!r}; give a finite number.")
@@ -357,19 +356,26 @@ class _Job:
         self.chunk = _whole("chunk size", chunk)
         self.n_chunks = -(-self.n_pix // self.chunk)
         self.volume = volume
-        if "dda" in self.methods:
+        on_volume = [m for m, e in self.entries.items() if e.source == "volume"]
+        on_proxy = [m for m, e in self.entries.items() if e.source == "proxy"]
+        if on_volume:
+            label = self.entries[on_volume[0]].label
             if volume is None:
-                raise QNetError("The DDA render needs a volume; pass volume= (or render only 'qnet').")
+                raise QNetError(f"The {label} render needs a volume; pass volume= (or render only "
+                                f"{' or '.join(repr(m) for m in on_proxy) or 'a proxy method'}).")
             from .render import check_renderable
 
-            check_renderable(volume, allow_inside, self.camera)
+            # One check, for the field that reaches furthest (the others lie inside its box).
+            widest = max(on_volume, key=lambda m: self.entries[m].pad(self.fields[m]))
+            check_renderable(volume, allow_inside, self.camera, self.fields[widest])
         self.proxy_bytes = None
-        if "qnet" in self.methods:
+        if on_proxy:
             from .proxy import Proxy
 
             if not isinstance(proxy, Proxy):
-                raise QNetError("The Q-Net render needs a fitted proxy; pass proxy= (a Proxy), or render "
-                                "only 'dda'.")
+                label = self.entries[on_proxy[0]].label
+                raise QNetError(f"The {label} render needs a fitted proxy; pass proxy= (a Proxy), or render "
+                                f"only {' or '.join(repr(m) for m in on_volume) or 'a volume method'}.")
             self.proxy_bytes = proxy.to_bytes()
         self.is_cancelled = _cancel_test(cancel)
         self.progress = progress
@@ -482,13 +488,13 @@ class RenderPool:
             self.close()
 
     # ---------------------------------------------------------------- render
-    def render(self, camera, methods, volume=None, proxy=None, interpolation="trilinear",
+    def render(self, camera, methods, volume=None, proxy=None, interpolation=None,
                density_multiplier=1.0, resolution=None, schedule="dynamic", chunk=4096, cancel=None,
-               progress=None, allow_inside=False, _test_hook=None) -> RenderResult:
+               progress=None, allow_inside=False, backend=None, _test_hook=None) -> RenderResult:
         """One render on this pool's workers; see the module-level :func:`render`."""
         t_call = time.perf_counter()
         job = _Job(camera, methods, volume, proxy, interpolation, density_multiplier, resolution, schedule,
-                   chunk, cancel, progress, allow_inside, _test_hook)
+                   chunk, cancel, progress, allow_inside, _test_hook, backend)
         if job.is_cancelled():
             raise _cancelled()
         self.start()
@@ -499,6 +505,8 @@ class RenderPool:
         import multiprocessing.connection
 
         import numpy as np
+
+        from . import integrators
 
         counter, stop, done, go = self._shared
         nw = min(self.workers, job.n_chunks)
@@ -558,11 +566,13 @@ class RenderPool:
             img_shm = segs.create("img", len(methods) * n_pix * 8)
             cfg = {
                 "job": job_id, "camera": job.camera.to_dict(), "n_pix": n_pix, "methods": methods,
-                "interpolation": job.interpolation, "density_multiplier": job.density_multiplier,
+                "backends": {m: e.backend for m, e in job.entries.items()}, "fields": job.fields,
+                "modules": integrators.worker_modules(job.entries.values()),
+                "density_multiplier": job.density_multiplier,
                 "schedule": job.schedule, "chunk": job.chunk, "workers": nw, "img": img_shm.name,
                 "proxy": job.proxy_bytes, "hook": job.hook,
             }
-            if "dda" in methods:
+            if any(e.source == "volume" for e in job.entries.values()):
                 dens = np.asarray(job.volume.density)
                 if dens.dtype not in (np.float32, np.float64):
                     dens = dens.astype(np.float32)
@@ -632,10 +642,11 @@ class RenderPool:
             "worker_cpu_s": [w["cpu_s"] for w in ws],
             "worker_startup_s": [w["startup_s"] for w in ws],
         }
+        counted = any(e.steps for e in job.entries.values())
         stats = {
             "rays": n_pix,
-            "rays_hit": int(sum(w["rays_hit"] for w in ws)) if "dda" in methods else None,
-            "voxel_steps": int(sum(w["voxel_steps"] for w in ws)) if "dda" in methods else None,
+            "rays_hit": int(sum(w["rays_hit"] for w in ws)) if counted else None,
+            "voxel_steps": int(sum(w["voxel_steps"] for w in ws)) if counted else None,
             "chunks": int(sum(w["chunks"] for w in ws)),
             "chunks_per_worker": [w["chunks"] for w in ws],
             "pixels_per_worker": [w["pixels"] for w in ws],
@@ -644,6 +655,7 @@ class RenderPool:
                             methods=methods, workers=nw, schedule=job.schedule, chunk=job.chunk,
                             start_method=self.start_method,
                             meta={"interpolation": job.interpolation,
+                                  "backends": {m: e.backend for m, e in job.entries.items()},
                                   "density_multiplier": job.density_multiplier,
                                   "pool_pids": self.pids()})
 
@@ -652,15 +664,19 @@ class RenderPool:
 # The public entry point (parent)
 # --------------------------------------------------------------------------
 
-def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", density_multiplier=1.0,
+def render(camera, methods, volume=None, proxy=None, interpolation=None, density_multiplier=1.0,
            resolution=None, workers=None, schedule="dynamic", chunk=4096, start_method=None,
-           cancel=None, progress=None, allow_inside=False, _test_hook=None) -> RenderResult:
+           cancel=None, progress=None, allow_inside=False, backend=None, _test_hook=None) -> RenderResult:
     """Optical depth images of ``camera`` by DDA and/or Q-Net in worker processes.
 
     camera : CameraSpec or its dict; ``resolution=(W, H)`` overrides its size.
-    methods : "dda", "qnet", "both" or a collection of "dda"/"qnet" (one pass).
+    methods : "dda", "qnet", "both" or a collection of method names of
+        :mod:`.integrators` (one pass).
     volume : Volume (needed for "dda"); proxy : Proxy (needed for "qnet").
-    interpolation : "nearest" | "trilinear" (DDA); density_multiplier : float (both).
+    interpolation : a field of :mod:`.integrators.fields` ("trilinear", "nearest"; None: the
+        default, trilinear) for the methods that read the volume; density_multiplier : float (all).
+    backend : None (the best available backend of each method), one backend name for every
+        method, or ``{method: backend}``; any registered backend, looked up by name.
     workers : processes to use (default ``os.cpu_count()``; never more than chunks).
     schedule : "dynamic" (shared chunk counter) or "static" (one contiguous block each).
     chunk : pixels per unit of work (cancel, progress and dynamic scheduling granularity).
@@ -672,15 +688,15 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
 
     The workers live for this call only (see :class:`RenderPool` to keep them).
     The DDA image equals ``render_dda(volume, camera, ...)`` bit for bit; the Q-Net
-    image equals :func:`qnet_reference`.  Q-Net ignores the camera clip range (the
-    closed form integrates t >= 0), as ``Proxy.optical_depth`` does.
+    image equals :func:`qnet_reference`.  Every method honours the camera clip range
+    (``t_near``/``t_far`` of each pixel's ray), Q-Net included.
     Raises :class:`QNetError` (one sentence) for bad arguments and worker errors,
     :class:`WorkerDied` when a worker process dies, :class:`RenderCancelled`.
     """
     t_call = time.perf_counter()
     workers, start_method, _ = _check_workers(workers, start_method)
     job = _Job(camera, methods, volume, proxy, interpolation, density_multiplier, resolution, schedule,
-               chunk, cancel, progress, allow_inside, _test_hook)
+               chunk, cancel, progress, allow_inside, _test_hook, backend)
     if job.is_cancelled():
         raise _cancelled()
     rp = RenderPool(min(workers, job.n_chunks), start_method)
@@ -696,12 +712,13 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
     return result
 
 
-def qnet_reference(proxy, camera, density_multiplier=1.0, resolution=None):
+def qnet_reference(proxy, camera, density_multiplier=1.0, resolution=None, backend=None):
     """The Q-Net image :func:`render` produces, computed in this process (for tests and
-    for a no-pool fallback)."""
-    camera = _as_camera(camera, resolution)
-    o, d, tn, tf = camera.rays()
-    return proxy.optical_depth(o, d, float(density_multiplier), t_min=tn, t_max=tf)
+    for a no-pool fallback): :func:`render.render_method`, the one Q-Net render path."""
+    from .render import render_method
+
+    return render_method("qnet", proxy, _as_camera(camera, resolution), None, float(density_multiplier),
+                         backend=backend)[0]
 
 
 # --------------------------------------------------------------------------
@@ -773,7 +790,7 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
     n_pix = cfg["n_pix"]
     chunk = cfg["chunk"]
     dm = cfg["density_multiplier"]
-    interp = cfg["interpolation"]
+    fields = cfg["fields"]
     camera = CameraSpec.from_dict(cfg["camera"])
     segs = []
     img = vol = prx = dens = None
@@ -781,25 +798,29 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
         shm = shared_memory.SharedMemory(name=cfg["img"])
         segs.append(shm)
         img = np.ndarray((len(methods), n_pix), dtype=np.float64, buffer=shm.buf)
-        if "dda" in methods:
-            from .integrators import dda
+        from . import integrators
+
+        integrators.import_modules(cfg["modules"])     # they register backends from outside the core
+        entries = [integrators.get(m, cfg["backends"][m]) for m in methods]  # checks availability
+        _one_thread_per_worker()   # (the availability check imported numba)
+        if cfg.get("volume") is not None:
             from .io.volume import Volume
 
-            if dda._numba is not None:
-                with contextlib.suppress(Exception):
-                    dda._numba.set_num_threads(1)
             v = cfg["volume"]
             vshm = shared_memory.SharedMemory(name=v["name"])
             segs.append(vshm)
             dens = np.ndarray(v["shape"], dtype=np.dtype(v["dtype"]), buffer=vshm.buf)
             vol = Volume(dens, np.asarray(v["index_to_world"]))
-            # Load (or compile) the kernel now, so that start-up is not billed to the first chunk.
-            centre = vol.index_to_world @ np.append((np.array(vol.shape) - 1) / 2.0, 1.0)
-            dda.march(vol, centre[None, :3], np.ones((1, 3)), interpolation=interp)
-        if "qnet" in methods:
+        if cfg.get("proxy") is not None:
             from .proxy import load_proxy
 
             prx = load_proxy(io.BytesIO(cfg["proxy"]))
+        sources = [vol if e.source == "volume" else prx for e in entries]
+        # Load (or compile) the kernels now, so that start-up is not billed to the first chunk.
+        o1, d1, tn1, tf1 = camera.rays_for_pixels(0, 1)
+        for m, e, src in zip(methods, entries, sources):
+            e.integrate(src, o1, d1, interpolation=fields[m], density_multiplier=dm, t_min=tn1, t_max=tf1)
+        _one_thread_per_worker()   # again: the warm-up may have imported torch
         if hook.get("error"):
             raise QNetError(str(hook["error"]))
         if hook.get("crash"):
@@ -830,17 +851,15 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
             tc = time.perf_counter()
             o, d, tn, tf = camera.rays_for_pixels(s, e)
             rays_s += time.perf_counter() - tc
-            for k, m in enumerate(methods):
+            for k, (m, entry, src) in enumerate(zip(methods, entries, sources)):
                 tm = time.perf_counter()
-                if m == "dda":
-                    # The parent checked the grid once; the shared copy cannot change.
-                    tau, st = dda.march(vol, o, d, interpolation=interp, density_multiplier=dm,
-                                        t_min=tn, t_max=tf, return_steps=True, check_finite=False)
+                out = entry.integrate(src, o, d, interpolation=fields[m], density_multiplier=dm, t_min=tn,
+                                      t_max=tf, return_steps=entry.steps, **entry.checked)
+                if entry.steps:
+                    out, st = out
                     hits += int(np.count_nonzero(st))
                     steps_total += int(st.sum())
-                    img[k, s:e] = tau
-                else:
-                    img[k, s:e] = prx.optical_depth(o, d, dm, t_min=tn, t_max=tf)
+                img[k, s:e] = out
                 m_s[m] += time.perf_counter() - tm
             chunks += 1
             pixels += e - s
@@ -855,6 +874,18 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
         for shm in segs:
             with contextlib.suppress(Exception):
                 shm.close()
+
+
+def _one_thread_per_worker():
+    """The pool's processes are the parallelism: kernels that thread (numba, torch) get one thread."""
+    numba = sys.modules.get("numba")
+    if numba is not None:
+        with contextlib.suppress(Exception):
+            numba.set_num_threads(1)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        with contextlib.suppress(Exception):
+            torch.set_num_threads(1)
 
 
 def _static_ranges(lo, hi, chunk):

@@ -5,13 +5,17 @@ import time
 
 import numpy as np
 
+from . import integrators
 from .io.camera import CameraSpec
-from .integrators.dda import march
 from .errors import QNetError, VolumeError
 
 
-def check_renderable(volume, allow_inside=False, camera=None):
-    """Raise one clear sentence for volumes and cameras that cannot give a meaningful image."""
+def check_renderable(volume, allow_inside=False, camera=None, interpolation=None):
+    """Raise one clear sentence for volumes and cameras that cannot give a meaningful image.
+
+    ``interpolation``: the field rendered (None: the default field); its pad
+    (:mod:`.integrators.fields`) decides whether the camera sits inside the
+    box where the field is non-zero."""
     d = volume.density
     if d.size == 0 or not np.any(d):
         name = volume.meta.get("domain") or volume.meta.get("source") or "the volume"
@@ -22,7 +26,7 @@ def check_renderable(volume, allow_inside=False, camera=None):
     if camera is not None and not allow_inside:
         pos = np.asarray(camera.matrix_world, dtype=np.float64)[:3, 3]
         idx = np.linalg.inv(volume.index_to_world) @ np.append(pos, 1.0)
-        lo, hi = volume.bounds_index("trilinear")
+        lo, hi = volume.bounds_index(integrators.DEFAULT_FIELD if interpolation is None else interpolation)
         if np.all(idx[:3] > lo) and np.all(idx[:3] < hi):
             raise QNetError("The camera is inside the smoke volume's bounds; move it outside the volume "
                             "(or pass allow_inside / --allow-inside to integrate from the camera onwards).")
@@ -38,24 +42,43 @@ def camera_rays(camera: CameraSpec, resolution=None):
     return camera.rays()
 
 
-def render_dda(volume, camera: CameraSpec, interpolation="nearest", density_multiplier=1.0,
-               resolution=None, allow_inside=False, backend=None):
-    """Optical depth image (H, W) by exact DDA, plus timings and counts."""
-    check_renderable(volume, allow_inside, camera)
+def render_method(method, source, camera: CameraSpec, interpolation=None, density_multiplier=1.0,
+                  resolution=None, allow_inside=False, backend=None, **options):
+    """Optical depth image (H, W) of ``camera`` by the registered integrator ``method``
+    (:mod:`.integrators`; ``backend`` None: the best available), plus timings and counts.
+
+    ``source`` is what the method integrates from: a Volume (checked with
+    :func:`check_renderable` for the entry's field) or a proxy.  The camera's clip
+    range limits every method alike."""
+    entry = integrators.get(method, backend)
+    field = entry.field(interpolation)
+    if entry.source == "volume":
+        check_renderable(source, allow_inside, camera, field)
     t0 = time.perf_counter()
     o, d, t_near, t_far = camera_rays(camera, resolution)
     t1 = time.perf_counter()
-    tau, steps = march(volume, o, d, interpolation=interpolation, density_multiplier=density_multiplier,
-                       t_min=t_near, t_max=t_far, backend=backend, return_steps=True)
+    out = entry.integrate(source, o, d, interpolation=field, density_multiplier=density_multiplier,
+                          t_min=t_near, t_max=t_far, return_steps=entry.steps, **options)
+    tau, steps = out if entry.steps else (out, None)
     t2 = time.perf_counter()
     h, w = tau.shape
-    info = {
-        "method": "dda", "interpolation": interpolation, "width": w, "height": h,
-        "rays": int(h * w), "rays_hit": int(np.count_nonzero(steps)), "voxel_steps": int(steps.sum()),
-        "ray_setup_s": t1 - t0, "march_s": t2 - t1,
-        "tau_max": float(tau.max()), "tau_mean": float(tau.mean()),
-        "density_multiplier": float(density_multiplier),
-    }
+    info = {"method": entry.method, "backend": entry.backend, "interpolation": field, "width": w, "height": h,
+            "rays": int(h * w), "ray_setup_s": t1 - t0, "integrate_s": t2 - t1,
+            "tau_max": float(tau.max()), "tau_mean": float(tau.mean()),
+            "density_multiplier": float(density_multiplier)}
+    if steps is not None:
+        info.update(rays_hit=int(np.count_nonzero(steps)), voxel_steps=int(steps.sum()))
+    if entry.source == "proxy":
+        info["proxy_floats"] = int(source.n_floats())
+    return tau, info
+
+
+def render_dda(volume, camera: CameraSpec, interpolation=None, density_multiplier=1.0,
+               resolution=None, allow_inside=False, backend=None):
+    """Optical depth image (H, W) by exact DDA, plus timings and counts (``march_s``)."""
+    tau, info = render_method("dda", volume, camera, interpolation, density_multiplier, resolution,
+                              allow_inside, backend)
+    info["march_s"] = info["integrate_s"]
     return tau, info
 
 
@@ -72,29 +95,27 @@ def check_model_matches(proxy, volume):
                         f"(grid {list(volume.density.shape)}); fit again for this volume.")
 
 
-def render_qnet(proxy, camera: CameraSpec, density_multiplier=1.0, resolution=None, backend="numpy", device=None):
-    """Optical depth image (H, W) from the proxy's closed form, plus timings."""
-    t0 = time.perf_counter()
-    o, d, t_near, t_far = camera_rays(camera, resolution)
-    t1 = time.perf_counter()
-    tau = proxy.optical_depth(o, d, density_multiplier=density_multiplier, backend=backend, device=device,
-                              t_min=t_near, t_max=t_far)
-    t2 = time.perf_counter()
-    h, w = tau.shape
-    info = {"method": "qnet", "width": w, "height": h, "rays": int(h * w), "ray_setup_s": t1 - t0,
-            "qnet_s": t2 - t1, "tau_max": float(tau.max()), "tau_mean": float(tau.mean()),
-            "proxy_floats": int(proxy.n_floats()), "density_multiplier": float(density_multiplier)}
+def render_qnet(proxy, camera: CameraSpec, density_multiplier=1.0, resolution=None, backend=None, device=None):
+    """Optical depth image (H, W) from the proxy's closed form, plus timings (``qnet_s``)."""
+    options = {} if device is None else {"device": device}
+    tau, info = render_method("qnet", proxy, camera, None, density_multiplier, resolution, backend=backend,
+                              **options)
+    info["qnet_s"] = info["integrate_s"]
     return tau, info
 
 
-def render_both(volume, proxy, camera: CameraSpec, interpolation="trilinear", density_multiplier=1.0,
-                resolution=None, allow_inside=False, slack=0.1):
-    """Q-Net and exact DDA images of the same view, with the error maps and figures."""
+def render_both(volume, proxy, camera: CameraSpec, interpolation=None, density_multiplier=1.0,
+                resolution=None, allow_inside=False, slack=0.1, backend=None):
+    """Q-Net and exact DDA images of the same view, with the error maps and figures.
+
+    ``backend``: None, one name for both, or ``{"dda": ..., "qnet": ...}``."""
     from . import metrics
 
     check_model_matches(proxy, volume)
-    tau_dda, dinfo = render_dda(volume, camera, interpolation, density_multiplier, resolution, allow_inside)
-    tau_q, qinfo = render_qnet(proxy, camera, density_multiplier, resolution)
+    chosen = integrators.resolve(integrators.COMPARE, backend)
+    tau_dda, dinfo = render_dda(volume, camera, interpolation, density_multiplier, resolution, allow_inside,
+                                chosen["dda"].backend)
+    tau_q, qinfo = render_qnet(proxy, camera, density_multiplier, resolution, chosen["qnet"].backend)
     info = {"method": "both", "dda": dinfo, "qnet": qinfo,
             "speedup_qnet_vs_dda": dinfo["march_s"] / max(qinfo["qnet_s"], 1e-12),
             "metrics": metrics.summary(tau_q, tau_dda)}

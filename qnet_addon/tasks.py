@@ -27,7 +27,12 @@ from .errors import JobCancelled
 _VOLUME_CACHE = {}
 _CACHE_LOCK = threading.Lock()
 
-METHOD_NAMES = {"qnet": "Q-Net", "dda": "DDA"}
+
+def method_label(method):
+    """A method's name for people ("Q-Net", "DDA"), from the integrator registry."""
+    from . import integrators
+
+    return integrators.get(method).label
 
 #: Extra keyword arguments for ``pool.render`` (a seam for tests, e.g. ``start_method``).
 POOL_OPTIONS = {}
@@ -255,14 +260,15 @@ def fit_in_process(vol, kwargs, progress, cancel):
 
 
 # ----------------------------------------------------------------- render
-def render_images(camera, methods, volume=None, proxy=None, interpolation="trilinear", density_multiplier=1.0,
+def render_images(camera, methods, volume=None, proxy=None, interpolation=None, density_multiplier=1.0,
                   resolution=None, workers=None, schedule="dynamic", chunk=4096, cancel=None, progress=None,
-                  render_pool=None):
+                  render_pool=None, backend=None):
     """{method: (H, W) tau} (row 0 = top), timings {method: seconds}, stats.
 
     The one place that chooses the renderer: the core's process pool when it
     is there (``render_pool``: a ``pool.RenderPool`` whose workers are reused),
-    else the core's single-process DDA and closed-form Q-Net.
+    else :func:`render.render_method` in this process.  Both call the same
+    registry entries with the camera's clip range, so they give the same image.
     """
     try:
         from . import pool
@@ -274,7 +280,7 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
                 progress({"stage": "rendering", "fraction": done / max(total, 1), "pixels": done})
         common = dict(volume=volume, proxy=proxy, interpolation=interpolation,
                       density_multiplier=density_multiplier, resolution=resolution, schedule=schedule, chunk=chunk,
-                      cancel=cancel, progress=pool_progress)
+                      cancel=cancel, progress=pool_progress, backend=backend)
         if render_pool is not None:          # workers kept across renders (turntable views)
             opts = {k: v for k, v in POOL_OPTIONS.items() if k not in ("workers", "start_method")}
             r = render_pool.render(camera, list(methods), **common, **opts)
@@ -287,22 +293,21 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
         stats.update(renderer="pool", workers=r.workers, schedule=r.schedule, chunk=r.chunk,
                      wall_s=t.get("wall_s"), setup_s=t.get("setup_s"), render_s=t.get("render_s"))
         return dict(r.images), timings, stats
-    from .render import camera_rays, check_renderable, render_dda
+    from . import integrators
+    from .render import render_method
 
+    methods = integrators.expand_methods(methods)
+    chosen = integrators.resolve(methods, backend)
     images, timings = {}, {}
     for i, m in enumerate(methods):
         if cancel is not None and cancel.is_set():
             raise JobCancelled("cancelled")
         if progress:
-            progress({"stage": f"rendering {METHOD_NAMES[m]}", "fraction": i / len(methods)})
+            progress({"stage": f"rendering {chosen[m].label}", "fraction": i / len(methods)})
         t0 = time.perf_counter()
-        if m == "dda":
-            tau, _ = render_dda(volume, camera, interpolation, density_multiplier, resolution)
-        else:
-            if volume is not None:
-                check_renderable(volume, camera=camera)
-            o, d, _, _ = camera_rays(camera, resolution)
-            tau = proxy.optical_depth(o, d, density_multiplier=density_multiplier)
+        source = volume if chosen[m].source == "volume" else proxy
+        tau, _ = render_method(m, source, camera, interpolation, density_multiplier, resolution,
+                               backend=chosen[m].backend)
         timings[m] = time.perf_counter() - t0
         images[m] = np.asarray(tau, dtype=np.float64)
     return images, timings, {"renderer": "single-process"}
@@ -319,30 +324,31 @@ def error_overlay(tau, tau_ref, slack=0.1, vmax=0.1, alpha=0.65, colormap="magma
 
 def render_task(spec_dict, frame, camera_dict, model_text, settings, progress, cancel):
     """Read the frame, check the model, render the chosen methods, compare them."""
-    from . import metrics
+    from . import integrators, metrics
     from .io.camera import CameraSpec
 
-    methods = settings["methods"]
+    methods = integrators.expand_methods(settings["methods"])
     progress({"stage": "reading", "fraction": 0.0})
     camera = CameraSpec.from_dict(camera_dict)
     vol = load_volume(spec_dict, frame)
     proxy = None
-    if "qnet" in methods:
+    if any(integrators.get(m).source == "proxy" for m in methods):
         if not model_text:
             raise QNetError(f"'{spec_dict.get('name')}' has no Q-Net model yet; fit one (Fit Model) or import one.")
         proxy = model_from_text(model_text)
         check_model_matches(proxy, vol, spec_dict.get("name"), frame)
     images, timings, stats = render_images(
-        camera, methods, volume=vol, proxy=proxy, interpolation=settings.get("interpolation", "trilinear"),
+        camera, methods, volume=vol, proxy=proxy, interpolation=settings.get("interpolation"),
         density_multiplier=settings.get("density_multiplier", 1.0), resolution=settings.get("resolution"),
         workers=settings.get("workers"), schedule=settings.get("schedule", "dynamic"),
-        chunk=settings.get("chunk", 4096), cancel=cancel, progress=progress)
+        chunk=settings.get("chunk", 4096), cancel=cancel, progress=progress, backend=settings.get("backend"))
     out = {"images": images, "timings": timings, "stats": stats, "source": source_info(vol),
            "frame": int(frame), "domain": spec_dict.get("name")}
-    if "qnet" in images and "dda" in images:
+    ref, approx = integrators.COMPARE
+    if approx in images and ref in images:
         slack = float(settings.get("slack", 0.1))
-        out["summary"] = metrics.summary(images["qnet"], images["dda"])
-        out["overlay"], out["rel_error"] = error_overlay(images["qnet"], images["dda"], slack,
+        out["summary"] = metrics.summary(images[approx], images[ref])
+        out["overlay"], out["rel_error"] = error_overlay(images[approx], images[ref], slack,
                                                          vmax=float(settings.get("error_max", 0.1)))
         out["slack"] = slack
     return out
@@ -377,7 +383,7 @@ def exr_channels(images, overlay=None, rel_error=None, transmittance=False):
     ch = {}
     for m, tau in images.items():
         v = np.exp(-tau) if transmittance else tau
-        ch[METHOD_NAMES[m].replace("-", "")] = np.asarray(v, dtype=np.float32)
+        ch[method_label(m).replace("-", "")] = np.asarray(v, dtype=np.float32)
     if rel_error is not None:
         ch["RelError"] = np.asarray(rel_error, dtype=np.float32)
     if overlay is not None:

@@ -173,7 +173,7 @@ class QNET_PT_render(_Sub):
         col = layout.column(align=True)
         col.prop(s, "slack")
         col.prop(s, "error_max")
-        needs_model = state.model_problem(context) if s.method in ('QNET', 'BOTH') else None
+        needs_model = state.model_problem(context) if state.needs_model(s.method) else None
         _why(layout, state.domain_problem(context), state.camera_problem(context), needs_model, _busy())
         layout.operator("qnet.render", icon='RENDER_STILL')
         layout.operator("qnet.save_results", icon='FILE_IMAGE')

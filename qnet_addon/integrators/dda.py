@@ -37,7 +37,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import QNetError, VolumeError
-from ..linalg import transform_points, transform_vectors
+from ..linalg import as_rays as _as_rays, transform_points, transform_vectors
+from .fields import DEFAULT_FIELD
 
 INTERPOLATIONS = ("nearest", "trilinear")
 
@@ -62,20 +63,6 @@ def default_backend():
 # --------------------------------------------------------------------------
 # Per-ray setup (shared by both backends)
 # --------------------------------------------------------------------------
-
-def _as_rays(origins, directions):
-    o = np.asarray(origins, dtype=np.float64)
-    d = np.asarray(directions, dtype=np.float64)
-    if o.shape[-1:] != (3,) or d.shape[-1:] != (3,):
-        raise QNetError(f"Ray origins and directions must have a last axis of length 3, got {o.shape} and {d.shape}.")
-    o, d = np.broadcast_arrays(o, d)
-    shape = o.shape[:-1]
-    o = o.reshape(-1, 3)
-    d = d.reshape(-1, 3)
-    if not (np.all(np.isfinite(o)) and np.all(np.isfinite(d))):
-        raise QNetError("Some ray origins or directions are NaN or infinite; pass finite rays.")
-    return o, d, shape
-
 
 def clip_to_box(o, d, lo, hi, t_min=None, t_max=None):
     """Slab test of rays ``o + t d`` (index space) against the box [lo, hi].
@@ -357,7 +344,7 @@ def _lengths(v):
 # Public entry point
 # --------------------------------------------------------------------------
 
-def march(volume, origins, directions, interpolation="nearest", density_multiplier=1.0,
+def march(volume, origins, directions, interpolation=None, density_multiplier=1.0,
           t_min=None, t_max=None, backend=None, return_steps=False, check_finite=True):
     """Exact optical depth along each ray through ``volume``.
 
@@ -366,7 +353,8 @@ def march(volume, origins, directions, interpolation="nearest", density_multipli
     volume : Volume
     origins, directions : array_like (..., 3)
         World-space rays ``origin + t * direction``; any direction length.
-    interpolation : "nearest" | "trilinear"
+    interpolation : "nearest" | "trilinear" | None
+        None: the library's default field (:data:`.fields.DEFAULT_FIELD`, trilinear).
     density_multiplier : float
         tau is computed for ``grid value * density_multiplier``.
     t_min, t_max : array_like (...) or None
@@ -383,6 +371,8 @@ def march(volume, origins, directions, interpolation="nearest", density_multipli
     -------
     tau : ndarray (...) float64, in world units.
     """
+    if interpolation is None:
+        interpolation = DEFAULT_FIELD
     if interpolation not in INTERPOLATIONS:
         raise QNetError(f"Unknown interpolation {interpolation!r}; use 'nearest' or 'trilinear'.")
     backend = backend or default_backend()

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import VolumeError
+from ..integrators.fields import field_pad
 
 NPZ_KEYS = ("density", "index_to_world")
 
@@ -80,8 +81,9 @@ class Volume:
         return np.linalg.norm(self.index_to_world[:3, :3], axis=0)
 
     def bounds_index(self, interpolation="nearest"):
-        """Index-space box outside which the density is exactly zero."""
-        pad = 0.5 if interpolation == "nearest" else 1.0
+        """Index-space box outside which the field ``interpolation`` is exactly zero
+        (its pad comes from :mod:`..integrators.fields`)."""
+        pad = field_pad(interpolation)
         n = np.array(self.density.shape, dtype=np.float64)
         return np.full(3, -pad), n - 1 + pad
 
