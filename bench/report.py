@@ -55,7 +55,7 @@ import numpy as np
 if __package__ in (None, ""):   # run as a script: the repository root holds qnet_addon
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from qnet_addon import metrics  # noqa: E402
+from qnet_addon import integrators, metrics  # noqa: E402
 from qnet_addon.errors import QNetError  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -171,6 +171,13 @@ def machine_line(m):
 # --------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------
+
+def integrate(method, source, rays, backend=None, **options):
+    """tau of the camera rays ``rays = (o, d, t_near, t_far)`` by the registered integrator
+    ``method`` (:mod:`qnet_addon.integrators`; backend None: the best available)."""
+    o, d, tn, tf = rays
+    return integrators.get(method, backend).integrate(source, o, d, t_min=tn, t_max=tf, **options)
+
 
 def timed(fn, repeats, warmup=1):
     """(result, median seconds, all seconds): ``warmup`` untimed calls, then ``repeats`` timed ones."""
@@ -349,8 +356,7 @@ def timed_many(fns, repeats, warmup=1):
 
 
 def run_pareto(vol, cam, cfg, models, quiet=False):
-    from qnet_addon.integrators.dda import march
-    from qnet_addon.integrators.raymarch import downsample, march_fixed
+    from qnet_addon.integrators.raymarch import downsample
 
     w, h = cfg["resolution"]
     camr = cam.with_resolution(w, h)
@@ -359,30 +365,25 @@ def run_pareto(vol, cam, cfg, models, quiet=False):
     rays = camr.rays
 
     def dda(v, interp):
-        def f():
-            o, d, tn, tf = rays()
-            return march(v, o, d, interpolation=interp, t_min=tn, t_max=tf)
-        return f
+        return lambda: integrate("dda", v, rays(), interpolation=interp)
 
-    specs = [dict(family="dda", label="DDA trilinear (exact)", params={"interpolation": "trilinear"},
-                  fn=dda(vol, "trilinear"), floats=n_vox),
-             dict(family="dda", label="DDA nearest", params={"interpolation": "nearest"},
-                  fn=dda(vol, "nearest"), floats=n_vox)]
+    # The exact DDA of every field it integrates, the default (trilinear) first: the reference.
+    specs = [dict(family="dda", label=f"DDA {f} (exact)" if f == integrators.DEFAULT_FIELD else f"DDA {f}",
+                  params={"interpolation": f}, fn=dda(vol, f), floats=n_vox)
+             for f, _, _ in integrators.field_items("dda")]
     for f in cfg["down"]:
         dv = downsample(vol, f)
         specs.append(dict(family="dda_down", label=f"DDA trilinear on {f}x down-sampled grid", params={"factor": f},
                           fn=dda(dv, "trilinear"), floats=int(dv.density.size)))
-    for method in ("midpoint", "jitter"):
+    for method in (m for m in integrators.methods() if integrators.get(m).baseline):
         for n in cfg["fixed_n"]:
             def f(n=n, method=method):
-                o, d, tn, tf = rays()
-                return march_fixed(vol, o, d, n, method=method, seed=0, t_min=tn, t_max=tf)
-            specs.append(dict(family=f"march_{method}", label=f"fixed-step {method} N={n}",
+                return integrate(method, vol, rays(), n_samples=n, seed=0)
+            specs.append(dict(family=f"march_{method}", label=f"{integrators.get(method).label} N={n}",
                               params={"n_samples": n, "method": method}, fn=f, floats=n_vox))
     for kind, params, p, fit_s in models:
         def f(p=p):
-            o, d, tn, tf = rays()
-            return p.optical_depth(o, d, t_min=tn, t_max=tf)
+            return integrate("qnet", p, rays())
         tr = p.meta.get("training", {})
         fit = {"seconds_wall": fit_s, "seconds_budget": p.meta.get("seconds_budget"),
                "rmse": tr.get("rmse"), "rmse_rel": tr.get("rmse_rel"), "max_abs": tr.get("max_abs"),
@@ -476,7 +477,6 @@ def plot_pareto(pareto, out_dir):
 # --------------------------------------------------------------------------
 
 def run_turntables(vol, cam, proxy, cfg, out_dir, quiet=False):
-    from qnet_addon.integrators.dda import march
     from qnet_addon.plot import line_chart
     from qnet_addon.turntable import fit_distance, run_turntable
 
@@ -490,13 +490,13 @@ def run_turntables(vol, cam, proxy, cfg, out_dir, quiet=False):
     def render_view(c):
         # the fastest of ``reps`` renders of each method (robust on a loaded machine), and the DDA's
         # cell count (its cost, free of timing noise)
-        o, d, tn, tf = c.rays()
+        r = c.rays()
         qs, ds = [], []
         for _ in range(reps):
             t0 = time.perf_counter()
-            tq = proxy.optical_depth(o, d, t_min=tn, t_max=tf)
+            tq = integrate("qnet", proxy, r)
             t1 = time.perf_counter()
-            td, st = march(vol, o, d, interpolation="trilinear", t_min=tn, t_max=tf, return_steps=True)
+            td, st = integrate("dda", vol, r, return_steps=True)
             t2 = time.perf_counter()
             qs.append(t1 - t0)
             ds.append(t2 - t1)
@@ -561,7 +561,6 @@ def run_turntables(vol, cam, proxy, cfg, out_dir, quiet=False):
 # --------------------------------------------------------------------------
 
 def run_scaling(vol, cam, proxy, cfg, quiet=False):
-    from qnet_addon.integrators.dda import march
     from qnet_addon.integrators.raymarch import upsample
 
     rep = cfg["repeats"]
@@ -571,14 +570,10 @@ def run_scaling(vol, cam, proxy, cfg, quiet=False):
         r = max(1, rep if w * h <= 320 * 240 else min(rep, 3))
 
         def fq():
-            o, d, tn, tf = c.rays()
-            return proxy.optical_depth(o, d, t_min=tn, t_max=tf)
+            return integrate("qnet", proxy, c.rays())
 
         def fd(interp):
-            def f():
-                o, d, tn, tf = c.rays()
-                return march(vol, o, d, interpolation=interp, t_min=tn, t_max=tf)
-            return f
+            return lambda: integrate("dda", vol, c.rays(), interpolation=interp)
         (_, tq, _), (_, tdt, _), (_, tdn, _) = timed_many([fq, fd("trilinear"), fd("nearest")], r)
         out["pixels"].append({"width": w, "height": h, "pixels": w * h, "qnet_s": tq, "dda_trilinear_s": tdt,
                               "dda_nearest_s": tdn})
@@ -589,12 +584,10 @@ def run_scaling(vol, cam, proxy, cfg, quiet=False):
         v = vol if f == 1 else upsample(vol, f)
 
         def fd():
-            o, d, tn, tf = c.rays()
-            return march(v, o, d, interpolation="trilinear", t_min=tn, t_max=tf, return_steps=True)
+            return integrate("dda", v, c.rays(), interpolation="trilinear", return_steps=True)
 
         def fq():
-            o, d, tn, tf = c.rays()
-            return proxy.optical_depth(o, d, t_min=tn, t_max=tf)
+            return integrate("qnet", proxy, c.rays())
         ((_, steps), td, _), (_, tq, _) = timed_many([fd, fq], rep)
         out["voxels"].append({"factor": f, "grid_shape": list(v.density.shape), "voxels": int(v.density.size),
                               "dda_trilinear_s": td, "qnet_s": tq, "dda_cell_steps": int(steps.sum()),
@@ -613,18 +606,10 @@ def run_pool(vol, cam, proxy, cfg, quiet=False):
     w, h = cfg["pool_resolution"]
     c = cam.with_resolution(w, h)
     rows = []
-    for method in ("dda", "qnet"):
+    for method in integrators.COMPARE:
         # in-process reference (no pool)
-        if method == "dda":
-            def f():
-                o, d, tn, tf = c.rays()
-                from qnet_addon.integrators.dda import march
-                return march(vol, o, d, interpolation="trilinear", t_min=tn, t_max=tf)
-        else:
-            def f():
-                o, d, tn, tf = c.rays()
-                return proxy.optical_depth(o, d, t_min=tn, t_max=tf)
-        _, t_in, _ = timed(f, cfg["repeats"])
+        source = vol if integrators.get(method).source == "volume" else proxy
+        _, t_in, _ = timed(lambda: integrate(method, source, c.rays()), cfg["repeats"])
         rows.append({"method": method, "workers": 0, "schedule": "in-process", "chunk": None, "wall_s": t_in,
                      "render_s": t_in, "setup_s": 0.0})
         combos = [(sch, ch) for sch in cfg["schedules"] for ch in cfg.get("chunks", [4096])
@@ -738,10 +723,9 @@ def run_gpu(vol, cam, proxy, cfg, quiet=False):
         return {"available": False,
                 "note": "No GPU on this machine (torch.cuda.is_available() is False): the GPU section was not run. "
                         "Every time in this report is CPU."}
-    from qnet_addon.integrators.raymarch import march_fixed
     w, h = cfg["gpu_resolution"]
     c = cam.with_resolution(w, h)
-    o, d, tn, tf = c.rays()
+    r = c.rays()
     res = {"available": True, "device": torch.cuda.get_device_name(0), "resolution": [w, h], "rows": []}
 
     def sync_wrap(fn):
@@ -751,20 +735,18 @@ def run_gpu(vol, cam, proxy, cfg, quiet=False):
             return out
         return f
     try:
-        tq, t, _ = timed(sync_wrap(lambda: proxy.optical_depth(o, d, t_min=tn, t_max=tf, backend="torch",
-                                                               device="cuda")), 3)
-        tr = proxy.optical_depth(o, d, t_min=tn, t_max=tf)
+        tq, t, _ = timed(sync_wrap(lambda: integrate("qnet", proxy, r, backend="torch", device="cuda")), 3)
+        tr = integrate("qnet", proxy, r, backend="numpy")
         res["rows"].append({"method": f"{_proxy_label(proxy)} torch cuda (all rays batched)", "time_s": t,
                             "max_abs_vs_numpy": float(np.max(np.abs(tq - tr)))})
-        from qnet_addon.integrators.dda import march
-        ref = march(vol, o, d, interpolation="trilinear", t_min=tn, t_max=tf)
+        ref = integrate("dda", vol, r, interpolation="trilinear")
         for n in (64, 256):
-            tm, t, _ = timed(sync_wrap(lambda n=n: march_fixed(vol, o, d, n, t_min=tn, t_max=tf, backend="torch",
-                                                               device="cuda")), 3)
+            tm, t, _ = timed(sync_wrap(lambda n=n: integrate("midpoint", vol, r, backend="torch", n_samples=n,
+                                                             device="cuda")), 3)
             s = metrics.summary(tm, ref)
             res["rows"].append({"method": f"fixed-step midpoint N={n} torch cuda (grid_sample; stands in for a CUDA "
                                           f"DDA, the library has none)", "time_s": t, "mre_0.1": s["mre_0.1"]})
-        _, t, _ = timed(lambda: march(vol, o, d, interpolation="trilinear", t_min=tn, t_max=tf), 3)
+        _, t, _ = timed(lambda: integrate("dda", vol, r, interpolation="trilinear"), 3)
         res["rows"].append({"method": "exact DDA trilinear (CPU, numba) for comparison", "time_s": t})
     except Exception as exc:
         res["error"] = f"{type(exc).__name__}: {exc}"

@@ -177,7 +177,7 @@ class Integrator:
 
 def _check_source(entry, source):
     if entry.source == "volume":
-        ok = hasattr(source, "density") and hasattr(source, "index_to_world")
+        ok = isinstance(getattr(source, "density", None), np.ndarray) and hasattr(source, "index_to_world")
         what = "a Volume"
     else:
         ok = callable(getattr(source, "optical_depth", None))
