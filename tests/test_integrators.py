@@ -15,8 +15,9 @@ from qnet_addon.errors import QNetError
 from qnet_addon.integrators.dda import march
 from qnet_addon.io.camera import CameraSpec
 from qnet_addon.io.volume import Volume
-from qnet_addon.proxy import Net, Proxy
 from qnet_addon.proxy.closed_form import proxy_optical_depth
+from qnet_addon.turntable import look_at
+from tests.proxies import two_brick_proxy
 from tests.reference import reference_tau
 
 # Fixed-step baselines at the registry's default N (integrators.registry.FIXED_SAMPLES = 256) on
@@ -30,15 +31,7 @@ EXACT_RTOL = 1e-9
 # ---------------------------------------------------------------- fixtures
 
 def _look_at(pos, target):
-    pos, target = np.asarray(pos, float), np.asarray(target, float)
-    back = pos - target
-    back /= np.linalg.norm(back)
-    right = np.cross([0.0, 0.0, 1.0], back)
-    right /= np.linalg.norm(right)
-    up = np.cross(back, right)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, back, pos
-    return m
+    return look_at(pos, target, (0.0, 0.0, 1.0))
 
 
 @pytest.fixture(scope="module")
@@ -58,13 +51,7 @@ def volume():
 @pytest.fixture(scope="module")
 def proxy(volume):
     """Two bricks of random sigmoid MLPs over the volume's voxel cells."""
-    rng = np.random.default_rng(3)
-    n = np.array(volume.shape, float)
-    lo, hi = np.full(3, -0.5), n - 0.5
-    mid = 0.5 * (lo[0] + hi[0])
-    nets = [Net(rng.normal(size=(10, 3)) * 2.0, rng.normal(size=10), rng.normal(size=10) * 0.3, 0.4,
-                [a, lo[1], lo[2]], [b, hi[1], hi[2]]) for a, b in ((lo[0], mid), (mid, hi[0]))]
-    return Proxy(volume.index_to_world, volume.shape, nets, brick_grid=(2, 1, 1))
+    return two_brick_proxy(volume, hidden=10, seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -114,8 +101,13 @@ def _entry_or_reason(case):
     return e, why
 
 
-def _source(e, volume, proxy):
-    return volume if e.source == "volume" else proxy
+@pytest.fixture
+def runnable(case, volume, proxy):
+    """(entry, the source it integrates) for a backend that runs here, else (None, None)."""
+    e, why = _entry_or_reason(case)
+    if why is not None:
+        return None, None   # checked: it cannot run here and says why
+    return e, volume if e.source == "volume" else proxy
 
 
 # ------------------------------------------------------ every entry, alike
@@ -132,10 +124,10 @@ def test_every_entry_states_what_it_is(case):
     assert e in integrators.entries(e.method)
 
 
-def test_agrees_with_the_exact_reference(case, volume, proxy, rays, references):
-    e, why = _entry_or_reason(case)
-    if why is not None:
-        return  # checked above: it cannot run here and says why
+def test_agrees_with_the_exact_reference(runnable, volume, proxy, rays, references):
+    e, _ = runnable
+    if e is None:
+        return
     o, d, tn, tf = rays
     if e.source == "proxy":
         tau = e.integrate(proxy, o, d, density_multiplier=1.3, t_min=tn, t_max=tf)
@@ -163,11 +155,10 @@ def test_qnet_closed_form_matches_quadrature_of_the_proxy_density(proxy, rays):
         assert abs(quad - closed[r]) <= 2e-3 * max(abs(closed).max(), 1e-12), (r, quad, closed[r])
 
 
-def test_honours_the_clip_range(case, volume, proxy, rays):
-    e, why = _entry_or_reason(case)
-    if why is not None:
+def test_honours_the_clip_range(runnable, rays):
+    e, src = runnable
+    if e is None:
         return
-    src = _source(e, volume, proxy)
     o, d, tn, tf = rays
     full = e.integrate(src, o, d)
     assert full.max() > 0.1
@@ -187,11 +178,10 @@ def test_honours_the_clip_range(case, volume, proxy, rays):
                                rtol=rtol, atol=rtol * full.max())
 
 
-def test_rejects_a_nan_ray_the_same_way(case, volume, proxy, rays):
-    e, why = _entry_or_reason(case)
-    if why is not None:
+def test_rejects_a_nan_ray_the_same_way(runnable, volume, proxy, rays):
+    e, src = runnable
+    if e is None:
         return
-    src = _source(e, volume, proxy)
     o, d, tn, tf = rays
     nan_rays = r"^Some ray origins or directions are NaN or infinite; pass finite rays\.$"
     bad = o.copy()

@@ -16,8 +16,8 @@ import pytest
 from qnet_addon import pool
 from qnet_addon.io.camera import CameraError, CameraSpec
 from qnet_addon.errors import QNetError, VolumeError
-from qnet_addon.proxy import Net, Proxy
 from qnet_addon.render import render_dda
+from tests.proxies import two_brick_proxy
 from qnet_addon.io.volume import Volume
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -63,16 +63,7 @@ def camera():
 @pytest.fixture(scope="module")
 def proxy(volume):
     """Two bricks of random sigmoid MLPs over the volume's index box."""
-    rng = np.random.default_rng(3)
-    n = np.array(volume.shape, float)
-    lo, hi = np.full(3, -0.5), n - 0.5
-    mid = 0.5 * (lo[0] + hi[0])
-    nets = []
-    for a, b in ((lo[0], mid), (mid, hi[0])):
-        H = 12
-        nets.append(Net(rng.normal(size=(H, 3)) * 2.0, rng.normal(size=H), rng.normal(size=H) * 0.3,
-                        0.4, [a, lo[1], lo[2]], [b, hi[1], hi[2]]))
-    return Proxy(volume.index_to_world, volume.shape, nets, brick_grid=(2, 1, 1))
+    return two_brick_proxy(volume, hidden=12, seed=3)
 
 
 def _tracker_pid():
