@@ -364,8 +364,9 @@ integrators.register(integrators.Integrator(
 
 
 @pytest.fixture
-def dummy_backend(tmp_path, monkeypatch):
-    """Write the plug-in as its own module outside the package and import it (it registers itself)."""
+def plugin(tmp_path, monkeypatch):
+    """The plug-in written as its own module outside the package, importable (also by spawned
+    workers, which inherit sys.path and the environment); yields the folder its kernel logs to."""
     plug = tmp_path / "plugin"
     plug.mkdir()
     (plug / "qnet_dummy_backend.py").write_text(textwrap.dedent(PLUGIN))
@@ -373,13 +374,19 @@ def dummy_backend(tmp_path, monkeypatch):
     log.mkdir()
     monkeypatch.syspath_prepend(str(plug))
     monkeypatch.setenv("QNET_DUMMY_LOG", str(log))
-    import importlib
-    importlib.import_module("qnet_dummy_backend")
     try:
         yield log
     finally:
         integrators.unregister("dda", "dummy")
         sys.modules.pop("qnet_dummy_backend", None)
+
+
+@pytest.fixture
+def dummy_backend(plugin):
+    """The plug-in imported here: it registers itself."""
+    import importlib
+    importlib.import_module("qnet_dummy_backend")
+    return plugin
 
 
 def _logged(log):
@@ -467,3 +474,13 @@ def test_a_new_field_brings_its_padding_to_the_bounds_and_the_camera_check(volum
         integrators.unregister_field("wide")
     with pytest.raises(QNetError, match="Unknown interpolation 'wide'"):
         volume.bounds_index("wide")
+
+
+def test_a_backend_listed_in_plugins_registers_on_first_lookup(plugin, monkeypatch):
+    """The one-line registry edit an in-package kernel needs: its module in PLUGINS."""
+    from qnet_addon.integrators import registry
+
+    monkeypatch.setattr(registry, "PLUGINS", ("qnet_dummy_backend",))
+    monkeypatch.setattr(registry, "_plugins_loaded", False)
+    assert "qnet_dummy_backend" not in sys.modules
+    assert integrators.get("dda", "dummy").module == "qnet_dummy_backend"

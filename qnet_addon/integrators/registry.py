@@ -35,8 +35,9 @@ Write the kernel in its own module and register it there, at import::
                         exact=True, kernel=_kernel, priority=30, needs=_why_not_available,
                         description="Closed-form optical depth of the fitted model (compiled)"))
 
-and add the module's name to :data:`PLUGINS` below (one line), so that the
-registry imports it on first use, in the parent and in the pool's workers.
+and add the module's name to :data:`PLUGINS` below (one line, relative to the
+core: ``".proxy.kernel"``), so that the registry imports it on first lookup, in
+the parent and in the pool's workers.
 Render workers import ``entry.module`` (the kernel's module unless given) before
 they look the entry up, so a backend registered by any importable module,
 even one outside the package, renders in the pool by name.  Nothing else
@@ -67,7 +68,9 @@ __all__ = ["Integrator", "register", "unregister", "get", "entries", "methods", 
 SOURCES = ("volume", "proxy")
 #: The pair the panel and ``--method both`` render side by side: the exact reference and the proxy.
 COMPARE = ("dda", "qnet")
-#: Modules that register further entries when imported (imported on first lookup).
+#: Modules that register further entries when imported (imported on first lookup).  A name
+#: with a leading dot is relative to the core package (``".proxy.kernel"``), so that it is
+#: the same module inside Blender, where the core is a subpackage of the extension.
 PLUGINS: tuple = ()
 
 
@@ -213,7 +216,7 @@ def _load_plugins():
         return
     _plugins_loaded = True
     for mod in PLUGINS:
-        importlib.import_module(_importable(mod))
+        importlib.import_module(mod, package=_core_package())
 
 
 def _ident(kind, value):
