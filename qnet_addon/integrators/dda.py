@@ -199,7 +199,9 @@ def _np_trilinear(grid, p0, d, length, cell):
 # --------------------------------------------------------------------------
 
 if _numba is not None:
-    njit = _numba.njit
+    from ..jit import cached_njit
+
+    njit = cached_njit(__name__)   # a cache per module name: the workers' is not Blender's
     prange = _numba.prange
 
     @njit(cache=True, inline="always")
