@@ -2,8 +2,11 @@
 
 ``QNetError`` is a ``ValueError`` (bad input is what most of them are about).
 Everything a caller can stop early derives from :class:`Cancelled`, so a cancel
-check is one ``isinstance`` test, whatever was cancelled.  Worker processes
-that end without a result raise :class:`WorkerDied`.
+check is one ``isinstance`` test, whatever was cancelled, and every ``cancel=``
+argument (an event or a callable) is read through :func:`cancel_test`.  Worker
+processes that end without a result raise :class:`WorkerDied` (:func:`worker_died`
+words it); errors a worker reports come back as the same class by name
+(:func:`from_name`).
 """
 
 
@@ -52,6 +55,56 @@ class WorkerDied(QNetError):
     killed, crashed or out of memory."""
 
 
+class WorkerTimedOut(QNetError):
+    """A worker process ran past its time limit and was stopped."""
+
+
 def is_cancel(exc) -> bool:
     """Whether ``exc`` means "stopped because the caller asked": one rule for every caller."""
     return isinstance(exc, Cancelled)
+
+
+def cancel_test(cancel):
+    """``cancel`` as a function of no arguments that says whether to stop.
+
+    ``cancel`` is None (never), anything with ``is_set()`` (a ``threading.Event``)
+    or a callable returning true to stop: the one reading of every ``cancel=``."""
+    if cancel is None:
+        return lambda: False
+    if callable(getattr(cancel, "is_set", None)):
+        return lambda: bool(cancel.is_set())
+    if callable(cancel):
+        return lambda: bool(cancel())
+    raise QNetError(f"cancel is a {type(cancel).__name__}; pass a callable or a threading.Event.")
+
+
+def worker_died(what, code, advice, detail=""):
+    """The :class:`WorkerDied` of a process that ended without a result, as one sentence:
+    ``what`` died (its exit code, and ``detail``, e.g. its last line of stderr); ``advice``."""
+    detail = " ".join(str(detail).split())[:200]
+    return WorkerDied(f"{what} died (exit code {code}{': ' + detail if detail else ''}); {advice}.")
+
+
+def report(exc, what, memory_advice):
+    """What a worker sends back for ``exc``: (class name, one sentence), read by :func:`from_name`.
+
+    A :class:`QNetError` keeps its class and sentence; running out of memory says
+    ``memory_advice``; anything else is a bug in ``what`` (e.g. "The fit worker"),
+    named by its type and first line; an interrupt is a cancel."""
+    if isinstance(exc, QNetError):
+        return type(exc).__name__, str(exc)
+    if isinstance(exc, MemoryError):
+        return "QNetError", f"{what} ran out of memory; {memory_advice}."
+    if not isinstance(exc, Exception):          # KeyboardInterrupt, SystemExit
+        return "JobCancelled", f"{what} was interrupted ({type(exc).__name__}); nothing was returned."
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return "QNetError", f"{what} failed ({type(exc).__name__}{': ' + text if text else ''}); please report this as a bug."
+
+
+def from_name(kind, message):
+    """The exception a worker reported as (class name, sentence): that class of this module
+    when it is a :class:`QNetError`, else :class:`QNetError`."""
+    cls = globals().get(kind)
+    if not (isinstance(cls, type) and issubclass(cls, QNetError)):
+        cls = QNetError
+    return cls(message)

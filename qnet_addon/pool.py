@@ -24,11 +24,13 @@ in tests/test_row_independence.py), so the DDA image equals
 
 Processes start with ``spawn`` by default everywhere (Blender is
 multithreaded, so ``fork`` is unsafe there); ``fork`` works too.  Workers
-never import bpy: the process target is this module imported as top-level
-``qnet_addon.pool`` (not as a subpackage of the Blender extension, whose
-``__init__`` imports bpy), and while spawn processes start the parent's
-``__main__`` is hidden so that multiprocessing does not re-run a user script
-in the workers.
+never import bpy: a spawned worker's process target is this module imported
+as top-level ``qnet_addon.pool`` (not as a subpackage of the Blender
+extension, whose ``__init__`` imports bpy), by a reference that only the child
+resolves (:class:`_WorkerMain`), so the parent never imports the core under a
+second name; and while spawn processes start the parent's ``__main__`` is
+hidden so that multiprocessing does not re-run a user script in the workers.
+The interpreter and the import path are the launcher's (:mod:`.procs`).
 
 :func:`render` starts its workers for one call; a :class:`RenderPool` keeps
 them for many renders (process start-up, imports and numba kernel loading then
@@ -53,7 +55,8 @@ import time
 import types
 from dataclasses import dataclass, field
 
-from .errors import QNetError, RenderCancelled, WorkerDied
+from .errors import QNetError, RenderCancelled, WorkerDied, cancel_test, from_name, report, worker_died
+from .procs import CORE_PARENT, python_executable
 
 __all__ = ["render", "RenderPool", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
            "METHODS", "SHM_PREFIX"]
@@ -155,16 +158,6 @@ def _as_camera(camera, resolution):
     return camera
 
 
-def _cancel_test(cancel):
-    if cancel is None:
-        return lambda: False
-    if hasattr(cancel, "is_set"):
-        return lambda: bool(cancel.is_set())
-    if callable(cancel):
-        return lambda: bool(cancel())
-    raise QNetError(f"cancel is a {type(cancel).__name__}; pass a callable or a threading.Event.")
-
-
 # --------------------------------------------------------------------------
 # Shared memory and process start (parent)
 # --------------------------------------------------------------------------
@@ -203,32 +196,32 @@ class _Segments:
                 pass
 
 
-def _core_root():
-    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+class _Import:
+    """Pickles as ``importlib.import_module(name)``: the module is imported where it is unpickled."""
+
+    def __init__(self, name):
+        self.name = name
+
+    def __reduce__(self):
+        return importlib.import_module, (self.name,)
 
 
-def _worker_target():
-    """``_worker_main`` from the module importable as top-level ``qnet_addon.pool``.
+class _WorkerMain:
+    """The process target of spawned workers: :func:`_worker_main` of top-level ``qnet_addon.pool``.
 
     Inside Blender this module is ``bl_ext.<repo>.qnet_optical_depth.qnet_addon.pool``;
-    a spawned worker unpickling a reference to *that* would import the extension's
-    ``__init__`` and so bpy.  The top-level import needs the directory above the core
-    on ``sys.path``; it is kept there only while workers start (they copy the
-    parent's ``sys.path``), see :func:`_start_guard`.
-    """
-    if __package__ == "qnet_addon":
-        return _worker_main
-    root = _core_root()
-    added = root not in sys.path
-    if added:
-        sys.path.insert(0, root)
-    try:
-        mod = importlib.import_module("qnet_addon.pool")
-    finally:
-        if added:
-            with contextlib.suppress(ValueError):
-                sys.path.remove(root)
-    return mod._worker_main
+    a worker unpickling a reference to *that* would import the extension's
+    ``__init__`` and so bpy.  This object pickles as ``getattr(import_module(
+    "qnet_addon.pool"), "_worker_main")``, which only the child evaluates, so the
+    parent never imports the core under the top-level name too.  The child finds
+    it because the core's parent folder is on ``sys.path`` while workers start
+    (they copy the parent's), see :func:`_start_guard`."""
+
+    def __reduce__(self):
+        return getattr, (_Import("qnet_addon.pool"), "_worker_main")
+
+    def __call__(self, *args):
+        return _worker_main(*args)
 
 
 @contextlib.contextmanager
@@ -245,11 +238,12 @@ def _start_guard(start_method):
     saved_main = sys.modules.get("__main__")
     stub = types.ModuleType("__main__")
     stub.__spec__ = None
-    root = _core_root() if __package__ != "qnet_addon" else None
+    root = CORE_PARENT if __package__ != "qnet_addon" else None
     added_path = root is not None and root not in sys.path
     saved_env = {k: os.environ.get(k) for k in _THREAD_ENV}
     saved_exe = mp_spawn.get_executable()
-    exe = blender_python()
+    exe = python_executable()
+    exe = exe if exe != sys.executable else None
     try:
         sys.modules["__main__"] = stub
         if added_path:
@@ -275,20 +269,6 @@ def _start_guard(start_method):
             mp_spawn.set_executable(saved_exe)
 
 
-def blender_python():
-    """The Python interpreter bundled with Blender when ``sys.executable`` is the Blender
-    binary itself (older releases), else None: ``sys.executable`` can run workers."""
-    exe = sys.executable or ""
-    if "blender" not in os.path.basename(exe).lower():
-        return None
-    ver = f"{sys.version_info[0]}.{sys.version_info[1]}"
-    for cand in (os.path.join(sys.prefix, "bin", f"python{ver}"), os.path.join(sys.prefix, "bin", "python3"),
-                 os.path.join(sys.prefix, "bin", "python.exe"), os.path.join(sys.prefix, "python.exe")):
-        if os.path.isfile(cand):
-            return cand
-    return None
-
-
 def _stop_processes(procs, grace):
     """Join ``procs`` for up to ``grace`` seconds, then terminate and kill what is left."""
     deadline = time.monotonic() + grace
@@ -311,22 +291,8 @@ def _stop_processes(procs, grace):
                 p.close()
 
 
-def _error_from_worker(kind, message):
-    from . import errors
-
-    cls = getattr(errors, kind, None)
-    if kind == "CameraError":
-        from .io.camera import CameraError as cls
-    elif kind == "ProxyError":
-        from .proxy import ProxyError as cls
-    if not (isinstance(cls, type) and issubclass(cls, QNetError)):
-        cls = QNetError
-    return cls(message)
-
-
 def _died(code):
-    return WorkerDied(f"A render worker died (exit code {code}); no image was produced — "
-                      "try again, or use fewer workers.")
+    return worker_died("A render worker", code, "no image was produced — try again, or use fewer workers")
 
 
 def _cancelled():
@@ -371,7 +337,7 @@ class _Job:
                 raise QNetError("The Q-Net render needs a fitted proxy; pass proxy= (a Proxy), or render "
                                 "only 'dda'.")
             self.proxy_bytes = proxy.to_bytes()
-        self.is_cancelled = _cancel_test(cancel)
+        self.is_cancelled = cancel_test(cancel)
         self.progress = progress
         self.hook = dict(hook or {})
 
@@ -437,7 +403,7 @@ class RenderPool:
         stop = ctx.RawValue("b", 0)
         done = ctx.RawArray("q", self.workers)
         go = ctx.RawValue("b", 0)
-        target = _worker_target() if self.start_method == "spawn" else _worker_main
+        target = _WorkerMain() if self.start_method == "spawn" else _worker_main
         try:
             with _start_guard(self.start_method):
                 for i in range(self.workers):
@@ -532,7 +498,7 @@ class RenderPool:
                 replied.add(i)
             elif kind == "error":
                 replied.add(i)
-                errors.append(_error_from_worker(msg[2], msg[3]))
+                errors.append(from_name(msg[2], msg[3]))
 
         def poll(timeout):
             """Read what the job's workers sent; record the ones that died without replying."""
@@ -725,16 +691,9 @@ def _worker_main(conn, counter, stop, done, wid, go, parent):
             cfg = msg[1]
             try:
                 conn.send(("done", cfg["job"], _run_job(cfg, conn, counter, stop, done, wid, go, parent)))
-            except QNetError as exc:
-                conn.send(("error", cfg["job"], type(exc).__name__, str(exc)))
-            except MemoryError:
-                conn.send(("error", cfg["job"], "QNetError", "A render worker ran out of memory; use fewer "
-                           "workers, a smaller chunk or a lower resolution."))
             except Exception as exc:  # noqa: BLE001 - reported as one sentence
-                text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                conn.send(("error", cfg["job"], "QNetError",
-                           f"A render worker failed ({type(exc).__name__}{': ' + text if text else ''}); "
-                           "no image was produced — please report this as a bug."))
+                conn.send(("error", cfg["job"], *report(exc, "A render worker", "use fewer workers, a smaller "
+                                                        "chunk or a lower resolution")))
     except (KeyboardInterrupt, EOFError, OSError):
         pass
     finally:

@@ -19,8 +19,7 @@ import time
 
 import numpy as np
 
-from .errors import QNetError
-from .errors import JobCancelled
+from .errors import JobCancelled, QNetError, cancel_test
 
 # One cached volume: re-reading the same frame for fit, render and turntable is
 # the common case.  Guarded because jobs run in threads.
@@ -130,8 +129,8 @@ def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
     if info["active_voxels"] == 0:
         raise QNetError(f"Frame {int(frame)} of '{spec_dict.get('name')}' has no smoke (every voxel is 0); "
                         "pick a frame with smoke.")
-    if cancel.is_set():
-        raise JobCancelled("cancelled")
+    if cancel_test(cancel)():
+        raise JobCancelled("The fit was cancelled; nothing was saved.")
     kwargs = dict(fit_kwargs)
     frac = kwargs.pop("target_fraction", None)
     if frac:
@@ -140,118 +139,20 @@ def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
     return {"model": model_to_text(proxy), "summary": model_summary(proxy), "source": info}
 
 
-#: Extra folders for the fit worker's sys.path (besides this process's own sys.path).
-WORKER_PATHS = []
-_CANCEL_GRACE_S = 10.0
-
-
-class FitWorkerDied(QNetError):
-    """The fit worker process ended without a result (killed, crashed, out of memory)."""
-
-
-def python_executable():
-    """The Python interpreter to run workers with (``sys.executable`` unless it is Blender itself)."""
-    import sys
-
-    from .pool import blender_python
-
-    if "blender" not in os.path.basename(sys.executable or "").lower() and sys.executable:
-        return sys.executable
-    exe = blender_python()
-    if exe is None:
-        raise QNetError("Cannot find Blender's Python interpreter to run the fit in; reinstall Blender.")
-    return exe
-
-
 def fit_in_process(vol, kwargs, progress, cancel):
-    """``qnet_addon.train.fit(vol, **kwargs)`` in a child process (``fit_worker.py``).
-
-    The child is always ended: on success, error, cancel (``cancel`` line,
-    then kill after a grace period) and when this thread is interrupted."""
-    import queue
-    import subprocess
-    import sys
-    import tempfile
-
+    """``fitting.train.fit(vol, **kwargs)`` in a child process (``python -m qnet_addon.fitting.worker``,
+    through :func:`procs.run`: cancel, reaping and "worker died" are the launcher's)."""
+    from . import procs
+    from .fitting import worker
     from .proxy import load_proxy
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fitting", "worker.py")
-    env = dict(os.environ)
-    # Whatever this process can import (PyTorch in Blender's or the extension's site-packages), the worker can.
-    env["QNET_EXTRA_PATH"] = os.pathsep.join(p for p in WORKER_PATHS + list(sys.path) if p and os.path.isdir(p))
-    env["QNET_TORCH_THREADS"] = str(max(1, (os.cpu_count() or 2) - 1))   # leave Blender's UI a core
-    env.pop("PYTHONSTARTUP", None)
-    with tempfile.TemporaryDirectory(prefix="qnet_fit_") as job_dir:
-        np.savez(os.path.join(job_dir, "volume.npz"), density=vol.density, index_to_world=vol.index_to_world)
-        with open(os.path.join(job_dir, "meta.json"), "w") as f:
-            json.dump(vol.meta, f, default=str)
-        with open(os.path.join(job_dir, "kwargs.json"), "w") as f:
-            json.dump(kwargs, f)
-        err_path = os.path.join(job_dir, "stderr.txt")
-        with open(err_path, "w") as err:
-            proc = subprocess.Popen([python_executable(), script, root, job_dir], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, stderr=err, env=env, text=True, bufsize=1)
-        lines = queue.Queue()
-
-        def read():
-            for line in proc.stdout:
-                lines.put(line)
-            lines.put(None)
-        reader = threading.Thread(target=read, name="qnet-fit-reader", daemon=True)
-        reader.start()
-        result, cancel_sent = None, None
-        try:
-            while True:
-                if cancel.is_set() and cancel_sent is None:
-                    cancel_sent = time.perf_counter()
-                    try:
-                        proc.stdin.write("cancel\n")
-                        proc.stdin.flush()
-                    except OSError:
-                        pass
-                if cancel_sent is not None and time.perf_counter() - cancel_sent > _CANCEL_GRACE_S:
-                    proc.kill()
-                try:
-                    line = lines.get(timeout=0.05)
-                except queue.Empty:
-                    continue
-                if line is None:
-                    break
-                try:
-                    msg = json.loads(line)
-                except ValueError:
-                    continue
-                if "progress" in msg:
-                    progress(msg["progress"])
-                elif "done" in msg:
-                    result = load_proxy(msg["done"])
-                elif "error" in msg:
-                    result = msg
-            code = proc.wait(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-            for stream in (proc.stdin, proc.stdout):
-                try:
-                    stream.close()
-                except OSError:
-                    pass
-            reader.join(timeout=5)
-        if isinstance(result, dict):
-            if cancel.is_set() or result.get("cancelled") or result.get("type") == "FitCancelled":
-                raise JobCancelled("cancelled")
-            raise QNetError(result["error"])
-        if result is None:
-            if cancel.is_set():
-                raise JobCancelled("cancelled")
-            with open(err_path, errors="replace") as f:
-                tail = [ln for ln in f.read().strip().splitlines() if ln.strip()][-1:]
-            why = f" ({tail[0].strip()[:200]})" if tail else ""
-            raise FitWorkerDied(f"The fit worker process ended unexpectedly (exit code {code}){why}; "
-                                "fit again, with a smaller model or time budget if memory ran out.")
-        return result
+    with procs.job_dir("qnet_fit_") as job:
+        np.savez(os.path.join(job, "volume.npz"), density=vol.density, index_to_world=vol.index_to_world)
+        request = {"job_dir": job, "kwargs": kwargs, "meta": json.loads(json.dumps(vol.meta, default=str)),
+                   "threads": max(1, (os.cpu_count() or 2) - 1)}     # leave Blender's UI a core
+        out = procs.run("qnet_addon.fitting.worker", request, worker.WHAT, worker.ADVICE, progress=progress,
+                        cancel=cancel, job=job)
+        return load_proxy(out)
 
 
 # ----------------------------------------------------------------- render
@@ -290,9 +191,10 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
     from .render import camera_rays, check_renderable, render_dda
 
     images, timings = {}, {}
+    is_cancelled = cancel_test(cancel)
     for i, m in enumerate(methods):
-        if cancel is not None and cancel.is_set():
-            raise JobCancelled("cancelled")
+        if is_cancelled():
+            raise JobCancelled("The render was cancelled; no image was produced.")
         if progress:
             progress({"stage": f"rendering {METHOD_NAMES[m]}", "fraction": i / len(methods)})
         t0 = time.perf_counter()

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .io.camera import CameraSpec
-from .errors import QNetError
+from .errors import QNetError, cancel_test
 from .metrics import SLACKS, relative_error_map, summary as metrics_summary
 
 __all__ = ["AXES", "ORBIT_PLANES", "orbit_angles", "orbit_position", "orbit_cameras", "look_at",
@@ -243,14 +243,6 @@ def _decimals(angles):
         if all(abs(round(a, d) - a) < 1e-9 for a in angles):
             return d
     return 6
-
-
-def _cancelled(cancel):
-    if cancel is None:
-        return False
-    if hasattr(cancel, "is_set"):
-        return bool(cancel.is_set())
-    return bool(cancel())
 
 
 def _check_view(out, shape_hint, angle):
@@ -484,9 +476,10 @@ def run_turntable(base, centre, distance, axis, render_view, out_dir, step_deg=2
                        slack_for_image=slack_for_image, write_images=write_images, start_deg=start_deg,
                        stop_deg=stop_deg, error_vmax=error_vmax, plot_size=plot_size)
     cancelled = False
+    is_cancelled = cancel_test(cancel)
     try:
         while not run.done:
-            if _cancelled(cancel):
+            if is_cancelled():
                 cancelled = True
                 break
             rec = run.step()

@@ -662,7 +662,7 @@ def test_killed_fit_worker_is_reported(ext, tmp_path):
     def killer():
         end = time.monotonic() + 60
         while time.monotonic() < end and not killed:
-            for pid in _children_running("worker.py"):
+            for pid in _children_running("qnet_addon.fitting.worker"):
                 time.sleep(0.5)
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
@@ -674,9 +674,9 @@ def test_killed_fit_worker_is_reported(ext, tmp_path):
     msg = run_error(bpy.ops.qnet.fit, seconds=30.0)
     t.join(5)
     assert killed
-    assert "The fit worker process ended unexpectedly (exit code -9)" in msg
+    assert "The fit worker died (exit code -9)" in msg
     assert bpy.data.objects["Domain"].qnet.data == before
-    assert _children_running("worker.py") == []
+    assert _children_running("qnet_addon.fitting.worker") == []
     no_leaks()
 
 

@@ -269,7 +269,9 @@ assert pool.render.__module__ == "fakeext.qnet_addon.pool"
 assert np.array_equal(r.images["dda"], render_dda(vol, cam, "trilinear")[0])
 assert r.images["dda"].max() > 0
 assert r.workers == 2
-print("POOL-OK", sys.modules["qnet_addon.pool"].__file__)
+# Only the workers import the top-level name; this process knows the core as fakeext.qnet_addon alone.
+assert [n for n in sys.modules if n == "qnet_addon" or n.startswith("qnet_addon.")] == []
+print("POOL-OK", pool.__file__)
 '''
 
 

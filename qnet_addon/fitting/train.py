@@ -61,7 +61,7 @@ import time
 
 import numpy as np
 
-from ..errors import FitCancelled, FitError, QNetError
+from ..errors import FitCancelled, FitError, QNetError, cancel_test
 
 METHODS = ("vp-lm", "lm", "vp-lbfgs", "lbfgs", "adam")
 DEFAULT_METHOD = "vp-lm"
@@ -112,7 +112,7 @@ class _Clock:
         self.start = time.perf_counter() if start is None else start
         self.deadline = self.start + float(seconds)
         self.progress = progress
-        self.cancel = cancel
+        self.cancelled = cancel_test(cancel)
         self.last = -1e9
         self.stage = "prepare"
         self.iteration = 0
@@ -124,14 +124,6 @@ class _Clock:
 
     def left(self):
         return self.deadline - time.perf_counter()
-
-    def cancelled(self):
-        c = self.cancel
-        if c is None:
-            return False
-        if hasattr(c, "is_set"):
-            return bool(c.is_set())
-        return bool(c())
 
     def tick(self, force=False):
         """Raise FitCancelled if asked to; report progress every PROGRESS_INTERVAL s."""

@@ -1,20 +1,22 @@
 """Read a .blend's smoke domain and camera into JSON, for the bpy-free core's CLI.
 
-Run by :func:`qnet_addon.io.blend.extract` as ``python -m qnet_addon.io.blend_child
-FILE.blend --out OUT.json [--frame N] [--domain NAME] [--camera NAME]`` in a
-separate process that has the bpy module.  It is the one file of the core that
-imports bpy, only inside that child process; no core module imports it (a test
-checks both).  It never evaluates the fluid modifiers (they
-are switched off before the frame is set), and it leaves with ``os._exit`` so
-a bpy process can never turn a finished job into a crash at interpreter exit.
+Run by :func:`qnet_addon.io.blend.extract` as ``python -m qnet_addon.io.blend_child``
+through :func:`qnet_addon.procs.run`, in a separate process that has the bpy
+module; the request is ``{"blend": PATH, "frame": N or null, "domain": NAME or
+null, "camera": NAME or null}``.  It is the one file of the core that imports
+bpy, only inside that child process; no core module imports it at module level
+(a test checks both).  It never evaluates the fluid modifiers (they are
+switched off before the frame is set), and it leaves with ``os._exit``
+(:func:`procs.serve`) so a bpy process can never turn a finished job into a
+crash at interpreter exit.
 """
-import argparse
-import json
 import os
-import sys
 import traceback
+from types import SimpleNamespace
 
+from ..errors import QNetError
 from . import blender_camera, blender_domain
+from .blend import ADVICE, WHAT
 
 
 def _extract(args):
@@ -62,34 +64,23 @@ def _extract(args):
             "blender_version": bpy.app.version_string, "domain": domain, "camera": camera}
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("blend")
-    p.add_argument("--out", required=True)
-    p.add_argument("--frame", type=int)
-    p.add_argument("--domain")
-    p.add_argument("--camera")
-    args = p.parse_args()
-    code = 0
+def read_scene(request, progress, cancel):
+    """The child's work: the request's scene as JSON-able data (errors as one sentence)."""
+    args = SimpleNamespace(**request)
     try:
-        result = {"ok": True, **_extract(args)}
+        return _extract(args)
     except ImportError as exc:
-        result = {"ok": False, "error": f"Reading a .blend needs the bpy module ({exc}); install it with `pip install bpy==5.0.1`."}
-        code = 2
+        raise QNetError(f"Reading a .blend needs the bpy module ({exc}); install it with `pip install bpy==5.0.1`.") from None
+    except QNetError:
+        raise
     except ValueError as exc:
-        result = {"ok": False, "error": str(exc)}
-        code = 2
-    except Exception as exc:  # report, never hang or crash at exit
-        result = {"ok": False, "error": f"Reading {args.blend!r} failed: {exc}", "traceback": traceback.format_exc()}
-        code = 1
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(result, f)
-    os.replace(tmp, args.out)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+        raise QNetError(str(exc)) from None
+    except Exception as exc:  # noqa: BLE001 -- one sentence for the parent, the traceback on stderr
+        traceback.print_exc()
+        raise QNetError(f"Reading {args.blend!r} failed: {exc}") from None
 
 
 if __name__ == "__main__":
-    main()
+    from .. import procs
+
+    procs.serve(read_scene, WHAT, ADVICE)
