@@ -291,3 +291,19 @@ def test_inside_blender_the_core_has_one_module_name(tmp_path):
     assert result["renderer"] == "pool" and result["sub"]
     assert result["top"] == []
     assert result["path"] == []
+
+
+def test_numba_kernels_are_cached_apart_per_module_name():
+    """numba's cache names the module it imports on load; a kernel cached by the workers (top-level
+    ``qnet_addon``) must not be loaded by Blender's process, which knows the core by another name."""
+    from qnet_addon import jit
+
+    blender_name = "bl_ext.user_default.qnet_optical_depth.qnet_addon.integrators.dda"
+    assert jit.name_tag("qnet_addon.integrators.dda") == "" and jit.name_tag("qnet_addon") == ""
+    assert jit.name_tag(blender_name).startswith("_n") and jit.name_tag(blender_name) != jit.name_tag("a.b")
+
+    def kernel(x):
+        return x + 1
+
+    tagged = jit.cached_njit(blender_name)(cache=False)(kernel)
+    assert tagged.py_func.__qualname__.endswith(jit.name_tag(blender_name)) and tagged(1) == 2
