@@ -53,12 +53,16 @@ def reaped(pid):
 
 
 def gone(pid):
-    """``pid`` (not necessarily our child) is no longer running: no /proc entry, or a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except OSError:
-        return True
+    """``pid`` (not necessarily our child) has ended: no /proc entry, or every thread a zombie (a
+    killed process's main thread can be a zombie while its other threads still exit, holding its files)."""
+    states = []
+    for stat in glob.glob(f"/proc/{pid}/task/*/stat"):
+        try:
+            with open(stat) as f:
+                states.append(f.read().rsplit(")", 1)[1].split()[0])
+        except OSError:
+            pass
+    return all(s in ("Z", "X") for s in states)
 
 
 def wait_until(predicate, limit=60.0):
