@@ -64,8 +64,8 @@ class QNET_OT_import_model(Operator, ImportHelper):
         obj.qnet.summary = json.dumps(work.model_summary(proxy))
         fitted = proxy.meta.get("domain")
         if fitted and fitted != obj.name:
-            self.report({'WARNING'}, f"Imported a model fitted to '{fitted}' onto '{obj.name}'; "
-                                     "rendering it will be refused until it is fitted again for this domain.")
+            self.report({'WARNING'}, f"Imported a model fitted to '{fitted}' onto '{obj.name}'; it renders "
+                                     "only where its grid, placement and frame match this domain's.")
         else:
             self.report({'INFO'}, f"Imported the model into '{obj.name}'.")
         state.tag_redraw(context)

@@ -186,9 +186,9 @@ def cmd_render(args):
         images[args.output] = tau
         shown = tau
     elif args.method == "qnet":
-        from .render import check_model_matches, check_renderable, render_qnet
+        from .render import check_renderable, render_qnet
         check_renderable(vol, args.allow_inside, camera)
-        check_model_matches(proxy, vol)
+        proxy.check_matches(vol)
         tau, rinfo = render_qnet(proxy, camera, args.density_multiplier, resolution)
         images[args.output] = tau
         shown = tau

@@ -59,19 +59,6 @@ def render_dda(volume, camera: CameraSpec, interpolation="nearest", density_mult
     return tau, info
 
 
-def check_model_matches(proxy, volume):
-    """Refuse a proxy fitted to another domain, frame layout or placement."""
-    same_shape = tuple(proxy.shape) == tuple(volume.density.shape)
-    same_place = np.allclose(proxy.index_to_world, volume.index_to_world, rtol=1e-6, atol=1e-9)
-    if not (same_shape and same_place):
-        src = proxy.meta.get("domain") or proxy.meta.get("source") or "another volume"
-        frame = proxy.meta.get("frame")
-        at = f" frame {frame}," if frame is not None else ""
-        here = volume.meta.get("domain") or volume.meta.get("source") or "this volume"
-        raise QNetError(f"The model was fitted to {src}{at} grid {list(proxy.shape)}, not to {here} "
-                        f"(grid {list(volume.density.shape)}); fit again for this volume.")
-
-
 def render_qnet(proxy, camera: CameraSpec, density_multiplier=1.0, resolution=None, backend="numpy", device=None):
     """Optical depth image (H, W) from the proxy's closed form, plus timings."""
     t0 = time.perf_counter()
@@ -92,7 +79,7 @@ def render_both(volume, proxy, camera: CameraSpec, interpolation="trilinear", de
     """Q-Net and exact DDA images of the same view, with the error maps and figures."""
     from . import metrics
 
-    check_model_matches(proxy, volume)
+    proxy.check_matches(volume)
     tau_dda, dinfo = render_dda(volume, camera, interpolation, density_multiplier, resolution, allow_inside)
     tau_q, qinfo = render_qnet(proxy, camera, density_multiplier, resolution)
     info = {"method": "both", "dda": dinfo, "qnet": qinfo,

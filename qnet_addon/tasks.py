@@ -106,19 +106,15 @@ def model_summary(proxy):
     }
 
 
-def check_model_matches(proxy, vol, domain_name, frame):
-    """Refuse a model fitted to another domain, frame or grid (one sentence)."""
-    m = proxy.meta
-    fitted_name = m.get("domain", "?")
-    fitted_frame = m.get("frame", "?")
-    same = (fitted_name == domain_name and fitted_frame == int(frame)
-            and tuple(proxy.shape) == tuple(vol.density.shape)
-            and np.allclose(proxy.index_to_world, vol.index_to_world, rtol=1e-9, atol=1e-9))
-    if not same:
-        shape = "x".join(str(v) for v in proxy.shape)
-        here = "x".join(str(v) for v in vol.density.shape)
-        raise QNetError(f"The model was fitted to '{fitted_name}' (frame {fitted_frame}, grid shape {shape}); "
-                        f"fit again for '{domain_name}' (frame {int(frame)}, grid shape {here}).")
+def model_for_volume(model_text, vol, frame):
+    """The domain's stored model, refused (one sentence) unless it stands for ``vol`` at ``frame``.
+
+    The rule is :meth:`Proxy.check_matches`, the same one the CLI applies."""
+    if not model_text:
+        raise QNetError(f"'{vol.meta.get('domain')}' has no Q-Net model yet; fit one (Fit Model) or import one.")
+    proxy = model_from_text(model_text)
+    proxy.check_matches(vol, int(frame))
+    return proxy
 
 
 # -------------------------------------------------------------------- fit
@@ -328,10 +324,7 @@ def render_task(spec_dict, frame, camera_dict, model_text, settings, progress, c
     vol = load_volume(spec_dict, frame)
     proxy = None
     if "qnet" in methods:
-        if not model_text:
-            raise QNetError(f"'{spec_dict.get('name')}' has no Q-Net model yet; fit one (Fit Model) or import one.")
-        proxy = model_from_text(model_text)
-        check_model_matches(proxy, vol, spec_dict.get("name"), frame)
+        proxy = model_for_volume(model_text, vol, frame)
     images, timings, stats = render_images(
         camera, methods, volume=vol, proxy=proxy, interpolation=settings.get("interpolation", "trilinear"),
         density_multiplier=settings.get("density_multiplier", 1.0), resolution=settings.get("resolution"),

@@ -244,20 +244,14 @@ def test_bad_inputs_report_one_sentence_and_keep_results(ext, tmp_path):
     # A model fitted to another frame (same domain).
     sc.qnet.frame = 40
     msg = run_error(bpy.ops.qnet.render, method='QNET')
-    assert "The model was fitted to 'Domain' (frame 38, grid shape" in msg and "fit again for 'Domain' (frame 40" in msg
+    assert "The model was fitted to frame 38 of 'Domain' (grid " in msg and "this is frame 40 of 'Domain'" in msg
     intact()
     sc.qnet.use_scene_frame = True
-    # A model from another domain (renamed object).
-    dom.name = "Other"
-    msg = run_error(bpy.ops.qnet.render, method='BOTH')
-    assert "The model was fitted to 'Domain'" in msg and "fit again for 'Other'" in msg
-    dom.name = "Domain"
-    intact()
     # A wrong cache format (UNI files where OpenVDB ones should be; the domain's settings stay as they are,
     # since changing them makes Blender reset the cache).
     data = tmp_path / "plume" / "plume_cache" / "data"
     vdbs = sorted(data.glob("*.vdb"))
-    bpy.context.view_layer.update()       # evaluate the (renamed) domain now, while its cache is readable
+    bpy.context.view_layer.update()       # evaluate the domain now, while its cache is readable
     for f in vdbs:
         f.rename(f.with_suffix(".uni"))
     work = ext_mod("work")
@@ -283,6 +277,11 @@ def test_bad_inputs_report_one_sentence_and_keep_results(ext, tmp_path):
     assert "The scene has no active camera" in msg
     sc.camera = cam
     intact()
+    # A renamed domain keeps its model: the rule compares grid, placement and frame, not names.
+    dom.name = "Other"
+    assert bpy.ops.qnet.render(method='QNET') == {'FINISHED'}
+    assert sc.qnet.last_render != last and bpy.data.objects["Other"].qnet.data == model
+    dom.name = "Domain"
 
 
 def test_no_domain(ext):

@@ -38,6 +38,21 @@ _ARRAY_KEYS = ("index_to_world", "shape", "brick_grid", "hidden", "W1", "b1", "w
 # Rays x hidden units processed at once (bounds temporaries to ~ a few MB each).
 _CHUNK_ELEMENTS = 1 << 20
 
+#: How far (in voxels of the model) a volume's index-to-world placement may differ from the model's and
+#: still be the volume the model was fitted to (see :meth:`Proxy.check_matches`).
+PLACEMENT_TOLERANCE = 1e-9
+
+
+def _grid(shape):
+    return "×".join(str(int(v)) for v in shape)
+
+
+def _describe(meta, frame):
+    """What a volume or a model's meta says it is, in words: "frame 38 of 'Domain'", "'v.npz'"."""
+    name = meta.get("domain") or (os.path.basename(str(meta["source"])) if meta.get("source") else None)
+    what = f"'{name}'" if name else "a volume with no name"
+    return what if frame is None else f"frame {int(frame)} of {what}"
+
 
 
 
@@ -170,6 +185,32 @@ class Proxy:
     def n_floats(self) -> int:
         """Floats stored: sum over nets of 5H + 1 (weights) + 6 (box) + 2 (scales)."""
         return int(sum(n.n_floats() for n in self.nets))
+
+    def check_matches(self, volume, frame=None):
+        """Raise :class:`ProxyError` unless this proxy stands for ``volume`` (of ``frame``).
+
+        The one rule, for the CLI and for Blender alike: the same grid shape,
+        the same index-to-world placement (every voxel of the volume on the
+        model's voxel to within ``PLACEMENT_TOLERANCE`` of a voxel), and the
+        same frame wherever both the model's meta and the caller know one
+        (``frame``, else ``volume.meta["frame"]``).  The domain's *name* is not
+        compared: a renamed or duplicated domain keeps its model; the message
+        names both so the user sees which is which.
+        """
+        here_frame = frame if frame is not None else volume.meta.get("frame")
+        fitted_frame = self.meta.get("frame")
+        theirs = f"{_describe(self.meta, fitted_frame)} (grid {_grid(self.shape)})"
+        here = _describe(volume.meta, here_frame)
+        if fitted_frame is not None and here_frame is not None and int(fitted_frame) != int(here_frame):
+            raise ProxyError(f"The model was fitted to {theirs}; this is {here} — fit again for this frame, "
+                             f"or render frame {int(fitted_frame)}.")
+        if tuple(self.shape) != tuple(volume.density.shape):
+            raise ProxyError(f"The model was fitted to {theirs}, but {here} is a {_grid(volume.density.shape)} grid "
+                             "— fit again for this volume (its resolution, bake or smoke extent differs).")
+        in_model_voxels = self._w2i @ np.asarray(volume.index_to_world, dtype=np.float64)
+        if not np.allclose(in_model_voxels, np.eye(4), rtol=0.0, atol=PLACEMENT_TOLERANCE):
+            raise ProxyError(f"The model was fitted to {theirs} placed elsewhere; {here} has been moved, rotated "
+                             "or scaled since — fit again for this volume, or put the domain back.")
 
     @property
     def hidden(self):
