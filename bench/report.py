@@ -57,6 +57,7 @@ if __package__ in (None, ""):   # run as a script: the repository root holds qne
 
 from qnet_addon import metrics  # noqa: E402
 from qnet_addon.errors import QNetError  # noqa: E402
+from qnet_addon.proxy.model import _json_default  # noqa: E402  (the core's one rule for numpy values in JSON)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -183,16 +184,6 @@ def timed(fn, repeats, warmup=1):
         out = fn()
         times.append(time.perf_counter() - t0)
     return out, float(statistics.median(times)), [float(t) for t in times]
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, tuple):
-        return list(o)
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
 def _finite(v):

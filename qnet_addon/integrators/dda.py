@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import slab
 from ..errors import QNetError, VolumeError
 from ..linalg import transform_points, transform_vectors
 
@@ -78,33 +79,19 @@ def _as_rays(origins, directions):
 
 
 def clip_to_box(o, d, lo, hi, t_min=None, t_max=None):
-    """Slab test of rays ``o + t d`` (index space) against the box [lo, hi].
+    """Slab test (:mod:`..slab`) of rays ``o + t d`` (index space) against the box [lo, hi] of cells.
 
     Returns ``(t0, t1)``, with ``t1 <= t0`` for rays that miss.  Exact for
     direction components of +-0 (the ray is inside the slab or misses it) and
-    robust for tiny ones such as 1e-30.  ``t`` is clipped to ``t >= 0``.
+    robust for tiny ones such as 1e-30.  ``t`` is clipped to ``t >= 0``.  The
+    box is half-open [lo, hi) like the cells, so a ray lying in an upper face
+    sees nothing.
     """
     n = o.shape[0]
     t0 = np.zeros(n) if t_min is None else np.maximum(np.broadcast_to(np.asarray(t_min, np.float64).reshape(-1), (n,)), 0.0)
-    t1 = np.full(n, np.inf) if t_max is None else np.broadcast_to(np.asarray(t_max, np.float64).reshape(-1), (n,)).copy()
-    t0 = t0.copy()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for a in range(3):
-            da = d[:, a]
-            oa = o[:, a]
-            moving = da != 0.0
-            inv = np.where(moving, 1.0 / np.where(moving, da, 1.0), 0.0)
-            ta = (lo[a] - oa) * inv
-            tb = (hi[a] - oa) * inv
-            near = np.where(moving, np.minimum(ta, tb), -np.inf)
-            far = np.where(moving, np.maximum(ta, tb), np.inf)
-            # A ray parallel to the slab is inside it or misses it entirely; the
-            # slab is half-open [lo, hi) like the cells, so a ray lying in the
-            # upper face sees nothing.
-            outside = ~moving & ((oa < lo[a]) | (oa >= hi[a]))
-            far = np.where(outside, -np.inf, far)
-            t0 = np.maximum(t0, near)
-            t1 = np.minimum(t1, far)
+    t1 = None if t_max is None else np.broadcast_to(np.asarray(t_max, np.float64).reshape(-1), (n,))
+    t0, t1 = slab.clip_to_box(o, d, np.asarray(lo, np.float64), np.asarray(hi, np.float64), t0, t1,
+                              closed_hi=False, parallel_below=slab.EXACT_ZERO)
     return t0, t1
 
 

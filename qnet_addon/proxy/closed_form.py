@@ -54,6 +54,7 @@ from fractions import Fraction
 
 import numpy as np
 
+from .. import slab
 from ..linalg import matmul3, rowdot, transform_points, transform_vectors
 
 _CHUNK_ELEMENTS = 1 << 15   # rays x hidden units per chunk (256 kB temporaries stay in cache)
@@ -69,12 +70,17 @@ _PI2_6 = math.pi ** 2 / 6.0
 # --------------------------------------------------------------------------
 # Elementary stable functions
 # --------------------------------------------------------------------------
-def sigmoid(a):
-    """1 / (1 + e^-a), relatively accurate in both tails."""
-    a = np.asarray(a, dtype=np.float64)
+def _sigmoid_tails(a):
+    """sigmoid(a) from e = exp(-|a|) and r = 1 / (1 + e), with e and r: never overflows, relatively
+    accurate in both tails.  The one sigmoid of the NumPy code (nets, closed forms, series)."""
     e = np.exp(-np.abs(a))
     r = 1.0 / (1.0 + e)
-    return np.where(a >= 0, r, e * r)
+    return np.where(a >= 0, r, e * r), e, r
+
+
+def sigmoid(a):
+    """1 / (1 + e^-a), relatively accurate in both tails."""
+    return _sigmoid_tails(np.asarray(a, dtype=np.float64))[0]
 
 
 def softplus(a):
@@ -85,12 +91,8 @@ def softplus(a):
 
 def _sig_parts(a):
     """sigmoid(a), p = sigmoid(a) sigmoid(-a), t = tanh(a/2) -- all stable."""
-    e = np.exp(-np.abs(a))
-    r = 1.0 / (1.0 + e)
-    s = np.where(a >= 0, r, e * r)
-    p = e * r * r
-    t = np.tanh(0.5 * a)
-    return s, p, t
+    s, e, r = _sigmoid_tails(a)
+    return s, e * r * r, np.tanh(0.5 * a)
 
 
 # Dirichlet eta at integers: eta(n) for n = 3, 2, 1, 0, -1, -2, ...
@@ -338,8 +340,7 @@ def _mean_sigmoid_neg(na0, nd):
             i = np.flatnonzero(adf < _TINY_DELTA)
             m = -na0f[i] - 0.5 * ndf[i]
             d2 = ndf[i] ** 2
-            sg, p, t = _sig_parts(m)
-            gf[i] = sg - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
+            gf[i] = _series_mean_sigmoid(*_sig_parts(m), d2)
         if ad_max > _HUGE_DELTA or den_max > 668.0:
             # |delta| > 700 or sigmoid(a_lo) < 1e-290: relu + log1p form of the softplus difference
             i = np.flatnonzero((adf > _HUGE_DELTA) | ((den.reshape(-1) > 1e290) & (adf >= _TINY_DELTA)))
@@ -351,6 +352,12 @@ def _mean_sigmoid_neg(na0, nd):
     return g
 
 
+def _series_mean_sigmoid(s, p, t, d2):
+    """The midpoint series of the mean sigmoid for |delta| < ``_TINY_DELTA``: s(m) + s2(m) d^2/24 + s4(m) d^4/1920,
+    from s = sigmoid(m), p = s (1 - s), t = tanh(m / 2) and d2 = delta^2 (arithmetic only: NumPy or torch)."""
+    return s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
+
+
 def interval_sigmoid_integrals(w, b, t0, t1):
     """Li_1 sub-domain integral: integral_{t0}^{t1} sigmoid(w t + b) dt (arrays broadcast)."""
     w, b, t0, t1 = (np.asarray(v, dtype=np.float64) for v in (w, b, t0, t1))
@@ -359,32 +366,18 @@ def interval_sigmoid_integrals(w, b, t0, t1):
 
 
 def clip_rays_to_box(xo, xd, lo, hi, closed_hi=True):
-    """Slab test of rays x(t) = xo + t xd (N, 3) against [lo, hi] for t >= 0.
+    """Slab test (:mod:`...slab`) of rays x(t) = xo + t xd (N, 3) against [lo, hi] for t >= 0.
 
-    Returns (t0, t1, hit); a direction component of 0 (either sign) keeps the
-    slab iff the origin is inside it (lo <= x <= hi, or lo <= x < hi on axes
-    where ``closed_hi`` is False: the brick convention of
-    :meth:`Proxy.density_index`), tiny components give huge finite or
+    Returns (t0, t1, hit); a direction component below ``PARALLEL_BELOW``
+    (either sign) keeps the slab iff the origin is inside it (lo <= x <= hi,
+    or lo <= x < hi on axes where ``closed_hi`` is False: the brick convention
+    of :meth:`Proxy.density_index`), tiny components give huge finite or
     infinite t, never NaN."""
-    xo = np.asarray(xo, dtype=np.float64)
-    xd = np.asarray(xd, dtype=np.float64)
-    lo = np.asarray(lo, dtype=np.float64)
-    hi = np.asarray(hi, dtype=np.float64)
-    zero = np.abs(xd) < 1e-300        # treated as exactly parallel to the slab
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inv = 1.0 / np.where(zero, 1.0, xd)
-        ta = (lo - xo) * inv
-        tb = (hi - xo) * inv
-    tn = np.minimum(ta, tb)
-    tf = np.maximum(ta, tb)
-    closed = np.broadcast_to(np.asarray(closed_hi, dtype=bool), (3,))
-    inside = (xo >= lo) & np.where(closed, xo <= hi, xo < hi)
-    tn = np.where(zero, np.where(inside, -np.inf, np.inf), tn)
-    tf = np.where(zero, np.where(inside, np.inf, -np.inf), tf)
-    t0 = np.maximum(tn.max(axis=-1), 0.0)
-    t1 = tf.min(axis=-1)
-    hit = t1 > t0
-    return t0, t1, hit
+    t0, t1 = slab.clip_to_box(np.asarray(xo, dtype=np.float64), np.asarray(xd, dtype=np.float64),
+                              np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64),
+                              closed_hi=closed_hi, parallel_below=slab.PARALLEL_BELOW["float64"])
+    t0 = np.maximum(t0, 0.0)
+    return t0, t1, t1 > t0
 
 
 def net_ray_integrals(net, xo, xd, t0, t1):
@@ -467,7 +460,8 @@ class _BrickPlanes:
     per axis; a box's slab interval is then a min/max of two columns.  The
     result equals :func:`clip_rays_to_box` with the bricks' face convention
     (upper faces closed only on the union's outer boundary) for every ray,
-    including direction components of 0."""
+    including direction components of 0.  The same code serves the torch twin
+    (``xp=torch`` with the planes as tensors)."""
 
     def __init__(self, nets):
         self.nets = nets
@@ -478,32 +472,19 @@ class _BrickPlanes:
             self.planes.append(p)
             self.cols.append([(int(np.searchsorted(p, n.lo[j])), int(np.searchsorted(p, n.hi[j]))) for n in nets])
 
-    def intervals(self, xo, xd, s_lo, s_hi):
-        """Yield (net, t0, t1) per net; rays with t1 <= t0 miss it."""
-        T = []
-        for j in range(3):
-            p = self.planes[j]
-            x0 = xo[:, j:j + 1]
-            d = xd[:, j:j + 1]
-            zero = np.abs(d) < 1e-300
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                t = (p[None, :] - x0) * (1.0 / np.where(zero, 1.0, d))
-            if zero.any():
-                # parallel to the planes: -inf where the origin is at/above a plane, +inf
-                # below; the outermost plane (only ever an upper face) counts as closed
-                below = p[None, :] > x0
-                below[:, -1] = p[-1] >= x0[:, 0]
-                par = np.where(below, np.inf, -np.inf)
-                t = np.where(zero, par, t)
-            T.append(t)
-        for n, net in enumerate(self.nets):
-            t0 = s_lo
-            t1 = s_hi
+    def intervals(self, xo, xd, s_lo, s_hi, nets=None, xp=np, planes=None, parallel_below=None):
+        """Yield (net, t0, t1) per net (or per item of ``nets``, in the same order); rays with t1 <= t0 miss it.
+
+        The outermost plane of each axis is only ever an upper face of the union: closed."""
+        planes = self.planes if planes is None else planes
+        if parallel_below is None:
+            parallel_below = slab.PARALLEL_BELOW["float64"]
+        T = [slab.crossings(xo[:, j:j + 1], xd[:, j:j + 1], planes[j], parallel_below, True, xp) for j in range(3)]
+        for n, net in enumerate(self.nets if nets is None else nets):
+            t0, t1 = s_lo, s_hi
             for j in range(3):
                 a, b = self.cols[j][n]
-                ta, tb = T[j][:, a], T[j][:, b]
-                t0 = np.maximum(t0, np.minimum(ta, tb))
-                t1 = np.minimum(t1, np.maximum(ta, tb))
+                t0, t1 = slab.narrow(t0, t1, T[j][:, a], T[j][:, b], xp)
             yield net, t0, t1
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ProxyError, QNetError
 from ..io.volume import atomic_write
+from .closed_form import sigmoid
 
 FORMAT_MARKER = "qnet-proxy"
 FORMAT_VERSION = 1
@@ -54,13 +55,6 @@ def _describe(meta, frame):
     return what if frame is None else f"frame {int(frame)} of {what}"
 
 
-
-
-def _sigmoid(z):
-    # From exp(-|z|): never overflows, relatively accurate in both tails.
-    e = np.exp(-np.abs(z))
-    r = 1.0 / (1.0 + e)
-    return np.where(z >= 0, r, e * r)
 
 
 @dataclass
@@ -116,7 +110,7 @@ class Net:
         for s in range(0, u.shape[0], step):
             z = u[s:s + step] @ self.W1.T
             z += self.b1
-            out[s:s + step] = _sigmoid(z) @ self.w2
+            out[s:s + step] = sigmoid(z) @ self.w2
         out += self.b2
         return self.y_shift + self.y_scale * out
 

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .closed_form import _TINY_DELTA, _rays_to_index
+from .. import slab
+from .closed_form import _BrickPlanes, _HUGE_DELTA, _TINY_DELTA, _rays_to_index, _series_mean_sigmoid
 
 # rays x hidden units per chunk: large on a GPU, cache-sized on a CPU
 _CHUNK_GPU = 1 << 22
 _CHUNK_CPU = 1 << 16
 
-_HUGE = {"float64": 700.0, "float32": 80.0}
+# |delta| above which expm1 would overflow, per float type (float64: the NumPy code's own bound)
+_HUGE = {"float64": _HUGE_DELTA, "float32": 80.0}
 
 
 def _torch():
@@ -43,9 +45,7 @@ def mean_sigmoid_torch(a0, delta):
         m = a0[tiny] + 0.5 * delta[tiny]
         d2 = delta[tiny] ** 2
         s = torch.sigmoid(m)
-        p = s * torch.sigmoid(-m)
-        t = torch.tanh(0.5 * m)
-        g[tiny] = s - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
+        g[tiny] = _series_mean_sigmoid(s, s * torch.sigmoid(-m), torch.tanh(0.5 * m), d2)
     huge = (ad > huge_lim) | ((den > (1e30 if low else 1e290)) & ~tiny)
     if bool(huge.any()):
         a, dl, dd = a0[huge], delta[huge], ad[huge]
@@ -56,24 +56,19 @@ def mean_sigmoid_torch(a0, delta):
     return g
 
 
-def clip_rays_to_box_torch(xo, xd, lo, hi, closed_hi=None):
-    """Slab test (see :func:`qnet.clip_rays_to_box`) on torch tensors."""
+def _parallel_below(dtype):
     torch = _torch()
-    zero = xd.abs() < (1e-300 if xd.dtype == torch.float64 else 1e-37)
-    inv = 1.0 / torch.where(zero, torch.ones_like(xd), xd)
-    ta = (lo - xo) * inv
-    tb = (hi - xo) * inv
-    tn = torch.minimum(ta, tb)
-    tf = torch.maximum(ta, tb)
-    upper = xo <= hi
-    if closed_hi is not None:
-        upper = torch.where(closed_hi, upper, xo < hi)
-    inside = (xo >= lo) & upper
-    inf = torch.full_like(tn, float("inf"))
-    tn = torch.where(zero, torch.where(inside, -inf, inf), tn)
-    tf = torch.where(zero, torch.where(inside, inf, -inf), tf)
-    t0 = torch.clamp(tn.amax(dim=-1), min=0.0)
-    t1 = tf.amin(dim=-1)
+    return slab.PARALLEL_BELOW["float64" if dtype == torch.float64 else "float32"]
+
+
+def clip_rays_to_box_torch(xo, xd, lo, hi, closed_hi=True):
+    """:func:`.closed_form.clip_rays_to_box` on torch tensors: the same slab code (:mod:`...slab`, ``xp=torch``)."""
+    torch = _torch()
+    if isinstance(closed_hi, torch.Tensor):
+        closed_hi = closed_hi.tolist()
+    t0, t1 = slab.clip_to_box(xo, xd, lo, hi, closed_hi=closed_hi, parallel_below=_parallel_below(xd.dtype),
+                              xp=torch)
+    t0 = torch.clamp(t0, min=0.0)
     return t0, t1, t1 > t0
 
 
@@ -113,33 +108,12 @@ class TorchNet:
 
 
 def _brick_intervals_torch(proxy, tnets, xo, xd, s_lo, s_hi):
-    """Torch version of :class:`qnet._BrickPlanes`: one t per ray and face plane,
-    then each box's interval from two columns per axis."""
+    """:class:`.closed_form._BrickPlanes` on torch tensors: the same code with the face planes on the device."""
     torch = _torch()
-    from .closed_form import _BrickPlanes
     bp = _BrickPlanes(proxy.nets)
-    tiny = 1e-300 if xd.dtype == torch.float64 else 1e-37
-    T = []
-    for j in range(3):
-        p = torch.as_tensor(bp.planes[j], dtype=xo.dtype, device=xo.device)
-        x0 = xo[:, j:j + 1]
-        d = xd[:, j:j + 1]
-        zero = d.abs() < tiny
-        t = (p[None, :] - x0) * (1.0 / torch.where(zero, torch.ones_like(d), d))
-        if bool(zero.any()):
-            below = p[None, :] > x0
-            below[:, -1] = p[-1] >= x0[:, 0]
-            inf = torch.full_like(t, float("inf"))
-            t = torch.where(zero, torch.where(below, inf, -inf), t)
-        T.append(t)
-    for n, tn in enumerate(tnets):
-        t0, t1 = s_lo, s_hi
-        for j in range(3):
-            a, b = bp.cols[j][n]
-            ta, tb = T[j][:, a], T[j][:, b]
-            t0 = torch.maximum(t0, torch.minimum(ta, tb))
-            t1 = torch.minimum(t1, torch.maximum(ta, tb))
-        yield tn, t0, t1
+    planes = [torch.as_tensor(p, dtype=xo.dtype, device=xo.device) for p in bp.planes]
+    return bp.intervals(xo, xd, s_lo, s_hi, nets=tnets, xp=torch, planes=planes,
+                        parallel_below=_parallel_below(xd.dtype))
 
 
 def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0, device=None, dtype=None,
