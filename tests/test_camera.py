@@ -53,6 +53,25 @@ def test_json_round_trip_is_exact(tmp_path):
         assert np.array_equal(a, b)
 
 
+
+def test_to_json_is_atomic(tmp_path, monkeypatch):
+    """A failed write keeps the old file whole and leaves no temp file (it used to truncate it first)."""
+    path = tmp_path / "cam.json"
+    CameraSpec().to_json(path)
+    before = path.read_bytes()
+    monkeypatch.setattr(CameraSpec, "to_dict", lambda self: {"kind": "qnet_camera", "lens": object()})
+    with pytest.raises(TypeError):
+        CameraSpec(lens=35.0).to_json(path)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["cam.json"]
+    assert (path.stat().st_mode & 0o777) == (0o666 & ~_umask())   # the usual permissions, not mkstemp's 0600
+
+
+def _umask():
+    import os
+    u = os.umask(0)
+    os.umask(u)
+    return u
+
 def test_defaults_are_blender_defaults():
     spec = CameraSpec()
     assert spec.image_size() == (1920, 1080)

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from ..errors import CameraError, QNetError
+from .volume import atomic_write
 
 __all__ = ["CameraError", "CameraSpec", "CAMERA_KIND", "CAMERA_VERSION"]
 
@@ -142,18 +143,11 @@ class CameraSpec:
         for name in ("resolution_x", "resolution_y", "resolution_percentage"):
             setattr(self, name, self._int(name))
 
-        if self.type == "PERSP" and not self.lens > 0.0:
-            raise CameraError(
-                f"Camera lens is {self.lens:g} mm; set a focal length greater than 0 mm.")
-        for name in ("sensor_width", "sensor_height"):
-            if not getattr(self, name) > 0.0:
-                raise CameraError(
-                    f"Camera {name} is {getattr(self, name):g} mm; set a sensor size greater "
-                    "than 0 mm.")
-        if self.type == "ORTHO" and not self.ortho_scale > 0.0:
-            raise CameraError(
-                f"Camera ortho_scale is {self.ortho_scale:g}; set an orthographic scale "
-                "greater than 0.")
+        if self.type == "PERSP":
+            self._require_positive(("lens",), " mm", "a focal length")
+        self._require_positive(("sensor_width", "sensor_height"), " mm", "a sensor size")
+        if self.type == "ORTHO":
+            self._require_positive(("ortho_scale",), "", "an orthographic scale")
         if self.clip_start < 0.0:
             raise CameraError(
                 f"Camera clip_start is {self.clip_start:g}; set a clip start of 0 or more.")
@@ -161,11 +155,7 @@ class CameraSpec:
             raise CameraError(
                 f"Camera clip_end ({self.clip_end:g}) is not beyond clip_start "
                 f"({self.clip_start:g}); set clip_end greater than clip_start.")
-        for name in ("pixel_aspect_x", "pixel_aspect_y"):
-            if not getattr(self, name) > 0.0:
-                raise CameraError(
-                    f"Camera {name} is {getattr(self, name):g}; set a pixel aspect greater "
-                    "than 0.")
+        self._require_positive(("pixel_aspect_x", "pixel_aspect_y"), "", "a pixel aspect")
         if self.resolution_x < 1 or self.resolution_y < 1:
             raise CameraError(
                 f"Camera resolution is {self.resolution_x}x{self.resolution_y}; set a "
@@ -180,6 +170,12 @@ class CameraSpec:
                 f"Camera resolution {self.resolution_x}x{self.resolution_y} at "
                 f"{self.resolution_percentage}% gives a {w}x{h} pixel image; raise the "
                 "resolution or the percentage so the image is at least 1x1 pixels.")
+
+    def _require_positive(self, names, unit, what):
+        for name in names:
+            v = getattr(self, name)
+            if not v > 0.0:
+                raise CameraError(f"Camera {name} is {v:g}{unit}; set {what} greater than 0{unit}.")
 
     def _float(self, name):
         v = getattr(self, name)
@@ -264,9 +260,9 @@ class CameraSpec:
         return cls(**d)
 
     def to_json(self, path) -> None:
-        with open(path, "w", encoding="utf-8") as fh:
-            json.dump(self.to_dict(), fh, indent=1)
-            fh.write("\n")
+        """Write the spec as JSON (atomic: temp file + rename, like every writer of the core)."""
+        text = json.dumps(self.to_dict(), indent=1) + "\n"
+        atomic_write(path, lambda f: f.write(text.encode("utf-8")))
 
     @classmethod
     def from_json(cls, path) -> "CameraSpec":
