@@ -8,6 +8,7 @@ from bpy.props import IntProperty
 
 from ..qnet_addon import jobs
 from ..qnet_addon.errors import is_cancel
+from . import state
 from .state import tag_redraw
 
 
@@ -48,12 +49,34 @@ def poll_ok(cls, *problems):
     return True
 
 
+class NeedsDomain:
+    """Operators that act on the smoke domain: greyed out, with the reason, while there is none."""
+
+    @classmethod
+    def poll(cls, context):
+        return poll_ok(cls, state.domain_problem(context))
+
+
+def job_inputs(op, context, camera=False, model=False, otherwise=""):
+    """``(domain object, domain spec, camera spec or None)`` for a job operator's ``prepare``, or None after
+    reporting one sentence: a domain whose settings cannot be read, a camera that cannot be used, or (with
+    ``model``) no model yet (``otherwise``: what else the user can do)."""
+    obj = state.resolve_domain(context)
+    try:
+        spec = state.domain_spec(obj)
+        cam = state.camera_spec(context) if camera else None
+    except ValueError as exc:
+        op.report({'ERROR'}, sentence(exc))
+        return None
+    if model and not obj.qnet.data:
+        op.report({'ERROR'}, f"'{obj.name}' has no Q-Net model yet; fit one (Fit Model) or import one{otherwise}.")
+        return None
+    return obj, spec, cam
+
+
 def no_job_running(cls):
     job = jobs.active()
-    if job is not None:
-        cls.poll_message_set(f"A {job.kind} is running; wait for it or cancel it (Esc)")
-        return False
-    return True
+    return poll_ok(cls, job and f"A {job.kind} is running; wait for it or cancel it (Esc)")
 
 
 _MODAL = []    # (window_manager, timer, workspace) of running modal job operators

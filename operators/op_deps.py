@@ -11,10 +11,11 @@ from bpy.types import Operator
 
 from ..qnet_addon import jobs
 from . import state
-from .common import no_job_running
+from .common import no_job_running, poll_ok
 
 TORCH_SPEC = "torch==2.13.0"
 TORCH_INDEX = "https://download.pytorch.org/whl/cpu"
+_OFFLINE = "Online access is off; allow it in Preferences > System > Network"
 TORCH_SIZE = "about 200 MB to download (CPU build; about 1 GB once installed)"
 
 _ADDED = []
@@ -124,13 +125,8 @@ class QNET_OT_install_torch(Operator):
 
     @classmethod
     def poll(cls, context):
-        if state.torch_available():
-            cls.poll_message_set("PyTorch is already installed")
-            return False
-        if not bpy.app.online_access:
-            cls.poll_message_set("Online access is off; allow it in Preferences > System > Network")
-            return False
-        return no_job_running(cls)
+        return poll_ok(cls, "PyTorch is already installed" if state.torch_available() else None,
+                       None if bpy.app.online_access else _OFFLINE) and no_job_running(cls)
 
     def invoke(self, context, event):
         if bpy.app.background:
@@ -146,7 +142,7 @@ class QNET_OT_install_torch(Operator):
 
     def execute(self, context):
         if not bpy.app.online_access:
-            self.report({'ERROR'}, "Online access is off; allow it in Preferences > System > Network and try again.")
+            self.report({'ERROR'}, _OFFLINE + " and try again.")
             return {'CANCELLED'}
         target = site_packages(create=True)
         if target is None:

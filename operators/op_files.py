@@ -9,17 +9,21 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from . import state
 from ..qnet_addon import tasks as work
-from .common import poll_ok, sentence
+from .common import NeedsDomain, poll_ok, sentence
 
 
-class QNET_OT_export_model(Operator, ExportHelper):
+class _ModelFile:
+    """The file browser of the model operators: Q-Net models are .npz files."""
+
+    filename_ext = ".npz"
+    filter_glob: StringProperty(default="*.npz", options={'HIDDEN'})
+
+
+class QNET_OT_export_model(_ModelFile, Operator, ExportHelper):
     bl_idname = "qnet.export_model"
     bl_label = "Export Q-Net Model"
     bl_description = "Save the smoke domain's Q-Net model as a .npz file"
     bl_options = {'REGISTER'}
-
-    filename_ext = ".npz"
-    filter_glob: StringProperty(default="*.npz", options={'HIDDEN'})
 
     @classmethod
     def poll(cls, context):
@@ -37,18 +41,11 @@ class QNET_OT_export_model(Operator, ExportHelper):
         return {'FINISHED'}
 
 
-class QNET_OT_import_model(Operator, ImportHelper):
+class QNET_OT_import_model(NeedsDomain, _ModelFile, Operator, ImportHelper):
     bl_idname = "qnet.import_model"
     bl_label = "Import Q-Net Model"
     bl_description = "Load a Q-Net model (.npz) and store it with the smoke domain"
     bl_options = {'REGISTER', 'UNDO'}
-
-    filename_ext = ".npz"
-    filter_glob: StringProperty(default="*.npz", options={'HIDDEN'})
-
-    @classmethod
-    def poll(cls, context):
-        return poll_ok(cls, state.domain_problem(context))
 
     def execute(self, context):
         from ..qnet_addon.proxy import load_proxy
@@ -89,10 +86,8 @@ class QNET_OT_save_results(Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        if not any(bpy.data.images.get(n) for n in state.IMAGE_NAMES.values()):
-            cls.poll_message_set("No results yet; render first")
-            return False
-        return True
+        return poll_ok(cls, None if any(bpy.data.images.get(n) for n in state.IMAGE_NAMES.values())
+                       else "No results yet; render first")
 
     def execute(self, context):
         from ..qnet_addon.io.imageio import write_exr

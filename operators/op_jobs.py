@@ -10,22 +10,18 @@ from bpy.types import Operator
 from ..qnet_addon import jobs
 from . import state
 from ..qnet_addon import tasks as work
-from .common import ImageSizeProps, JobOperatorMixin, no_job_running, poll_ok, sentence
+from .common import ImageSizeProps, JobOperatorMixin, NeedsDomain, job_inputs, no_job_running, poll_ok, sentence
 
 
 def _fmt_s(v):
     return f"{v:.1f} s" if v is not None else "?"
 
 
-class QNET_OT_read_source(Operator):
+class QNET_OT_read_source(NeedsDomain, Operator):
     bl_idname = "qnet.read_source"
     bl_label = "Read Smoke Cache"
     bl_description = "Read the smoke domain's cached frame and show its resolution, bounds, active voxels and memory"
     bl_options = {'REGISTER', 'UNDO'}
-
-    @classmethod
-    def poll(cls, context):
-        return poll_ok(cls, state.domain_problem(context))
 
     def execute(self, context):
         obj = state.resolve_domain(context)
@@ -60,12 +56,10 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
         return poll_ok(cls, state.domain_problem(context), no_torch) and no_job_running(cls)
 
     def prepare(self, context):
-        obj = state.resolve_domain(context)
-        try:
-            spec = state.domain_spec(obj)
-        except ValueError as exc:
-            self.report({'ERROR'}, sentence(exc))
+        inputs = job_inputs(self, context)
+        if inputs is None:
             return None
+        obj, spec, _ = inputs
         frame = state.current_frame(context)
         kwargs = state.fit_kwargs(state.settings(context))
         if self.seconds > 0:
@@ -141,17 +135,10 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
         s = state.settings(context)
         method = s.method if self.method == 'SETTINGS' else self.method
         methods = _METHODS[method]
-        obj = state.resolve_domain(context)
-        try:
-            spec = state.domain_spec(obj)
-            cam = state.camera_spec(context)
-        except ValueError as exc:
-            self.report({'ERROR'}, sentence(exc))
+        inputs = job_inputs(self, context, camera=True, model="qnet" in methods, otherwise=", or render with DDA")
+        if inputs is None:
             return None
-        if "qnet" in methods and not obj.qnet.data:
-            self.report({'ERROR'}, f"'{obj.name}' has no Q-Net model yet; fit one (Fit Model) or import one, "
-                                   "or render with DDA.")
-            return None
+        obj, spec, cam = inputs
         frame = state.current_frame(context)
         settings = state.render_settings(context, methods, self.width, self.height)
         model = obj.qnet.data
@@ -207,10 +194,7 @@ class QNET_OT_cancel(Operator):
 
     @classmethod
     def poll(cls, context):
-        if jobs.active() is None:
-            cls.poll_message_set("No Q-Net job is running")
-            return False
-        return True
+        return poll_ok(cls, None if jobs.active() else "No Q-Net job is running")
 
     def execute(self, context):
         job = jobs.active()

@@ -18,7 +18,7 @@ from mathutils import Matrix
 
 from . import state
 from ..qnet_addon import tasks as work
-from .common import ImageSizeProps, JobOperatorMixin, no_job_running, poll_ok, sentence
+from .common import ImageSizeProps, JobOperatorMixin, job_inputs, no_job_running, poll_ok
 
 
 def turntable_task(spec, frame, cam_dict, model_text, settings, axis, distance, step, out_dir, progress, cancel,
@@ -136,19 +136,13 @@ class QNET_OT_turntable(ImageSizeProps, JobOperatorMixin, Operator):
 
     def prepare(self, context):
         s = state.settings(context)
-        obj = state.resolve_domain(context)
         cam_obj = context.scene.camera
         self._camera_name = cam_obj.name if cam_obj else ""
         self._camera_pose = _pose(cam_obj) if cam_obj else None
-        try:
-            spec = state.domain_spec(obj)
-            cam = state.camera_spec(context)
-        except ValueError as exc:
-            self.report({'ERROR'}, sentence(exc))
+        inputs = job_inputs(self, context, camera=True, model=True)
+        if inputs is None:
             return None
-        if not obj.qnet.data:
-            self.report({'ERROR'}, f"'{obj.name}' has no Q-Net model yet; fit one (Fit Model) or import one.")
-            return None
+        obj, spec, cam = inputs
         axis = s.turntable_axis if self.axis == 'SETTINGS' else self.axis
         distance = s.turntable_distance if self.distance < 0 else self.distance
         step = self.step if self.step > 0 else s.turntable_step

@@ -479,7 +479,7 @@ def _draw_all(bpy):
     panel = sys.modules[f"{PKG}.ui.panel"]
     log = []
     for cls in panel.CLASSES:
-        fake = type("P", (), {"layout": _Layout(log)})()
+        fake = type("P", (), {"layout": _Layout(log), "draw_settings": getattr(cls, "draw_settings", None)})()
         cls.draw(fake, bpy.context)
     return [t for kind, t in log if kind == "label"], log
 

@@ -26,12 +26,17 @@ def _busy():
     return f"A {job.kind} is running" if job else None
 
 
-class QNET_PT_main(Panel):
-    bl_idname = "QNET_PT_main"
-    bl_label = "Fit & Render Optical Depth"
+class _QNetPanel(Panel):
+    """Where every Q-Net panel lives: the 3D viewport's sidebar, tab Q-Net."""
+
     bl_space_type = 'VIEW_3D'
     bl_region_type = 'UI'
     bl_category = "Q-Net"
+
+
+class QNET_PT_main(_QNetPanel):
+    bl_idname = "QNET_PT_main"
+    bl_label = "Fit & Render Optical Depth"
 
     def draw(self, context):
         layout = self.layout
@@ -60,22 +65,22 @@ class QNET_PT_main(Panel):
         layout.label(text="Esc or the X button cancels; results so far stay.", icon='INFO')
 
 
-class _Sub(Panel):
-    bl_space_type = 'VIEW_3D'
-    bl_region_type = 'UI'
-    bl_category = "Q-Net"
+class _Sub(_QNetPanel):
     bl_parent_id = "QNET_PT_main"
+
+    def draw(self, context):
+        """A settings sub-panel: property split, no decorators, then its own part of the scene's settings."""
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        self.draw_settings(context, layout, context.scene.qnet)
 
 
 class QNET_PT_source(_Sub):
     bl_idname = "QNET_PT_source"
     bl_label = "Source"
 
-    def draw(self, context):
-        layout = self.layout
-        s = context.scene.qnet
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+    def draw_settings(self, context, layout, s):
         layout.prop(s, "domain", text="Domain")
         obj = state.resolve_domain(context)
         if obj is None:
@@ -112,11 +117,7 @@ class QNET_PT_fit(_Sub):
     bl_idname = "QNET_PT_fit"
     bl_label = "Fit"
 
-    def draw(self, context):
-        layout = self.layout
-        s = context.scene.qnet
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+    def draw_settings(self, context, layout, s):
         row = layout.row(heading="Neurons")
         row.prop(s, "neurons_auto", text="Auto")
         sub = row.row()
@@ -155,11 +156,7 @@ class QNET_PT_render(_Sub):
     bl_idname = "QNET_PT_render"
     bl_label = "Render"
 
-    def draw(self, context):
-        layout = self.layout
-        s = context.scene.qnet
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+    def draw_settings(self, context, layout, s):
         layout.prop(s, "method")
         layout.prop(s, "interpolation")
         w, h = state.render_size(context)
@@ -241,11 +238,7 @@ class QNET_PT_turntable(_Sub):
     bl_label = "Turntable"
     bl_options = {'DEFAULT_CLOSED'}
 
-    def draw(self, context):
-        layout = self.layout
-        s = context.scene.qnet
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+    def draw_settings(self, context, layout, s):
         layout.prop(s, "turntable_axis")
         layout.prop(s, "turntable_distance")
         layout.prop(s, "turntable_step")

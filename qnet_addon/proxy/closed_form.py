@@ -656,16 +656,25 @@ def _cells_in_box(net, shape):
     return axes
 
 
+def _cells_out(shape):
+    shape = tuple(int(v) for v in shape)
+    return shape, np.zeros(shape)
+
+
+def _nets_over_cells(proxy, shape):
+    """(net, its cells' overlap intervals per axis) for every net that overlaps a cell of ``shape``."""
+    for net in proxy.nets:
+        axes = _cells_in_box(net, shape)
+        if axes is not None:
+            yield net, axes
+
+
 def proxy_cell_averages(proxy, shape):
     """Exact averages of the proxy density over the cells [i-0.5, i+0.5]^3 of a grid of ``shape``.
 
     Cells are split at every net's box faces, so boxes need not align with cells."""
-    shape = tuple(int(v) for v in shape)
-    out = np.zeros(shape)
-    for net in proxy.nets:
-        axes = _cells_in_box(net, shape)
-        if axes is None:
-            continue
+    shape, out = _cells_out(shape)
+    for net, axes in _nets_over_cells(proxy, shape):
         scale = 2.0 / (net.hi - net.lo)
         # consecutive kept cells share faces: the edges of a rectilinear lattice (u coords)
         edges = [(np.append(ax[1], ax[2][-1]) - net.lo[j]) * scale[j] - 1.0 for j, ax in enumerate(axes)]
@@ -681,12 +690,8 @@ def proxy_cell_averages(proxy, shape):
 
 def _proxy_cell_averages_per_cell(proxy, shape):
     """The same as :func:`proxy_cell_averages`, one box integral per cell (reference path)."""
-    shape = tuple(int(v) for v in shape)
-    out = np.zeros(shape)
-    for net in proxy.nets:
-        axes = _cells_in_box(net, shape)
-        if axes is None:
-            continue
+    shape, out = _cells_out(shape)
+    for net, axes in _nets_over_cells(proxy, shape):
         ci, cj, ck = np.meshgrid(axes[0][0], axes[1][0], axes[2][0], indexing="ij")
         lo_b = np.stack(np.meshgrid(axes[0][1], axes[1][1], axes[2][1], indexing="ij"), -1).reshape(-1, 3)
         hi_b = np.stack(np.meshgrid(axes[0][2], axes[1][2], axes[2][2], indexing="ij"), -1).reshape(-1, 3)
