@@ -55,8 +55,6 @@ def _describe(meta, frame):
     return what if frame is None else f"frame {int(frame)} of {what}"
 
 
-
-
 @dataclass
 class Net:
     """One sigmoid MLP over the index-space box ``[lo, hi]``."""
