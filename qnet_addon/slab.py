@@ -3,7 +3,7 @@
 One formula for every integrator: the DDA (cells, half-open boxes), the fixed-step baselines, and the Q-Net
 closed form (its union box and its bricks' face planes, in NumPy and in torch).  The functions take the array
 module as ``xp`` (``numpy`` or ``torch``) and use only what both spell alike (arithmetic, comparisons,
-``where``, ``minimum``, ``maximum``, ``stack``), so the torch twin runs this same code on its tensors.
+``where``, ``minimum``, ``maximum``), so the torch twin runs this same code on its tensors.
 
 Conventions (the same everywhere):
 
@@ -29,17 +29,26 @@ PARALLEL_BELOW = {"float64": 1e-300, "float32": 1e-37}
 _INF = float("inf")
 
 
-def crossings(x, d, planes, parallel_below=EXACT_ZERO, closed_last=False, xp=np):
-    """``t`` at which rays cross planes of one axis: ``x``, ``d`` (N, 1), ``planes`` (P,) -> (N, P).
-
-    ``closed_last``: the last plane is a closed upper face (a parallel ray lying in it is inside)."""
+def parallel(d, parallel_below=EXACT_ZERO, xp=np):
+    """``(zero, inv)`` of direction components ``d``: which are parallel, and ``1 / d`` (1 where parallel)."""
     zero = abs(d) < parallel_below
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        t = (planes - x) * (1.0 / xp.where(zero, 1.0, d))
+        return zero, 1.0 / xp.where(zero, 1.0, d)
+
+
+def crossing(x, p, zero, inv, closed=False, xp=np):
+    """``t`` at which rays at ``x`` with ``(zero, inv) = parallel(d)`` cross the plane ``p`` (a scalar: x and the
+    result (N,)) or the planes ``p`` (P,) (x (N, 1), result (N, P)).  ``closed``: the plane, or the last of
+    the planes, is a closed upper face (a parallel ray lying in it is inside)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        t = (p - x) * inv
     if bool(zero.any()):
-        before = planes > x
-        if closed_last:
-            before[..., -1] = planes[-1] >= x[..., 0]
+        if getattr(p, "ndim", 0) == 0:
+            before = (p >= x) if closed else (p > x)
+        else:
+            before = p > x
+            if closed:
+                before[..., -1] = p[-1] >= x[..., 0]
         t = xp.where(zero, xp.where(before, _INF, -_INF), t)
     return t
 
@@ -57,9 +66,11 @@ def clip_to_box(o, d, lo, hi, t0=None, t1=None, closed_hi=True, parallel_below=E
     ``t0``/``t1`` (N,) bound the range beforehand (None: unbounded; the caller clamps t >= 0 where it wants
     it).  ``closed_hi`` (bool or 3 bools): whether a parallel ray lying in an upper face is inside (the
     DDA's cells are half-open, ``False``; the proxy's outer faces are closed)."""
-    box = xp.stack([lo, hi], 1)                 # per axis: the lower and the upper face
     closed = np.broadcast_to(np.asarray(closed_hi, dtype=bool), (3,))
     for a in range(3):
-        t = crossings(o[:, a:a + 1], d[:, a:a + 1], box[a], parallel_below, bool(closed[a]), xp)
-        t0, t1 = narrow(t0, t1, t[:, 0], t[:, 1], xp)
+        x = o[:, a]
+        zero, inv = parallel(d[:, a], parallel_below, xp)
+        ta = crossing(x, lo[a], zero, inv, False, xp)
+        tb = crossing(x, hi[a], zero, inv, bool(closed[a]), xp)
+        t0, t1 = narrow(t0, t1, ta, tb, xp)
     return t0, t1

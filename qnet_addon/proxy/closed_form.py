@@ -479,7 +479,8 @@ class _BrickPlanes:
         planes = self.planes if planes is None else planes
         if parallel_below is None:
             parallel_below = slab.PARALLEL_BELOW["float64"]
-        T = [slab.crossings(xo[:, j:j + 1], xd[:, j:j + 1], planes[j], parallel_below, True, xp) for j in range(3)]
+        T = [slab.crossing(xo[:, j:j + 1], planes[j], *slab.parallel(xd[:, j:j + 1], parallel_below, xp), True, xp)
+             for j in range(3)]
         for n, net in enumerate(self.nets if nets is None else nets):
             t0, t1 = s_lo, s_hi
             for j in range(3):
