@@ -168,7 +168,7 @@ def _backend(values):
 def cmd_render(args):
     from .io.camera import CameraSpec
     from .io.imageio import transmittance_preview, write_png
-    from .render import check_model_matches, check_renderable, render_both, render_method
+    from .render import check_renderable, render_both, render_method
 
     t0 = time.perf_counter()
     vol, cam_dict, info = load_input(args.input, args.frame, args.domain, args.grid, args.camera)
@@ -198,7 +198,7 @@ def cmd_render(args):
         (entry,) = chosen.values()
         if entry.source == "proxy":
             check_renderable(vol, args.allow_inside, camera, entry.field())
-            check_model_matches(proxy, vol)
+            proxy.check_matches(vol)
         tau, rinfo = render_method(entry.method, vol if entry.source == "volume" else proxy, camera,
                                    args.interpolation, args.density_multiplier, resolution,
                                    allow_inside=args.allow_inside, backend=entry.backend)

@@ -128,8 +128,9 @@ def test_cancel_reaches_the_child_which_stops_on_its_own():
 
 
 def test_a_child_that_ignores_cancel_is_killed_after_the_grace_period():
-    calls = []
-    out, pids, _ = run("ignore_cancel", cancel=lambda: calls.append(1) or len(calls) > 2, grace=0.2)
+    started = threading.Event()          # cancel only once the child runs: on a loaded machine a
+    out, pids, _ = run("ignore_cancel", cancel=started.is_set, progress=lambda info: started.set(),
+                       grace=0.2)        # cancel before its start would leave no pid to check
     assert type(out) is JobCancelled and str(out) == "The test child was cancelled; nothing was returned."
     assert reaped(pids[0])
 
