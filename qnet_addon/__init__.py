@@ -13,8 +13,7 @@ array the density is 0.  Optical depth is tau = integral of density ds with s in
 world units along ``origin + t * direction`` for t >= 0.
 """
 
-__version__ = "0.1.0"
-
+from ._version import __version__  # noqa: F401
 from .errors import QNetError, VolumeError  # noqa: E402
 from .io.volume import Volume  # noqa: E402
 

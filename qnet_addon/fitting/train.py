@@ -729,7 +729,7 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
 
 
 def _build_proxy(volume, prob, params, info, extra_meta):
-    from .. import __version__
+    from .._version import __version__
     from ..proxy import Net, Proxy
     W1, b1, w2, b2 = params
     nets = []

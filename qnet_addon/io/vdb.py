@@ -115,19 +115,3 @@ def read_grid_dense(path, grid="density"):
     arr = np.zeros(shape, dtype=np.float32)
     g.copyToArray(arr, ijk=tuple(int(v) for v in lo))
     return arr, lo, meta, xform
-
-
-def read_vdb_grid(path, grid="density"):
-    """A bare ``.vdb`` file as a :class:`Volume`, placed by the grid's own transform.
-
-    (Mantaflow caches carry a scale-only transform; use
-    :func:`qnet_addon.mantaflow.load_domain_volume` for those so the voxels sit
-    where Blender renders them.)
-    """
-    from .volume import Volume
-
-    arr, lo, meta, xform = read_grid_dense(path, grid)
-    shift = np.eye(4)
-    shift[:3, 3] = lo
-    vol = Volume(arr, xform @ shift, {"source": os.fspath(path), "grid": grid})
-    return vol.cropped()

@@ -147,5 +147,15 @@ class Volume:
 
     @classmethod
     def from_vdb(cls, path, grid="density"):
-        from .vdb import read_vdb_grid
-        return read_vdb_grid(path, grid)
+        """A bare ``.vdb`` file's ``grid``, placed by the grid's own transform, cropped.
+
+        (Mantaflow caches carry a scale-only transform; use
+        :func:`qnet_addon.io.mantaflow.load_domain_volume` for those so the voxels sit
+        where Blender renders them.)
+        """
+        from .vdb import read_grid_dense
+
+        arr, lo, _, xform = read_grid_dense(path, grid)
+        shift = np.eye(4)
+        shift[:3, 3] = lo
+        return cls(arr, xform @ shift, {"source": os.fspath(path), "grid": grid}).cropped()

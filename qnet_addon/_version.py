@@ -1,0 +1,3 @@
+"""The library version (a leaf module, so that any module can read it without importing the package facade)."""
+
+__version__ = "0.1.0"
