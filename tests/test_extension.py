@@ -2,6 +2,7 @@
 extension tool, installed from the .zip into a (temporary) local repository
 of the bpy module, used (fit + render + turntable on the plume sample),
 uninstalled, and checked to leave nothing behind."""
+import ast
 import glob
 import json
 import multiprocessing
@@ -54,6 +55,17 @@ def test_build_and_validate(built_zip):
         # The speed-against-error report and its bench drivers are not shipped (they need samples/).
         assert "report" not in os.path.basename(name) and "bench" not in name
         assert "__pycache__" not in name and not name.endswith((".pyc", ".blend", ".bin", ".zip"))
+    # Nor does any shipped module import them (or the repository's samples and tests).
+    for name in names:
+        if name.endswith(".py"):
+            tree = ast.parse(zipfile.ZipFile(built_zip).read(name).decode("utf-8"), name)
+            for node in ast.walk(tree):
+                mods = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                    [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+                for mod in mods:
+                    parts = mod.split(".")
+                    assert not {"bench", "report", "samples", "tests"} & set(parts), \
+                        f"{name} (line {node.lineno}) imports {mod!r}, which is not shipped"
     manifest = zipfile.ZipFile(built_zip).read("blender_manifest.toml").decode()
     assert 'id = "qnet_optical_depth"' in manifest and 'blender_version_min = "4.2.0"' in manifest
 
