@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT, SAMPLES
+from tests.images import read_exr
 
 PKG = "qnet_optical_depth"
 BATCH_EXPR = "import bpy; bpy.ops.qnet.fit(); bpy.ops.qnet.render(method='BOTH', filepath='//od_####.exr')"
@@ -134,11 +135,9 @@ def test_batch_expression_after_open_mainfile(ext, tmp_path):
     dom = bpy.data.objects["Domain"]
     _SHARED["model"], _SHARED["summary"] = dom.qnet.data, dom.qnet.summary
     assert dom.qnet.data and "rmse" in dom.qnet.summary
-    out = tmp_path / "plume" / "od_0038.exr"
-    data = out.read_bytes()
-    assert data[:4] == b"\x76\x2f\x31\x01"
-    for ch in (b"QNet\0", b"DDA\0", b"RelError\0", b"Error.R\0"):
-        assert ch in data
+    exr = read_exr(tmp_path / "plume" / "od_0038.exr")
+    assert set(exr) == {"QNet", "DDA", "RelError", "Error.R", "Error.G", "Error.B"}
+    assert all(a.shape == (H, W) for a in exr.values())
     # Image datablocks: names, float, Non-Color, flipped rows (Blender's row 0 is the bottom).
     for name in ("OD Q-Net", "OD DDA", "OD Error"):
         img = bpy.data.images[name]
@@ -148,6 +147,7 @@ def test_batch_expression_after_open_mainfile(ext, tmp_path):
     assert not np.allclose(tau, tau[::-1])                 # the flip check means something
     px = pixels(bpy, "OD DDA")
     np.testing.assert_allclose(px[::-1, :, 0], tau.astype(np.float32), rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(exr["DDA"], px[::-1, :, 0])        # the file holds what the image shows
     r, c = np.unravel_index(np.argmax(tau), tau.shape)
     assert px[H - 1 - r, c, 0] == pytest.approx(tau[r, c], rel=1e-6)
     last = ext_mod("state").load_json(bpy.context.scene.qnet.last_render)
@@ -205,11 +205,17 @@ def test_save_results_exr(ext, tmp_path):
     bpy = ext
     with_model(bpy, tmp_path)
     assert bpy.ops.qnet.render(method='BOTH') == {'FINISHED'}
-    for which, names in (('ALL', (b"QNet\0", b"DDA\0", b"Error.G\0")), ('DDA', (b"Y\0",)), ('ERROR', (b"B\0",))):
+    dda, qnet, err = (pixels(bpy, n)[::-1] for n in ("OD DDA", "OD Q-Net", "OD Error"))   # row 0 = top
+    for which, want in (('ALL', {"QNet": qnet[..., 0], "DDA": dda[..., 0], "Error.R": err[..., 0],
+                                 "Error.G": err[..., 1], "Error.B": err[..., 2]}),
+                        ('DDA', {"Y": dda[..., 0]}),
+                        ('ERROR', {"R": err[..., 0], "G": err[..., 1], "B": err[..., 2]})):
         out = tmp_path / f"res_{which}.exr"
         assert bpy.ops.qnet.save_results(filepath=str(out), which=which) == {'FINISHED'}
-        data = out.read_bytes()
-        assert data[:4] == b"\x76\x2f\x31\x01" and all(n in data for n in names)
+        got = read_exr(out)
+        assert set(got) == set(want), which
+        for name, a in want.items():
+            np.testing.assert_array_equal(got[name], a, err_msg=f"{which} {name}")
 
 
 def _images_snapshot(bpy):

@@ -1,38 +1,16 @@
 """The dependency-free chart renderer: size, where data lands, text, log axes, NaN, bad input."""
 import os
-import struct
-import zlib
 
 import numpy as np
 import pytest
 
 from qnet_addon import plot
 from qnet_addon.errors import QNetError
+from qnet_addon.io.imageio import write_png
+
+from tests.images import read_png, read_rgb
 
 BG = np.array([1.0, 1.0, 1.0])
-
-
-def png_info(path):
-    """(width, height, color_type) from a PNG header, and decoded RGB pixels (8-bit, no interlace)."""
-    with open(path, "rb") as f:
-        data = f.read()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, idat, hdr = 8, b"", None
-    while pos < len(data):
-        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
-        payload = data[pos + 8:pos + 8 + n]
-        crc = struct.unpack(">I", data[pos + 8 + n:pos + 12 + n])[0]
-        assert crc == zlib.crc32(kind + payload) & 0xFFFFFFFF
-        if kind == b"IHDR":
-            hdr = struct.unpack(">IIBBBBB", payload)
-        elif kind == b"IDAT":
-            idat += payload
-        pos += 12 + n
-    w, h, depth, ctype = hdr[0], hdr[1], hdr[2], hdr[3]
-    assert depth == 8 and ctype == 2
-    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + 3 * w)
-    assert np.all(raw[:, 0] == 0)            # filter type 0 as written by imageio
-    return w, h, raw[:, 1:].reshape(h, w, 3)
 
 
 def is_colour(img, colour, tol=1e-6):
@@ -44,7 +22,7 @@ def test_size_and_png(tmp_path):
     img = plot.line_chart([{"label": "a", "x": [0, 1, 2], "y": [1, 3, 2]}], "T", "x", "y", path=str(path))
     assert img.shape == (480, 800, 3) and img.dtype == np.float64
     assert img.min() >= 0.0 and img.max() <= 1.0
-    w, h, pix = png_info(path)
+    w, h, pix = read_rgb(path)
     assert (w, h) == (800, 480)
     assert np.array_equal(pix, (img * 255 + 0.5).astype(np.uint8))
     img2 = plot.line_chart([{"x": [0, 1], "y": [0, 1]}], size=(640, 300))
@@ -243,7 +221,7 @@ def test_scatter_chart_labels_and_pareto(tmp_path):
          {"label": "DDA", "x": [3.0], "y": [0.001], "labels": ["exact"]}],
         "Pareto", "time (s)", "MRE", path=str(path), pareto=True, legend=False, return_axes=True)
     assert ax.xlog and ax.ylog
-    assert png_info(path)[:2] == (800, 480)
+    assert read_rgb(path)[:2] == (800, 480)
     dark = tuple(0.6 * v for v in plot.PALETTE[0])
     x, y = ax.to_px(0.01, 0.1)
     near = img[int(y) - 20:int(y), int(x):int(x) + 30]
@@ -281,3 +259,21 @@ def test_no_bpy_no_matplotlib():
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
             names.add(node.module.split(".")[0])
     assert names <= {"__future__", "math", "numbers", "numpy"}
+
+
+@pytest.mark.parametrize("channels, names", [(None, ("Y",)), (3, ("R", "G", "B")), (4, ("R", "G", "B", "A"))])
+def test_png_reads_back_as_written(tmp_path, channels, names):
+    """Grey, RGB and RGBA, floats in [0, 1] (clipped, rounded to 8 bits) and uint8 kept as they are."""
+    rng = np.random.default_rng(5)
+    shape = (7, 11) if channels is None else (7, 11, channels)
+    floats = rng.uniform(-0.2, 1.2, shape)
+    floats[0, 0] = np.nan                                      # drawn as 0, never garbage
+    write_png(tmp_path / "f.png", floats)
+    got_names, got = read_png(tmp_path / "f.png")
+    want = (np.clip(np.nan_to_num(floats), 0, 1) * 255 + 0.5).astype(np.uint8)
+    assert got_names == names and got.shape == (7, 11, len(names))
+    assert np.array_equal(got, want.reshape(got.shape))
+    assert not np.array_equal(got, got[::-1])                  # row 0 is the top
+    raw = rng.integers(0, 256, shape, dtype=np.uint8)
+    write_png(tmp_path / "u.png", raw)
+    assert np.array_equal(read_png(tmp_path / "u.png")[1], raw.reshape(got.shape))

@@ -14,7 +14,7 @@ from qnet_addon.metrics import SLACKS, summary
 from qnet_addon.render import render_dda
 from qnet_addon.io.volume import Volume
 
-from test_plot import png_info
+from tests.images import read_exr, read_rgb
 
 CENTRE = np.array([0.5, -1.0, 2.0])
 E = {"X": np.array([1.0, 0, 0]), "Y": np.array([0, 1.0, 0]), "Z": np.array([0, 0, 1.0])}
@@ -209,20 +209,25 @@ def test_run_writes_csv_images_and_plots(tmp_path):
     assert names == sorted(f"view_{a}deg_{k}" for a in ("000.0", "090.0", "180.0", "270.0")
                            for k in ("dda.exr", "qnet.exr", "error.png"))
     assert len(res.image_paths) == 4 and res.image_paths[1]["angle_deg"] == 90.0
-    with open(res.image_paths[1]["qnet"], "rb") as f:
-        exr = f.read()
-    assert exr[:4] == b"\x76\x2f\x31\x01"
-    tail = np.frombuffer(exr[-24 * 4:], "<f4")                   # last scanline's pixels
-    assert np.allclose(tail, out["qnet"][-1].astype(np.float32))
-    w, h, pix = png_info(res.image_paths[1]["error"])
+    # read back: one float channel each, the view's optical depth exactly (row 0 = top)
+    for method in ("dda", "qnet"):
+        channels = read_exr(res.image_paths[1][method])
+        assert list(channels) == ["Y"]
+        assert channels["Y"].shape == (18, 24)
+        assert np.array_equal(channels["Y"], out[method].astype(np.float32))
+    assert not np.array_equal(out["qnet"], out["qnet"][::-1])      # so the row order is checked too
+    w, h, pix = read_rgb(res.image_paths[1]["error"])
     assert (w, h) == (24, 18)
+    drawn = tt._error_image(out["dda"], out["qnet"], 0.1, res.error_vmax)
+    assert np.array_equal(pix, (np.clip(drawn, 0, 1) * 255 + 0.5).astype(np.uint8))
+    assert len(np.unique(pix.reshape(-1, 3), axis=0)) > 10           # a heat map, not a flat image
 
     # plots
     assert set(res.plot_paths) == {"error_vs_angle", "time_vs_angle"}
     assert os.path.basename(res.plot_paths["error_vs_angle"]) == "error_vs_angle_Z.png"
     assert os.path.basename(res.plot_paths["time_vs_angle"]) == "time_vs_angle_Z.png"
     for p in res.plot_paths.values():
-        w, h, pix = png_info(p)
+        w, h, pix = read_rgb(p)
         assert (w, h) == (800, 480) and pix.min() < 50              # something dark was drawn
     # nothing else (no temp files) left behind
     assert sorted(os.listdir(tmp_path)) == ["error_vs_angle_Z.png", "time_vs_angle_Z.png", "turntable_Z.csv",
@@ -236,7 +241,7 @@ def test_no_images_and_colour_bar_on_tall_images(tmp_path):
     assert len(res.records) == 2
     big = base_camera(40, 130, lens=35.0)
     res = tt.run_turntable(big, CENTRE, 6.0, "Y", render_view, tmp_path / "b", step_deg=180)
-    w, h, _ = png_info(res.image_paths[0]["error"])
+    w, h, _ = read_rgb(res.image_paths[0]["error"])
     assert h == 130 and w > 40                                     # the heat map plus its colour bar
     # one colour scale for the run: from the first view, a round number
     m = res.error_vmax / 10.0 ** math.floor(math.log10(res.error_vmax))
@@ -266,7 +271,7 @@ def test_cancel_keeps_finished_views(tmp_path, kind):
     assert len(rows) == 2 and float(rows[1][1]) == 45.0
     assert float(rows[1][2]) == pytest.approx(45.0 * math.sin(math.radians(45.0)))   # elevation
     for p in res.plot_paths.values():
-        assert png_info(p)[:2] == (800, 480)
+        assert read_rgb(p)[:2] == (800, 480)
     assert len(os.listdir(tmp_path / "views_ZSIN")) == 6
 
 
@@ -291,7 +296,7 @@ def test_a_failing_view_keeps_the_finished_ones(tmp_path):
         tt.run_turntable(small_base(), CENTRE, 4.0, "Y", flaky, tmp_path, step_deg=90)
     header, rows = read_rows(tmp_path / "turntable_Y.csv")
     assert len(rows) == 2
-    assert png_info(tmp_path / "error_vs_angle_Y.png")[:2] == (800, 480)
+    assert read_rgb(tmp_path / "error_vs_angle_Y.png")[:2] == (800, 480)
 
 
 @pytest.mark.parametrize("bad, match", [
