@@ -8,8 +8,9 @@ Measured in ONE process run, configurations interleaved repeat by repeat, median
 1. workers: 1 vs 2 (dynamic schedule, spawn, trilinear DDA), plus the in-process
    ``render_dda`` (numba, all threads) as a reference; ``wall_s`` includes process
    start-up (spawn: a fresh interpreter, numpy, numba and kernel load per worker) and
-   teardown.  The ``_sync`` runs make the workers wait until all are ready (a benchmark
-   hook), so their ``render_s`` is the pure parallel phase.
+   teardown.  The ``_sync`` runs make the workers wait at their first chunk until all
+   are there (``worker_init``: bench/pool_sync.py), so their ``render_s`` is the pure
+   parallel phase.
 2. static vs dynamic with the volume in a corner of a wider frame (shorter lens and
    shift), so that the static split leaves one worker almost idle.
    ``dda_pool_reusedN``: a :class:`RenderPool` of N workers started once and reused
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
 import statistics
@@ -176,8 +178,9 @@ def main(argv=None):
             r = run(f"dda_pool_reused{nw}", rows, fn=pools[nw].render, camera=camera, **base)
             check(f"dda_pool_reused{nw}", r.images["dda"], ref)
         for nw in (1, 2):  # workers wait until all are up: render_s is the pure parallel phase
-            r = run(f"dda_workers{nw}_sync", rows, camera=camera, workers=nw, _test_hook={"sync_start": True},
-                    **base)
+            together = multiprocessing.get_context("spawn").Barrier(nw)
+            r = run(f"dda_workers{nw}_sync", rows, camera=camera, workers=nw,
+                    worker_init="bench.pool_sync:start_together", worker_init_args=(together,), **base)
             check(f"dda_workers{nw}_sync", r.images["dda"], ref)
         for sched in ("static", "dynamic"):
             r = run(f"corner_{sched}", rows, camera=corner, workers=2, schedule=sched, **base)

@@ -68,7 +68,7 @@ def _render_pool(workers):
         return None
     if not hasattr(pool, "RenderPool"):
         return None
-    opts = {k: v for k, v in work.POOL_OPTIONS.items() if k in ("workers", "start_method")}
+    opts = {k: v for k, v in work.POOL_OPTIONS.items() if k in pool.POOL_ARGS}
     opts.setdefault("workers", workers or None)
     return pool.RenderPool(**opts)
 

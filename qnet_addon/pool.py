@@ -35,6 +35,15 @@ them for many renders (process start-up, imports and numba kernel loading then
 happen once), survives cancelled renders and errors that workers report, and
 starts afresh after a worker death.
 
+``worker_init`` (like :class:`multiprocessing.pool.Pool`'s ``initializer``): a
+function, or ``"module:function"``, that every worker calls with
+``worker_init_args`` once, after its imports and before its first render; for
+example to load a plug-in, set up logging, or (in tests) replace a kernel with
+one that is slow, fails or crashes.  With ``spawn`` it must be importable by
+name (a module-level function) and its arguments are passed the way process
+arguments are (shared values and locks from the pool's start method work).  If
+it raises, every render on that pool fails with one sentence that says so.
+
 Everything is cleaned up in ``finally``: workers are stopped, joined and if
 need be terminated (never left running), and the shared memory segments
 (named ``qnet_...``) are unlinked, on success, error, cancel and worker death.
@@ -62,6 +71,8 @@ METHODS = ("dda", "qnet")
 #: Every shared memory segment this module creates is named with this prefix.
 SHM_PREFIX = "qnet_"
 START_METHODS = ("spawn", "fork")
+#: The options of a :class:`RenderPool` itself (the rest are per render).
+POOL_ARGS = ("workers", "start_method", "worker_init", "worker_init_args")
 SCHEDULES = ("dynamic", "static")
 
 # How long stopped workers get to finish their chunk before they are terminated.
@@ -337,7 +348,7 @@ class _Job:
     """The checked arguments of one render."""
 
     def __init__(self, camera, methods, volume, proxy, interpolation, density_multiplier, resolution,
-                 schedule, chunk, cancel, progress, allow_inside, hook):
+                 schedule, chunk, cancel, progress, allow_inside):
         self.methods = _parse_methods(methods)
         self.camera = _as_camera(camera, resolution)
         self.width, self.height = self.camera.image_size()
@@ -373,7 +384,35 @@ class _Job:
             self.proxy_bytes = proxy.to_bytes()
         self.is_cancelled = _cancel_test(cancel)
         self.progress = progress
-        self.hook = dict(hook or {})
+
+
+def _check_worker_init(worker_init, worker_init_args, start_method):
+    """``(worker_init, args)`` for the workers, or None; one sentence for what cannot work."""
+    if worker_init is None:
+        return None
+    if isinstance(worker_init, str):
+        mod, sep, attr = worker_init.partition(":")
+        if not (sep and mod and attr):
+            raise QNetError(f"worker_init is {worker_init!r}; give a function or 'module:function'.")
+    elif not callable(worker_init):
+        raise QNetError(f"worker_init is a {type(worker_init).__name__}; give a function or 'module:function'.")
+    elif start_method == "spawn":
+        import pickle
+
+        try:
+            pickle.dumps(worker_init)
+        except Exception:  # noqa: BLE001 - pickling raises several types
+            raise QNetError(f"worker_init {_init_name(worker_init)} cannot be sent to spawned workers; "
+                            "use a module-level function or 'module:function'.") from None
+    if not isinstance(worker_init_args, (tuple, list)):
+        raise QNetError(f"worker_init_args is a {type(worker_init_args).__name__}; give a tuple of arguments.")
+    return worker_init, tuple(worker_init_args)
+
+
+def _init_name(worker_init):
+    if isinstance(worker_init, str):
+        return repr(worker_init)
+    return f"{getattr(worker_init, '__module__', '?')}.{getattr(worker_init, '__qualname__', worker_init)}"
 
 
 def _check_workers(workers, start_method):
@@ -401,16 +440,17 @@ class RenderPool:
             b = rp.render(camera2, "both", volume=vol, proxy=prx)
 
     :meth:`render` takes the arguments of the module-level :func:`render` (except
-    ``workers``/``start_method``, fixed per pool) and starts the workers the first
-    time.  A cancelled render, or an error a worker reports, leaves the pool ready
+    ``workers``, ``start_method`` and ``worker_init``/``worker_init_args``, fixed per
+    pool) and starts the workers the first time.  A cancelled render, or an error a worker reports, leaves the pool ready
     for the next render; a dead worker, or workers that do not stop within a few
     seconds, close the pool and the next render starts fresh workers.
     :meth:`close` (or leaving the ``with`` block) stops and joins every worker.
     One render at a time (not thread-safe); use it from one thread.
     """
 
-    def __init__(self, workers=None, start_method=None):
+    def __init__(self, workers=None, start_method=None, worker_init=None, worker_init_args=()):
         self.workers, self.start_method, self._ctx = _check_workers(workers, start_method)
+        self._init = _check_worker_init(worker_init, worker_init_args, self.start_method)
         self._procs = []
         self._conns = []
         self._shared = None
@@ -436,13 +476,12 @@ class RenderPool:
         counter = ctx.Value("q", 0)
         stop = ctx.RawValue("b", 0)
         done = ctx.RawArray("q", self.workers)
-        go = ctx.RawValue("b", 0)
         target = _worker_target() if self.start_method == "spawn" else _worker_main
         try:
             with _start_guard(self.start_method):
                 for i in range(self.workers):
                     mine, theirs = ctx.Pipe(duplex=True)
-                    p = ctx.Process(target=target, args=(theirs, counter, stop, done, i, go, os.getpid()),
+                    p = ctx.Process(target=target, args=(theirs, counter, stop, done, i, os.getpid(), self._init),
                                     name=f"qnet-render-{i}", daemon=True)
                     self._procs.append(p)
                     self._conns.append(mine)
@@ -453,7 +492,7 @@ class RenderPool:
         except BaseException:
             self.close()
             raise
-        self._shared = (counter, stop, done, go)
+        self._shared = (counter, stop, done)
 
     def close(self):
         """Stop and join every worker (terminating any that do not exit promptly)."""
@@ -484,11 +523,11 @@ class RenderPool:
     # ---------------------------------------------------------------- render
     def render(self, camera, methods, volume=None, proxy=None, interpolation="trilinear",
                density_multiplier=1.0, resolution=None, schedule="dynamic", chunk=4096, cancel=None,
-               progress=None, allow_inside=False, _test_hook=None) -> RenderResult:
+               progress=None, allow_inside=False) -> RenderResult:
         """One render on this pool's workers; see the module-level :func:`render`."""
         t_call = time.perf_counter()
         job = _Job(camera, methods, volume, proxy, interpolation, density_multiplier, resolution, schedule,
-                   chunk, cancel, progress, allow_inside, _test_hook)
+                   chunk, cancel, progress, allow_inside)
         if job.is_cancelled():
             raise _cancelled()
         self.start()
@@ -500,13 +539,12 @@ class RenderPool:
 
         import numpy as np
 
-        counter, stop, done, go = self._shared
+        counter, stop, done = self._shared
         nw = min(self.workers, job.n_chunks)
         procs, conns = self._procs[:nw], self._conns[:nw]
         with counter.get_lock():
             counter.value = 0
         stop.value = 0
-        go.value = 0
         for i in range(self.workers):
             done[i] = 0
         self._job_id += 1
@@ -525,8 +563,6 @@ class RenderPool:
             kind = msg[0]
             if kind == "ready":
                 ready_at[i] = time.perf_counter()
-                if len(ready_at) == nw:
-                    go.value = 1
             elif kind == "done":  # the worker's share is written (or it stopped early)
                 results[i] = msg[2]
                 replied.add(i)
@@ -560,7 +596,7 @@ class RenderPool:
                 "job": job_id, "camera": job.camera.to_dict(), "n_pix": n_pix, "methods": methods,
                 "interpolation": job.interpolation, "density_multiplier": job.density_multiplier,
                 "schedule": job.schedule, "chunk": job.chunk, "workers": nw, "img": img_shm.name,
-                "proxy": job.proxy_bytes, "hook": job.hook,
+                "proxy": job.proxy_bytes,
             }
             if "dda" in methods:
                 dens = np.asarray(job.volume.density)
@@ -654,7 +690,7 @@ class RenderPool:
 
 def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", density_multiplier=1.0,
            resolution=None, workers=None, schedule="dynamic", chunk=4096, start_method=None,
-           cancel=None, progress=None, allow_inside=False, _test_hook=None) -> RenderResult:
+           cancel=None, progress=None, allow_inside=False, worker_init=None, worker_init_args=()) -> RenderResult:
     """Optical depth images of ``camera`` by DDA and/or Q-Net in worker processes.
 
     camera : CameraSpec or its dict; ``resolution=(W, H)`` overrides its size.
@@ -669,6 +705,8 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
         :class:`RenderCancelled`.  progress : ``progress(done_pixels, total_pixels)``,
         called by the parent about every 0.1 s and once at the end.
     allow_inside : as :func:`render.render_dda` (the camera may sit inside the volume).
+    worker_init, worker_init_args : run in every worker before it renders (see the module
+        docstring).
 
     The workers live for this call only (see :class:`RenderPool` to keep them).
     The DDA image equals ``render_dda(volume, camera, ...)`` bit for bit; the Q-Net
@@ -680,10 +718,10 @@ def render(camera, methods, volume=None, proxy=None, interpolation="trilinear", 
     t_call = time.perf_counter()
     workers, start_method, _ = _check_workers(workers, start_method)
     job = _Job(camera, methods, volume, proxy, interpolation, density_multiplier, resolution, schedule,
-               chunk, cancel, progress, allow_inside, _test_hook)
+               chunk, cancel, progress, allow_inside)
     if job.is_cancelled():
         raise _cancelled()
-    rp = RenderPool(min(workers, job.n_chunks), start_method)
+    rp = RenderPool(min(workers, job.n_chunks), start_method, worker_init, worker_init_args)
     try:
         rp.start()
         result = rp._run(job, t_call, time.perf_counter())
@@ -708,12 +746,14 @@ def qnet_reference(proxy, camera, density_multiplier=1.0, resolution=None):
 # Worker side
 # --------------------------------------------------------------------------
 
-def _worker_main(conn, counter, stop, done, wid, go, parent):
-    """Process target: run the jobs the parent sends until told to exit (or orphaned).
+def _worker_main(conn, counter, stop, done, wid, parent, init=None):
+    """Process target: run the pool's ``worker_init``, then the jobs the parent sends
+    until told to exit (or orphaned).
 
     Per job it sends ``("ready", job, t)`` once attached, then ``("done", job, stats)``
     or ``("error", job, class, sentence)``; never lets a traceback escape."""
     try:
+        init_failed = _run_worker_init(init)
         while True:
             if not conn.poll(0.25):
                 if os.getppid() != parent:
@@ -723,8 +763,11 @@ def _worker_main(conn, counter, stop, done, wid, go, parent):
             if msg[0] != "job":
                 break
             cfg = msg[1]
+            if init_failed:
+                conn.send(("error", cfg["job"], "QNetError", init_failed))
+                continue
             try:
-                conn.send(("done", cfg["job"], _run_job(cfg, conn, counter, stop, done, wid, go, parent)))
+                conn.send(("done", cfg["job"], _run_job(cfg, conn, counter, stop, done, wid, parent)))
             except QNetError as exc:
                 conn.send(("error", cfg["job"], type(exc).__name__, str(exc)))
             except MemoryError:
@@ -748,18 +791,24 @@ def _worker_main(conn, counter, stop, done, wid, go, parent):
         os._exit(0)
 
 
-def _hook_sleep(hook, wid, stop, key):
-    """Test hook: sleep ``hook[key]`` seconds (in steps, watching the stop flag)."""
-    secs = float(hook.get(key, 0.0))
-    only = hook.get("workers")
-    if secs <= 0 or (only is not None and wid not in only):
-        return
-    end = time.monotonic() + secs
-    while time.monotonic() < end and not stop.value:
-        time.sleep(0.02)
+def _run_worker_init(init):
+    """Call the pool's ``worker_init`` here; None, or the sentence every render will report."""
+    if init is None:
+        return None
+    fn, args = init
+    try:
+        if isinstance(fn, str):
+            mod, _, attr = fn.partition(":")
+            fn = getattr(importlib.import_module(mod), attr)
+        fn(*args)
+    except Exception as exc:  # noqa: BLE001 - reported as one sentence
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        return (f"The render pool's worker_init {_init_name(init[0])} failed in a worker "
+                f"({type(exc).__name__}{': ' + text if text else ''}); fix it or start the pool without it.")
+    return None
 
 
-def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
+def _run_job(cfg, conn, counter, stop, done, wid, parent):
     t0 = time.perf_counter()
     from multiprocessing import shared_memory
 
@@ -767,7 +816,6 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
 
     from .io.camera import CameraSpec
 
-    hook = cfg.get("hook") or {}
     job = cfg["job"]
     methods = cfg["methods"]
     n_pix = cfg["n_pix"]
@@ -800,19 +848,8 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
             from .proxy import load_proxy
 
             prx = load_proxy(io.BytesIO(cfg["proxy"]))
-        if hook.get("error"):
-            raise QNetError(str(hook["error"]))
-        if hook.get("crash"):
-            raise RuntimeError(str(hook["crash"]))
         conn.send(("ready", job, time.perf_counter()))
         startup = time.perf_counter() - t0
-        if hook.get("touch"):  # test hook: announce this worker's pid once it is ready
-            with open(os.path.join(hook["touch"], f"ready-{wid}"), "w") as fh:
-                fh.write(str(os.getpid()))
-        _hook_sleep(hook, wid, stop, "sleep_before")
-        if hook.get("sync_start"):  # benchmark hook: all workers start together
-            while not go.value and not stop.value and os.getppid() == parent:
-                time.sleep(0.001)
 
         if cfg["schedule"] == "static":
             nw = cfg["workers"]
@@ -846,7 +883,6 @@ def _run_job(cfg, conn, counter, stop, done, wid, go, parent):
             pixels += e - s
             done[wid] += e - s
             busy += time.perf_counter() - tc
-            _hook_sleep(hook, wid, stop, "sleep_after_chunk")
         return {"method_s": m_s, "rays_s": rays_s, "busy_s": busy, "startup_s": startup,
                 "cpu_s": time.process_time() - cpu0,
                 "rays_hit": hits, "voxel_steps": steps_total, "chunks": chunks, "pixels": pixels}

@@ -29,7 +29,7 @@ _CACHE_LOCK = threading.Lock()
 
 METHOD_NAMES = {"qnet": "Q-Net", "dda": "DDA"}
 
-#: Extra keyword arguments for ``pool.render`` (a seam for tests, e.g. ``start_method``).
+#: Extra keyword arguments for ``pool.render`` (a seam for tests, e.g. ``start_method``, ``worker_init``).
 POOL_OPTIONS = {}
 
 
@@ -276,7 +276,7 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation="trili
                       density_multiplier=density_multiplier, resolution=resolution, schedule=schedule, chunk=chunk,
                       cancel=cancel, progress=pool_progress)
         if render_pool is not None:          # workers kept across renders (turntable views)
-            opts = {k: v for k, v in POOL_OPTIONS.items() if k not in ("workers", "start_method")}
+            opts = {k: v for k, v in POOL_OPTIONS.items() if k not in pool.POOL_ARGS}
             r = render_pool.render(camera, list(methods), **common, **opts)
         else:
             r = pool.render(camera, list(methods), workers=workers or None, **common, **POOL_OPTIONS)

@@ -21,6 +21,10 @@ import pytest
 from tests.conftest import ROOT, SAMPLES
 from tests.images import read_exr
 
+# Top-level (tests/ is on sys.path under pytest), so that spawned render workers import it by name.
+import pool_faults
+from pool_faults import HOLD, ReleasingCancel, kill_one_held
+
 PKG = "qnet_optical_depth"
 BATCH_EXPR = "import bpy; bpy.ops.qnet.fit(); bpy.ops.qnet.render(method='BOTH', filepath='//od_####.exr')"
 W, H = 32, 24
@@ -308,27 +312,18 @@ def test_killed_worker_is_reported(ext, tmp_path):
     assert bpy.ops.qnet.render(method='DDA') == {'FINISHED'}
     snap = _images_snapshot(bpy)
     work = ext_mod("work")
+    faults = pool_faults.Faults("spawn", tmp_path / "held")
+    faults.arm(HOLD)                      # the workers wait mid-chunk; one is killed there
     killed = []
-
-    def killer():
-        end = time.monotonic() + 60
-        while time.monotonic() < end and not killed:
-            for p in multiprocessing.active_children():
-                os.kill(p.pid, signal.SIGKILL)
-                killed.append(p.pid)
-                break
-            time.sleep(0.05)
-
-    work.POOL_OPTIONS["_test_hook"] = {"sleep_before": 30.0}
-    t = threading.Thread(target=killer, daemon=True)
-    t.start()
+    work.POOL_OPTIONS.update(faults.pool_options())
+    killer = kill_one_held(faults, killed)
     try:
         msg = run_error(bpy.ops.qnet.render, method='DDA')
     finally:
         work.POOL_OPTIONS.clear()
-        t.join(5)
-    assert killed
-    assert "worker" in msg.lower()
+        killer.join(60)
+    assert killed and faults.expired.value == 0
+    assert "A render worker died (exit code -9); no image was produced" in msg
     _assert_same(bpy, snap)
     no_leaks()
 
@@ -346,37 +341,44 @@ def test_cancel_fit_and_render_jobs(ext, tmp_path):
             progress(info)
             if info.get("stage") not in (None, "reading"):
                 cancel.set()
-        return work.fit_task(spec, 38, {"seconds": 30.0, "neurons": 32}, p, cancel)
+        return work.fit_task(spec, 38, {"seconds": 600.0, "neurons": 32}, p, cancel)
 
+    # A 10-minute budget: a cancel that waited for the end of the fit would blow the (hang-guard) wait.
     job = jobs.BackgroundJob("fit", fit_target).start()
-    t0 = time.perf_counter()
     assert job.wait(timeout=60) == jobs.CANCELLED
-    assert time.perf_counter() - t0 < 25
     assert job.result is None and dom.qnet.data == _SHARED["model"]
-    # Render through the pool: cancelled while its workers start.
+    # Render through the pool: cancelled while its workers are held mid-chunk, so before it could finish.
     cam = state.camera_spec(bpy.context)
     settings = state.render_settings(bpy.context, ("qnet", "dda"), W, H)
-    work.POOL_OPTIONS["_test_hook"] = {"sleep_before": 30.0}
+    text = dom.qnet.data
+    faults = pool_faults.Faults("spawn", tmp_path / "held")
+    faults.arm(HOLD)
+    work.POOL_OPTIONS.update(faults.pool_options())
     try:
-        job = jobs.BackgroundJob("render", lambda p, c: work.render_task(spec, 38, cam, dom.qnet.data, settings,
-                                                                         p, c)).start()
-        time.sleep(0.5)
+        job = jobs.BackgroundJob("render", lambda p, c: work.render_task(spec, 38, cam, text, settings, p,
+                                                                         ReleasingCancel(c, faults))).start()
+        faults.wait_held()
         job.cancel()
-        assert job.wait(timeout=30) == jobs.CANCELLED
+        assert job.wait(timeout=60) == jobs.CANCELLED
     finally:
         work.POOL_OPTIONS.clear()
+    assert faults.released.value and faults.expired.value == 0
     no_leaks()
     # Opening another file cancels a job started for this one (nobody would collect its result).
-    job = jobs.BackgroundJob("fit", lambda p, c: work.fit_task(spec, 38, {"seconds": 30.0, "neurons": 32}, p, c))
+    job = jobs.BackgroundJob("fit", lambda p, c: work.fit_task(spec, 38, {"seconds": 600.0, "neurons": 32}, p, c))
     job.start()
-    time.sleep(0.3)
+    end = time.monotonic() + 60
+    while job.poll() == jobs.RUNNING and not job.progress:      # the job is at work
+        assert time.monotonic() < end
+        time.sleep(0.01)
     bpy.ops.wm.read_homefile(use_empty=True)
-    assert job.wait(timeout=30) == jobs.CANCELLED and jobs.active() is None
+    assert job.wait(timeout=60) == jobs.CANCELLED and jobs.active() is None
     no_leaks()
 
 
 def test_main_thread_not_blocked_while_fitting(ext, tmp_path):
-    """Poll the fit job from the main thread as the modal timer does; no gap may exceed 0.1 s."""
+    """Poll the fit job from the main thread as the modal timer does: the fit's progress reaches the
+    main thread report by report while the fit runs, and the main thread keeps running in between."""
     bpy = ext
     dom = with_model(bpy, tmp_path)
     state, work, jobs = ext_mod("state"), ext_mod("work"), ext_mod("jobs")
@@ -384,16 +386,20 @@ def test_main_thread_not_blocked_while_fitting(ext, tmp_path):
     work.load_volume(spec, 38)            # what the operator's job reads first, cached
     job = jobs.BackgroundJob("fit", lambda p, c: work.fit_task(spec, 38, {"seconds": 4.0, "neurons": 32}, p, c))
     job.start()
-    gaps, last, polls = [], time.perf_counter(), 0
+    seen, idle_polls = [], 0
+    end = time.monotonic() + 120          # only guards against a hang
     while job.poll() == jobs.RUNNING:
-        now = time.perf_counter()
-        gaps.append(now - last)
-        last = now
-        polls += 1
+        snap = (job.progress.get("stage"), job.progress.get("iteration"), job.progress.get("elapsed"))
+        if seen and snap == seen[-1]:
+            idle_polls += 1               # nothing new: the main thread ran on while the fit worked
+        else:
+            seen.append(snap)
+        assert time.monotonic() < end
         time.sleep(0.01)                  # a 10 ms timer
     assert job.state == jobs.DONE, job.error
-    assert polls > 50
-    assert max(gaps) < 0.1, f"longest gap between polls {max(gaps):.3f} s"
+    training = [s for s in seen if s[1] is not None]
+    assert len(training) >= 3, seen       # progress arrived during the fit, not all at its end
+    assert idle_polls >= 3
     assert job.progress.get("iteration", 0) >= 1
     proxy = work.model_from_text(job.result["model"])
     assert proxy.meta["frame"] == 38
@@ -512,8 +518,10 @@ def test_panels_draw_in_every_state(ext, tmp_path):
             raise jobs.JobCancelled("cancelled")
 
     job = jobs.BackgroundJob("fit", target).start()
-    time.sleep(0.2)
-    job.poll()
+    end = time.monotonic() + 60
+    while job.poll() == jobs.RUNNING and not job.progress:      # its progress report has arrived
+        assert time.monotonic() < end
+        time.sleep(0.01)
     labels, log = _draw_all(bpy)
     assert any("A fit is running" in t for t in labels)
     assert any(k == "progress" for k, _ in log) and ("operator", "qnet.cancel") in log

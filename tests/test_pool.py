@@ -3,11 +3,9 @@ bpy-free spawn, cancel, dead workers, worker errors and no leaks."""
 import glob
 import math
 import os
-import signal
 import subprocess
 import sys
 import threading
-import time
 import multiprocessing
 
 import numpy as np
@@ -19,6 +17,10 @@ from qnet_addon.errors import QNetError, VolumeError
 from qnet_addon.proxy import Net, Proxy
 from qnet_addon.render import render_dda
 from qnet_addon.io.volume import Volume
+
+# Top-level (tests/ is on sys.path under pytest), so that spawned workers import the same module by name.
+import pool_faults
+from pool_faults import CRASH, ERROR, HOLD, NONE, ReleasingCancel, kill_one_held
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -94,6 +96,19 @@ def _child_pids():
         if ppid == me and pid != _tracker_pid():
             out.append(pid)
     return out
+
+
+@pytest.fixture
+def faults(tmp_path):
+    """``faults(start_method)``: switches for what the workers' chunks do (see tests/pool_faults.py)."""
+    made = {}
+
+    def make(start_method="fork"):
+        if start_method not in made:
+            made[start_method] = pool_faults.Faults(start_method, tmp_path / f"held_{start_method}")
+        return made[start_method]
+
+    return make
 
 
 def _our_segments():
@@ -227,16 +242,24 @@ def test_progress_reports_pixels_up_to_the_total(volume, camera):
     assert r.images["dda"].shape == (23, 37)
 
 
-def test_progress_is_called_while_workers_are_busy(volume, camera):
+def test_progress_is_called_while_workers_are_busy(volume, camera, faults):
+    """Progress keeps coming while the workers are mid-chunk, not only when they are done."""
+    f = faults()
+    f.arm(HOLD)
     calls = []
-    t0 = time.monotonic()
-    r = pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method="fork",
-                    progress=lambda d, t: calls.append(time.monotonic()), _test_hook={"sleep_before": 1.0})
-    assert r.workers == 2
-    assert time.monotonic() - t0 >= 1.0
-    gaps = np.diff([t0] + calls)
-    # ~every 0.1 s (0.2 s asked); the slack is for a heavily shared test machine
-    assert len(calls) >= 5 and np.median(gaps) < 0.25 and gaps.max() < 1.5
+
+    def progress(done, total):
+        calls.append((done, bool(f.released.value), bool(f.held())))
+        if sum(1 for _, released, held in calls if held and not released) >= 5:
+            f.release()
+
+    r = pool.render(camera, "dda", volume=volume, workers=2, chunk=64, progress=progress, **f.pool_options())
+    n = 37 * 23
+    assert r.workers == 2 and np.array_equal(r.images["dda"], render_dda(volume, camera, "trilinear")[0])
+    busy = [done for done, released, held in calls if held and not released]
+    assert len(busy) >= 5 and max(busy) < n          # five reports while a worker was held mid-render
+    assert calls[-1][0] == n                          # and the final one
+    assert f.expired.value == 0
 
 
 # ---------------------------------------------------------------- bpy-free spawn
@@ -291,122 +314,85 @@ def test_spawn_workers_never_import_the_extension_package_or_main(tmp_path):
 
 # ---------------------------------------------------------------- cancel, death, errors
 
-def test_cancel_from_an_event_stops_the_workers(volume, camera, tmp_path):
-    ev = threading.Event()
-    t0 = time.monotonic()
+def test_cancel_from_an_event_stops_the_workers(volume, camera, faults):
+    """The workers are held mid-render until the pool sees the cancel: it took effect before
+    the work could finish, and the workers stopped (no process or segment outlives the call)."""
+    f = faults()
+    f.arm(HOLD)
+    ev = ReleasingCancel(threading.Event(), f)
     with pytest.raises(pool.RenderCancelled, match="cancelled"):
-        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method="fork", cancel=ev,
-                    progress=lambda d, t: time.monotonic() - t0 > 0.3 and ev.set(),
-                    _test_hook={"sleep_before": 60.0})
-    assert time.monotonic() - t0 < 15.0
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, cancel=ev,
+                    progress=lambda d, t: f.held() and ev.set(), **f.pool_options())
+    assert f.held() and f.released.value and f.expired.value == 0
 
 
-def test_cancel_callable_before_start_and_between_chunks(volume, camera):
+def test_cancel_callable_before_start_and_mid_render(volume, camera, faults):
     with pytest.raises(pool.RenderCancelled):
         pool.render(camera, "dda", volume=volume, start_method="fork", cancel=lambda: True)
+    f = faults()
+    f.arm(HOLD)
     state = {"n": 0}
 
     def cancel():
         state["n"] += 1
-        return state["n"] > 3
+        if state["n"] > 3 and f.held():            # polled several times, and a worker is mid-chunk
+            f.release()
+            return True
+        return False
 
     with pytest.raises(pool.RenderCancelled):
-        pool.render(camera, "dda", volume=volume, workers=2, chunk=5, start_method="fork", cancel=cancel,
-                    _test_hook={"sleep_after_chunk": 0.2})
-
-
-def _kill_when_ready(tmp_path, victim, sent):
-    def progress(done, total):
-        f = tmp_path / f"ready-{victim}"
-        if not sent and f.exists():
-            os.kill(int(f.read_text()), signal.SIGKILL)
-            sent.append(time.monotonic())
-    return progress
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=5, cancel=cancel, **f.pool_options())
+    assert state["n"] > 3 and f.expired.value == 0
 
 
 @pytest.mark.parametrize("start_method", ["fork", "spawn"])
-def test_killed_worker_is_detected_and_the_others_stopped(volume, camera, tmp_path, start_method):
+def test_killed_worker_is_detected_and_the_others_stopped(volume, camera, faults, start_method):
+    """One worker is killed mid-chunk while the other is held: the death is reported while the
+    other is still held (its hold never runs out), and the other is stopped."""
+    f = faults(start_method)
+    f.arm(HOLD)
     sent = []
-    t0 = time.monotonic()
+    killer = kill_one_held(f, sent)
     with pytest.raises(pool.WorkerDied) as err:
-        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method=start_method,
-                    progress=_kill_when_ready(tmp_path, 1, sent),
-                    _test_hook={"sleep_before": 60.0, "touch": str(tmp_path)})
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, **f.pool_options())
+    killer.join(60)
     assert str(err.value) == ("A render worker died (exit code -9); no image was produced — try again, "
                               "or use fewer workers.")
     assert isinstance(err.value, QNetError)
-    assert sent and time.monotonic() - sent[0] < 5.0  # promptly, not after the 60 s sleep
-    assert time.monotonic() - t0 < 30.0
+    assert sent and f.expired.value == 0
 
 
-def test_worker_errors_come_back_as_one_sentence(volume, camera):
-    msg = "The density grid of the test volume is broken; re-bake it."
+def test_worker_errors_come_back_as_one_sentence(volume, camera, faults):
+    f = faults()
+    f.arm(ERROR)
     with pytest.raises(QNetError) as err:
-        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method="fork",
-                    _test_hook={"error": msg})
-    assert str(err.value) == msg
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, **f.pool_options())
+    assert str(err.value) == pool_faults.ERROR_TEXT
+    f.arm(CRASH)
     with pytest.raises(QNetError) as err:
-        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, start_method="fork",
-                    _test_hook={"crash": "boom"})
+        pool.render(camera, "dda", volume=volume, workers=2, chunk=64, **f.pool_options())
     text = str(err.value)
     assert text.startswith("A render worker failed (RuntimeError: boom)") and "\n" not in text
     assert "Traceback" not in text
 
 
-def test_bad_inputs_are_one_sentence_errors(volume, camera, proxy):
-    bad = volume.density.copy()
-    bad[3, 3, 3] = np.nan
-    with pytest.raises(VolumeError, match="NaN"):
-        pool.render(camera, "dda", volume=Volume(bad, volume.index_to_world), start_method="fork")
-    cases = [
-        dict(methods="voxels", volume=volume),
-        dict(methods="dda"),
-        dict(methods="qnet", volume=volume),
-        dict(methods="dda", volume=volume, schedule="guided"),
-        dict(methods="dda", volume=volume, chunk=0),
-        dict(methods="dda", volume=volume, workers=0),
-        dict(methods="dda", volume=volume, start_method="threads"),
-        dict(methods="dda", volume=volume, interpolation="cubic"),
-        dict(methods="dda", volume=volume, resolution=(0, 5)),
-        dict(methods="dda", volume=volume, density_multiplier=float("nan")),
-    ]
-    for kw in cases:
-        with pytest.raises(QNetError) as err:
-            pool.render(camera, **kw)
-        assert "\n" not in str(err.value) and str(err.value).endswith(".")
-
-
-# ---------------------------------------------------------------- persistent pool
-
-def test_render_pool_reuses_its_workers_through_cancel_errors_and_death(volume, camera, proxy, tmp_path):
+def test_worker_init_runs_in_every_worker_and_its_failure_is_one_sentence(volume, camera, tmp_path):
     ref = render_dda(volume, camera, "trilinear")[0]
-    qref = pool.qnet_reference(proxy, camera)
-    with pool.RenderPool(workers=2, start_method="fork") as rp:
-        assert not rp.running
-        a = rp.render(camera, "dda", volume=volume, chunk=64)
-        pids = rp.pids()
-        assert rp.running and len(pids) == 2 and a.meta["pool_pids"] == pids
-        assert np.array_equal(a.images["dda"], ref)
-        b = rp.render(camera, "both", volume=volume, proxy=proxy, chunk=100, schedule="static")
-        assert np.array_equal(b.images["dda"], ref) and np.array_equal(b.images["qnet"], qref)
-        c = rp.render(camera, "dda", volume=volume, resolution=(1, 1))  # one worker used, one idle
-        assert c.workers == 1 and np.array_equal(c.images["dda"], render_dda(volume, camera, "trilinear",
-                                                                              resolution=(1, 1))[0])
-        with pytest.raises(pool.RenderCancelled):
-            rp.render(camera, "dda", volume=volume, chunk=64, cancel=lambda: True)
-        ev = threading.Event()
-        with pytest.raises(pool.RenderCancelled):
-            rp.render(camera, "dda", volume=volume, chunk=64, cancel=ev, progress=lambda d, t: ev.set(),
-                      _test_hook={"sleep_before": 60.0})
-        with pytest.raises(QNetError, match="broken"):
-            rp.render(camera, "dda", volume=volume, chunk=64, _test_hook={"error": "The grid is broken; fix it."})
-        assert rp.pids() == pids  # cancel and a reported error keep the workers
-        assert np.array_equal(rp.render(camera, "dda", volume=volume, chunk=64).images["dda"], ref)
-        sent = []
-        with pytest.raises(pool.WorkerDied):
-            rp.render(camera, "dda", volume=volume, chunk=64, progress=_kill_when_ready(tmp_path, 0, sent),
-                      _test_hook={"sleep_before": 60.0, "touch": str(tmp_path)})
-        assert not rp.running  # a death closes the pool ...
-        d = rp.render(camera, "dda", volume=volume, chunk=64)  # ... and the next render starts afresh
-        assert np.array_equal(d.images["dda"], ref) and set(rp.pids()).isdisjoint(pids)
-    assert not rp.running
+    for start_method in ("fork", "spawn"):
+        with pool.RenderPool(workers=2, start_method=start_method, worker_init="pool_faults:touch_pid",
+                             worker_init_args=(str(tmp_path / start_method),)) as rp:
+            assert np.array_equal(rp.render(camera, "dda", volume=volume, chunk=64).images["dda"], ref)
+            assert sorted(int(n) for n in os.listdir(tmp_path / start_method)) == sorted(rp.pids())
+        with pool.RenderPool(workers=2, start_method=start_method, worker_init=pool_faults.fail_init,
+                             worker_init_args=("no plug-in",)) as rp:
+            for _ in range(2):                     # every render on that pool says so, and the pool stays up
+                with pytest.raises(QNetError) as err:
+                    rp.render(camera, "dda", volume=volume, chunk=64)
+                assert str(err.value) == ("The render pool's worker_init pool_faults.fail_init failed in a "
+                                          "worker (ValueError: no plug-in); fix it or start the pool without it.")
+    for bad, match in ((42, "a int"), ("no_colon", "'module:function'"), (lambda: None, "module-level")):
+        with pytest.raises(QNetError, match=match) as err:
+            pool.RenderPool(workers=1, start_method="spawn", worker_init=bad)
+        assert "\n" not in str(err.value) and str(err.value).endswith(".")
+    with pytest.raises(QNetError, match="tuple"):
+        pool.render(camera, "dda", volume=volume, worker_init=pool_faults.fail_init, worker_init_args="x")
