@@ -440,8 +440,9 @@ class RenderPool:
             b = rp.render(camera2, "both", volume=vol, proxy=prx)
 
     :meth:`render` takes the arguments of the module-level :func:`render` (except
-    ``workers``, ``start_method`` and ``worker_init``/``worker_init_args``, fixed per
-    pool) and starts the workers the first time.  A cancelled render, or an error a worker reports, leaves the pool ready
+    :data:`POOL_ARGS`: ``workers``, ``start_method``, ``worker_init`` and
+    ``worker_init_args``, fixed per pool) and starts the workers the first time.
+    A cancelled render, or an error a worker reports, leaves the pool ready
     for the next render; a dead worker, or workers that do not stop within a few
     seconds, close the pool and the next render starts fresh workers.
     :meth:`close` (or leaving the ``with`` block) stops and joins every worker.
