@@ -396,3 +396,69 @@ def test_worker_init_runs_in_every_worker_and_its_failure_is_one_sentence(volume
         assert "\n" not in str(err.value) and str(err.value).endswith(".")
     with pytest.raises(QNetError, match="tuple"):
         pool.render(camera, "dda", volume=volume, worker_init=pool_faults.fail_init, worker_init_args="x")
+
+
+def test_bad_inputs_are_one_sentence_errors(volume, camera, proxy):
+    bad = volume.density.copy()
+    bad[3, 3, 3] = np.nan
+    with pytest.raises(VolumeError, match="NaN"):
+        pool.render(camera, "dda", volume=Volume(bad, volume.index_to_world), start_method="fork")
+    cases = [
+        dict(methods="voxels", volume=volume),
+        dict(methods="dda"),
+        dict(methods="qnet", volume=volume),
+        dict(methods="dda", volume=volume, schedule="guided"),
+        dict(methods="dda", volume=volume, chunk=0),
+        dict(methods="dda", volume=volume, workers=0),
+        dict(methods="dda", volume=volume, start_method="threads"),
+        dict(methods="dda", volume=volume, interpolation="cubic"),
+        dict(methods="dda", volume=volume, resolution=(0, 5)),
+        dict(methods="dda", volume=volume, density_multiplier=float("nan")),
+    ]
+    for kw in cases:
+        with pytest.raises(QNetError) as err:
+            pool.render(camera, **kw)
+        assert "\n" not in str(err.value) and str(err.value).endswith(".")
+
+
+# ---------------------------------------------------------------- persistent pool
+
+def test_render_pool_reuses_its_workers_through_cancel_errors_and_death(volume, camera, proxy, faults):
+    ref = render_dda(volume, camera, "trilinear")[0]
+    qref = pool.qnet_reference(proxy, camera)
+    f = faults()
+    with pool.RenderPool(workers=2, **f.pool_options()) as rp:
+        assert not rp.running
+        a = rp.render(camera, "dda", volume=volume, chunk=64)
+        pids = rp.pids()
+        assert rp.running and len(pids) == 2 and a.meta["pool_pids"] == pids
+        assert np.array_equal(a.images["dda"], ref)
+        b = rp.render(camera, "both", volume=volume, proxy=proxy, chunk=100, schedule="static")
+        assert np.array_equal(b.images["dda"], ref) and np.array_equal(b.images["qnet"], qref)
+        c = rp.render(camera, "dda", volume=volume, resolution=(1, 1))  # one worker used, one idle
+        assert c.workers == 1 and np.array_equal(c.images["dda"], render_dda(volume, camera, "trilinear",
+                                                                              resolution=(1, 1))[0])
+        with pytest.raises(pool.RenderCancelled):
+            rp.render(camera, "dda", volume=volume, chunk=64, cancel=lambda: True)
+        f.arm(HOLD)                   # cancelled while the workers are held mid-chunk
+        ev = ReleasingCancel(threading.Event(), f)
+        with pytest.raises(pool.RenderCancelled):
+            rp.render(camera, "dda", volume=volume, chunk=64, cancel=ev, progress=lambda d, t: f.held() and ev.set())
+        f.arm(ERROR)
+        with pytest.raises(QNetError, match="broken"):
+            rp.render(camera, "dda", volume=volume, chunk=64)
+        assert rp.pids() == pids  # cancel and a reported error keep the workers
+        f.arm(NONE)
+        assert np.array_equal(rp.render(camera, "dda", volume=volume, chunk=64).images["dda"], ref)
+        f.arm(HOLD)
+        sent = []
+        killer = kill_one_held(f, sent)
+        with pytest.raises(pool.WorkerDied):
+            rp.render(camera, "dda", volume=volume, chunk=64)
+        killer.join(60)
+        assert sent and sent[0] in pids and f.expired.value == 0
+        assert not rp.running  # a death closes the pool ...
+        f.arm(NONE)
+        d = rp.render(camera, "dda", volume=volume, chunk=64)  # ... and the next render starts afresh
+        assert np.array_equal(d.images["dda"], ref) and set(rp.pids()).isdisjoint(pids)
+    assert not rp.running
