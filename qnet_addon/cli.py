@@ -21,7 +21,8 @@ import time
 
 import numpy as np
 
-from . import __version__, integrators
+from . import integrators
+from ._version import __version__
 from .errors import QNetError
 
 

@@ -33,7 +33,7 @@ def method_label(method):
 
     return integrators.get(method).label
 
-#: Extra keyword arguments for ``pool.render`` (a seam for tests, e.g. ``start_method``).
+#: Extra keyword arguments for ``pool.render`` (a seam for tests, e.g. ``start_method``, ``worker_init``).
 POOL_OPTIONS = {}
 
 
@@ -179,7 +179,7 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation=None, 
                       density_multiplier=density_multiplier, resolution=resolution, schedule=schedule, chunk=chunk,
                       cancel=cancel, progress=pool_progress, backend=backend)
         if render_pool is not None:          # workers kept across renders (turntable views)
-            opts = {k: v for k, v in POOL_OPTIONS.items() if k not in ("workers", "start_method")}
+            opts = {k: v for k, v in POOL_OPTIONS.items() if k not in pool.POOL_ARGS}
             r = render_pool.render(camera, list(methods), **common, **opts)
         else:
             r = pool.render(camera, list(methods), workers=workers or None, **common, **POOL_OPTIONS)
