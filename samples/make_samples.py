@@ -282,8 +282,9 @@ def _smoke_ladder(cache_abs, base_res):
     return dom, ds, flows
 
 
-#: The resolution ladder; KEEP overrides ``--keep`` (the 256 rung is most of the repository's size).
-KEEP = {"smoke64": 2, "smoke128": 2, "smoke256": 2}
+#: The resolution ladder; KEEP overrides ``--keep``: the 256 rung keeps two frames, the lower rungs
+#: only the last (they serve the crossover study at one frame), so the ladder stays within 40 MB.
+KEEP = {"smoke64": 1, "smoke128": 1, "smoke256": 2}
 
 
 @scene

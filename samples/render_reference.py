@@ -50,12 +50,12 @@ SCENE_DEFAULTS = {
     # camera's own 640x360 with 16 samples and step rate 0.25 (more samples or a finer step
     # changed the 64 rung by < 1e-4).  A render at 25 % of the camera differed from the exact
     # trilinear integral by ~10x more (p99 5.7e-3 against 6.6e-4 at full size, the cause not found),
-    # so the references are at full size.  The 256 rung's density grid is ~45 MB as float32, so its
-    # blender_density npz is not kept (its cache is the truth there).
-    "smoke64": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25},
-    "smoke128": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25},
-    "smoke256": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25,
-                 "density_npz": False},
+    # so the references are at full size.
+    # Their density grids are stored as half floats (lossless: the cache holds halves) to keep the
+    # ladder within its 40 MB.
+    "smoke64": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25, "half": True},
+    "smoke128": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25, "half": True},
+    "smoke256": {"frames": [40], "samples": 16, "max_steps": 2048, "step_rate": 0.25, "half": True},
 }
 DEFAULT_STEP_RATE = 0.1
 
@@ -72,6 +72,12 @@ def npy_bytes(values, shape, descr="<f4"):
     out.write(b"\x93NUMPY\x01\x00")
     out.write(struct.pack("<H", len(header)))
     out.write(header.encode("latin1"))
+    if descr == "<f2":          # half floats: exactly what the cache stores, half the bytes
+        step = 1 << 20
+        for i in range(0, len(values), step):
+            chunk = values[i:i + step]
+            out.write(struct.pack("<%de" % len(chunk), *chunk))
+        return out.getvalue()
     a = array.array("f", values)
     if sys.byteorder != "little":
         a.byteswap()
@@ -222,7 +228,7 @@ def settings_record(sc, extra):
     return rec
 
 
-def density_npz(path, ob, ds):
+def density_npz(path, ob, ds, half=False):
     g = ds.density_grid
     vals = array.array("f", bytes(4 * len(g)))
     g.foreach_get(vals)
@@ -245,7 +251,7 @@ def density_npz(path, ob, ds):
     ev_me = ob.data
     mw = ob.matrix_world
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as z:
-        z.writestr("density.npy", npy_bytes(out, (nx, ny, nz)))
+        z.writestr("density.npy", npy_bytes(out, (nx, ny, nz), "<f2" if half else "<f4"))
         z.writestr("texspace_location.npy", npy_bytes(list(ev_me.texspace_location), (3,)))
         z.writestr("texspace_size.npy", npy_bytes(list(ev_me.texspace_size), (3,)))
         z.writestr("matrix_world.npy",
@@ -256,7 +262,7 @@ def density_npz(path, ob, ds):
 # --------------------------------------------------------------------------- modes
 
 
-def render_scene(name, frames, samples, step_rate, tag, res, max_steps, keep_density=True):
+def render_scene(name, frames, samples, step_rate, tag, res, max_steps, half=False):
     d = os.path.join(HERE, name)
     info = json.load(open(os.path.join(d, "scene.json")))
     bpy.ops.wm.open_mainfile(filepath=os.path.join(d, name + ".blend"))
@@ -275,9 +281,9 @@ def render_scene(name, frames, samples, step_rate, tag, res, max_steps, keep_den
         ev = dom.evaluated_get(dg)
         ds = ev.modifiers["Fluid"].domain_settings
         # a tagged (trial) render leaves the committed density grids alone
-        npz_dir = tmpdir if (tag or not keep_density) else d
+        npz_dir = tmpdir if tag else d
         dsum, dmax, shape = density_npz(os.path.join(npz_dir, "blender_density_f%04d.npz" % f),
-                                        ev, ds)
+                                        ev, ds, half)
         rows, W, H, secs = render_T(sc, tmpdir, "%s_%04d" % (name, f))
         stem = "cycles_T_f%04d%s" % (f, tag)
         write_npy(os.path.join(d, stem + ".npy"), rows, (H, W))
@@ -370,8 +376,7 @@ def main():
                   else dflt["frames"])
         samples = int(opts["samples"] or dflt["samples"])
         max_steps = int(opts["max-steps"] or dflt["max_steps"])
-        render_scene(name, frames, samples, step_rate, opts["tag"], res, max_steps,
-                     keep_density=dflt.get("density_npz", True))
+        render_scene(name, frames, samples, step_rate, opts["tag"], res, max_steps, dflt.get("half", False))
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ def compare(path):
 
 def test_reference_renders_exist_for_every_sample():
     names = {os.path.basename(os.path.dirname(p)) for p in REFS}
-    assert {"plume", "cloud", "adaptive"} <= names, REFS
+    assert {"plume", "cloud", "adaptive", "smoke64", "smoke128", "smoke256"} <= names, REFS
 
 
 @pytest.mark.parametrize("path", REFS, ids=[os.path.relpath(p, SAMPLES) for p in REFS])

@@ -22,7 +22,7 @@ from qnet_addon.io.vdb import openvdb_module
 
 from conftest import SAMPLES
 
-SAMPLE_NAMES = ["plume", "cloud", "adaptive"]
+SAMPLE_NAMES = ["plume", "cloud", "adaptive", "smoke64", "smoke128", "smoke256"]
 
 
 def scene_json(name):

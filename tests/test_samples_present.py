@@ -18,7 +18,10 @@ import pytest
 
 from conftest import SAMPLES
 
-NAMES = ["plume", "cloud", "adaptive"]
+NAMES = ["plume", "cloud", "adaptive", "smoke64", "smoke128", "smoke256"]
+#: The production-resolution ladder keeps two frames at 256 voxels across, one on the lower rungs,
+#: and its density grids as half floats (what the cache stores), to stay within its 40 MB.
+LADDER = {"smoke64": 1, "smoke128": 1, "smoke256": 2}
 
 
 def load(name, fn):
@@ -44,7 +47,7 @@ def test_cache_layout_and_config_match_the_json(name):
     assert sc["cache_directory"] == "//" + name + "_cache"
     cache = os.path.join(d, name + "_cache")
     kept = sc["frames_kept"]
-    assert len(kept) >= 4
+    assert len(kept) >= LADDER.get(name, 4)
     assert sorted(os.listdir(os.path.join(cache, "data"))) == [
         "fluid_data_%04d.vdb" % f for f in kept]
     assert sorted(os.listdir(os.path.join(cache, "config"))) == [
@@ -85,7 +88,7 @@ def test_blender_density_grid_matches_the_truth_json(path):
     z = np.load(path)
     g = z["density"]
     amp = sc["noise_scale"] if sc["use_noise"] else 1
-    assert g.dtype == np.float32 and g.shape == tuple(r * amp for r in fr["domain_resolution"])
+    assert g.dtype == (np.float16 if name in LADDER else np.float32) and g.shape == tuple(r * amp for r in fr["domain_resolution"])
     assert abs(float(g.sum(dtype=np.float64)) - fr["density_grid_sum"]) <= 1e-5 * fr["density_grid_sum"]
     assert float(g.max()) == pytest.approx(fr["density_grid_max"], rel=1e-6)
     np.testing.assert_allclose(z["matrix_world"], fr["domain_matrix_world"], atol=1e-6)
