@@ -213,8 +213,19 @@ class Proxy:
         ``t_min``/``t_max`` (broadcast to the rays, in units of t like
         ``march``) clip the range further.  ``backend="torch"`` runs the same
         math batched in torch (``device`` e.g. "cuda"; ``dtype`` torch.float32
-        or torch.float64, default float64).
+        or torch.float64, default float64).  ``backend="numba"`` runs the
+        compiled kernel (:mod:`.kernel_numba`, one pass per ray over the bricks
+        it crosses); ``None`` picks it when numba is available, else NumPy.
         """
+        if backend is None:
+            from .kernel_numba import available
+            backend = "numba" if available() else "numpy"
+        if backend == "numba":
+            from .kernel_numba import available, proxy_optical_depth_numba
+            if not available():
+                raise ProxyError("The 'numba' optical-depth backend needs numba, which does not import here; "
+                                 "install numba or use backend='numpy'.")
+            return proxy_optical_depth_numba(self, origins, directions, density_multiplier, t_min=t_min, t_max=t_max)
         if backend == "numpy":
             from .closed_form import proxy_optical_depth
             return proxy_optical_depth(self, origins, directions, density_multiplier, t_min=t_min, t_max=t_max)
@@ -222,7 +233,7 @@ class Proxy:
             from .torch_twin import proxy_optical_depth_torch
             return proxy_optical_depth_torch(self, origins, directions, density_multiplier,
                                              device=device, dtype=dtype, t_min=t_min, t_max=t_max)
-        raise ProxyError(f"Unknown optical-depth backend {backend!r}; use 'numpy' or 'torch'.")
+        raise ProxyError(f"Unknown optical-depth backend {backend!r}; use 'numpy', 'numba' or 'torch'.")
 
     def total_mass(self) -> float:
         """Exact integral of the density over all boxes, in world units (volume x density)."""

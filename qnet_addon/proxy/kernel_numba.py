@@ -1,0 +1,540 @@
+"""Compiled closed-form ray integrals of a proxy (numba): one pass per ray.
+
+The same integral as :func:`.closed_form.proxy_optical_depth` (the NumPy
+reference, which stays the fallback), organised for the hardware:
+
+* **Coarse DDA over the brick lattice.**  The distinct face planes of all
+  nets form a rectilinear lattice; each lattice cell holds one net or none.
+  A ray steps through the lattice cells it crosses (Amanatides-Woo over the
+  planes), so empty bricks and bricks the ray misses cost nothing, and there
+  is no slab test against every brick.  The crossing times are computed as
+  ``(plane - x_o) * (1 / d)`` exactly like the reference's shared-plane slab
+  tests, so each net's sub-domain [t0, t1] is the reference's, bit for bit;
+  faces follow the same rule (bricks own their lower faces, the union's outer
+  upper faces are closed; direction components below 1e-300 are parallel).
+* **Units in registers, in SIMD batches.**  Per net segment the hidden units
+  run in one branch-free loop over contiguous (structure-of-arrays, padded to
+  a multiple of 8) weights that LLVM vectorises; each unit adds
+  ``y_scale w2 L g`` into a per-lane accumulator, reduced once per ray.
+* **The mean sigmoid without libm.**  ``g = log1p(expm1(D) sigmoid(a_lo)) / D``
+  (D = |delta|, a_lo the lower end of the pre-activation; the reference's
+  main formula) with exp, expm1 and log1p written as float64 polynomials
+  (exponent by bit casts), and the two divisions of sigmoid and of ``/ D``
+  merged into one.  A plain numba loop calling libm costs ~40 ns per unit
+  and does not vectorise; this costs ~1.5-3 ns (see bench/bench_kernels.py).
+
+  Error bound of the batch formula, per unit, for 1e-290 <= D <= 700 and
+  a_lo >= -668: exp and expm1 are Taylor series of degree 14 on
+  |r| <= ln2/2 after exact range reduction (truncation < 2e-19 relative),
+  log1p is fdlibm's polynomial (< 2^-58) on [sqrt(1/2), sqrt(2)) after an
+  exact exponent split (its correction term, dropped, is < 5e-16 of the
+  result), so g carries a relative error of about 10 ulp (measured
+  < 1e-14 against mpmath in tests/test_qnet_kernel.py).
+  The other lanes (D < 1e-290 including 0, D > 700, a_lo < -668, or
+  D sigmoid(a_lo) < 1e-280: huge or degenerate weights) are flagged in the batch and recomputed by the
+  reference's own formulas with libm (midpoint series, relu + log1p form).
+
+Float32 transcendentals were measured and rejected: their 6e-8 per unit is
+amplified by cancellation between units of mixed sign and breaks the
+1e-6 bound on adversarial proxies.
+
+The packed arrays are built once per :class:`Proxy` and kept on it
+(``_kernel_pack``), keyed by the identity of its nets and their arrays;
+assigning new arrays or nets re-packs, editing an array in place does not
+(call :func:`clear_pack`).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import ProxyError
+
+try:  # pragma: no cover - exercised when numba is installed
+    import numba as _numba
+    from llvmlite import ir as _ir
+    from numba.extending import intrinsic as _intrinsic
+except Exception:  # ImportError, or a numba that does not match this numpy
+    _numba = None
+
+# The batch formula's constants, passed to the kernels as data: LLVM then keeps them in
+# registers instead of re-materialising each 64-bit constant inside the SIMD loops.
+_CONSTS = np.array([1.0 / math.factorial(n) for n in range(12, 1, -1)] + [
+    1.44269504088896338700e+00,     # 11: 1 / ln 2
+    6755399441055744.0,             # 12: 1.5 * 2^52: x + SHIFT rounds x to an integer in the low bits
+    6.93147180369123816490e-01,     # 13: fdlibm's split of ln 2 (k * hi is exact)
+    1.90821492927058770002e-10,     # 14
+    6.666666666666735130e-01,       # 15-21: fdlibm log, R(s^2) on |s| <= 0.1716, error < 2^-58.45
+    3.999999999940941908e-01,
+    2.857142874366239149e-01,
+    2.222219843214978396e-01,
+    1.818357216161805012e-01,
+    1.531383769920937332e-01,
+    1.479819860511658591e-01,
+    1.0, 0.5, 2.0,                  # 22-24
+    1e-290, 700.0, -708.0, -668.0,  # 25-28: range of the batch formula
+    1e-280,                         # 29: below, expm1(D) sigmoid(a_lo) has lost digits to underflow
+])
+_ICONSTS = np.array([0x4338000000000000,                   # 0: bits of SHIFT
+                     1023,                                 # 1: exponent bias
+                     0x3ff0000000000000 - 0x3fe6a09e667f3bcd,   # 2: moves sqrt(1/2) to 1
+                     0x000fffffffffffff,                   # 3: mantissa
+                     0x3fe6a09e667f3bcd], dtype=np.int64)   # 4: bits of sqrt(1/2)
+PAD = 8                  # units per net are padded to a multiple of this (SIMD batch)
+_RAYS_PER_TASK = 256     # rays per parallel task (one scratch accumulator each)
+
+
+def available() -> bool:
+    """True when the compiled kernel can run (numba imports)."""
+    return _numba is not None
+
+
+# --------------------------------------------------------------------------
+# Packing a proxy into flat arrays
+# --------------------------------------------------------------------------
+class _Pack:
+    """A proxy as the kernel reads it: lattice planes, cell -> net map and SoA weights."""
+
+    def __init__(self, proxy):
+        nets = proxy.nets
+        self.planes = [np.unique(np.concatenate([[n.lo[j] for n in nets], [n.hi[j] for n in nets]]))
+                       for j in range(3)]
+        dims = tuple(len(p) - 1 for p in self.planes)
+        cell_net = np.full(dims, -1, dtype=np.int32)
+        self.overlap = False
+        n = len(nets)
+        self.lo = np.empty((n, 3))
+        self.scale = np.empty((n, 3))
+        self.const = np.empty(n)
+        self.off = np.empty(n, dtype=np.int64)
+        self.hpad = np.empty(n, dtype=np.int64)
+        total = 0
+        for b, net in enumerate(nets):
+            sl = tuple(slice(int(np.searchsorted(self.planes[j], net.lo[j])),
+                             int(np.searchsorted(self.planes[j], net.hi[j]))) for j in range(3))
+            if np.any(cell_net[sl] >= 0):
+                self.overlap = True
+            cell_net[sl] = b
+            self.lo[b] = net.lo
+            self.scale[b] = 2.0 / (net.hi - net.lo)      # the reference's normalisation
+            self.const[b] = net.y_shift + net.y_scale * net.b2
+            self.off[b] = total
+            self.hpad[b] = -(-net.hidden // PAD) * PAD
+            total += int(self.hpad[b])
+        self.cell_net = cell_net
+        self.W = np.zeros((4, total))       # rows: W1x, W1y, W1z, b1 (padding units: all 0)
+        self.w2s = np.zeros(total)          # y_scale * w2 (padding units: 0, never flagged)
+        for b, net in enumerate(nets):
+            s = int(self.off[b])
+            self.W[:3, s:s + net.hidden] = net.W1.T
+            self.W[3, s:s + net.hidden] = net.b1
+            self.w2s[s:s + net.hidden] = net.y_scale * net.w2
+        self.hmax = int(self.hpad.max())
+
+
+def _pack_key(proxy):
+    return tuple((id(n), id(n.W1), id(n.b1), id(n.w2), n.b2, n.y_scale, n.y_shift,
+                  n.lo.tobytes(), n.hi.tobytes()) for n in proxy.nets)
+
+
+def packed(proxy) -> _Pack:
+    """The proxy's packed arrays (cached on the proxy)."""
+    key = _pack_key(proxy)
+    cached = getattr(proxy, "_kernel_pack", None)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    pack = _Pack(proxy)
+    proxy._kernel_pack = (key, pack)
+    return pack
+
+
+def clear_pack(proxy):
+    """Forget the packed arrays (after editing a net's arrays in place)."""
+    proxy._kernel_pack = None
+
+
+# --------------------------------------------------------------------------
+# Public entry point
+# --------------------------------------------------------------------------
+def proxy_optical_depth_numba(proxy, origins, directions, density_multiplier=1.0, t_min=None, t_max=None):
+    """tau per ray, as :func:`.closed_form.proxy_optical_depth` (same arguments and result),
+    computed by the compiled kernel.  Proxies whose nets' boxes overlap (not produced by the
+    fitter) are integrated by the NumPy reference instead."""
+    from .closed_form import proxy_optical_depth
+    pack = packed(proxy)
+    if pack.overlap:
+        return proxy_optical_depth(proxy, origins, directions, density_multiplier, t_min=t_min, t_max=t_max)
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    o, d = np.broadcast_arrays(o, d)
+    if o.shape[-1:] != (3,):
+        raise ProxyError(f"Ray origins and directions must have a last axis of size 3, got shape {o.shape}.")
+    shape = o.shape[:-1]
+    o = np.ascontiguousarray(o.reshape(-1, 3))
+    d = np.ascontiguousarray(d.reshape(-1, 3))
+    n = o.shape[0]
+    tmin = np.zeros(n) if t_min is None else np.ascontiguousarray(
+        np.broadcast_to(np.asarray(t_min, dtype=np.float64), shape).reshape(-1))
+    tmax = np.full(n, np.inf) if t_max is None else np.ascontiguousarray(
+        np.broadcast_to(np.asarray(t_max, dtype=np.float64), shape).reshape(-1))
+    tau = np.empty(n)
+    if n:
+        _trace(o, d, tmin, tmax, np.ascontiguousarray(proxy.world_to_index[:3]),
+               pack.planes[0], pack.planes[1], pack.planes[2], pack.cell_net,
+               pack.lo, pack.scale, pack.const, pack.off, pack.hpad, pack.W, pack.w2s, pack.hmax, tau,
+               _CONSTS, _ICONSTS)
+    if density_multiplier != 1.0:
+        tau *= float(density_multiplier)
+    return tau.reshape(shape)
+
+
+def mean_sigmoid_batch(a0, delta):
+    """The kernel's batch formula for the mean sigmoid over [a0, a0 + delta], elementwise
+    (flagged lanes recomputed by the reference formulas, as in the kernel).  For tests."""
+    a0 = np.ascontiguousarray(a0, dtype=np.float64).reshape(-1)
+    delta = np.ascontiguousarray(delta, dtype=np.float64).reshape(-1)
+    out = np.empty(a0.size)
+    _mean_sigmoid_array(a0, delta, out, _CONSTS, _ICONSTS)
+    return out
+
+
+# --------------------------------------------------------------------------
+# numba kernels
+# --------------------------------------------------------------------------
+if _numba is not None:
+    _njit = _numba.njit
+    _prange = _numba.prange
+    _FLAGS = {"contract"}      # FMA contraction only: no reassociation of the careful arithmetic
+
+    @_intrinsic
+    def _i2f(typingctx, x):
+        sig = _numba.types.float64(_numba.types.int64)
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.DoubleType())
+        return sig, codegen
+
+    @_intrinsic
+    def _f2i(typingctx, x):
+        sig = _numba.types.int64(_numba.types.float64)
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.IntType(64))
+        return sig, codegen
+
+    @_njit(inline="always")
+    def _expm1_poly(r, c):
+        """expm1(r) for |r| <= ln2/2: Taylor series to r^12 (truncation < 2e-16 relative)."""
+        p = c[0] * r + c[1]
+        p = p * r + c[2]
+        p = p * r + c[3]
+        p = p * r + c[4]
+        p = p * r + c[5]
+        p = p * r + c[6]
+        p = p * r + c[7]
+        p = p * r + c[8]
+        p = p * r + c[9]
+        p = p * r + c[10]
+        return r + (r * r) * p
+
+    @_njit(inline="always")
+    def _reduce(x, c, ci):
+        """x = k ln2 + r, |r| <= ln2/2 (Cody-Waite, exact for |k| < 2^20); returns (r, 2^k)."""
+        ks = x * c[11] + c[12]
+        kf = ks - c[12]
+        r = x - kf * c[13]
+        r = r - kf * c[14]
+        k = _f2i(ks) - ci[0]
+        return r, _i2f((k + ci[1]) << 52)
+
+    @_njit(inline="always")
+    def _log1p_nonneg(z, c, ci):
+        """log1p(z) for 0 <= z < 2^1023: u = 1 + z = 2^k m with m in [sqrt(1/2), sqrt(2)),
+        log u = k ln2 + log1p(m - 1) (fdlibm); for k = 0, m - 1 is z itself (exact)."""
+        one = c[22]
+        b = _f2i(one + z) + ci[2]
+        k = (b >> 52) - ci[1]
+        f = _i2f((b & ci[3]) + ci[4]) - one
+        f = z if k == 0 else f
+        s = f / (c[24] + f)
+        z2 = s * s
+        w = z2 * z2
+        t1 = w * (c[16] + w * (c[18] + w * c[20]))
+        t2 = z2 * (c[15] + w * (c[17] + w * (c[19] + w * c[21])))
+        hfsq = c[23] * f * f
+        kf = float(k)
+        return kf * c[13] - ((hfsq - (s * (hfsq + t2 + t1) + kf * c[14])) - f)
+
+    @_njit(inline="always")
+    def _exps(a0, delta, c, ci):
+        """(a_lo, D, exp(-|a_lo|), expm1(D)) of one unit, arguments clamped to [-708, 700]."""
+        alo = a0 + min(delta, 0.0)
+        D = abs(delta)
+        r, s = _reduce(max(-abs(alo), c[27]), c, ci)
+        e = s + s * _expm1_poly(r, c)
+        r, s = _reduce(min(D, c[26]), c, ci)
+        X = s * _expm1_poly(r, c) + (s - c[22])
+        return alo, D, e, X
+
+    @_njit(inline="always")
+    def _finish(alo, D, e, X, L, c, ci):
+        """(L g, flagged): sigmoid(a_lo) = num / (1 + e), one division for it and for / D."""
+        num = c[22] if alo >= 0.0 else e
+        den = c[22] + e
+        q = c[22] / (den * max(D, c[25]))
+        z = X * num * (D * q)                   # expm1(D) sigmoid(a_lo)
+        y = _log1p_nonneg(z, c, ci)
+        flagged = (D < c[25]) | (D > c[26]) | (alo < c[28]) | (z < c[29])
+        return (y * den) * (q * L), flagged
+
+    @_njit(inline="always")
+    def _mean_sigmoid_ref(a0, delta):
+        """The reference's formulas for the lanes the batch formula flags (libm, scalar)."""
+        ad = abs(delta)
+        if ad < 1e-3:
+            m = a0 + 0.5 * delta
+            d2 = delta * delta
+            e = math.exp(-abs(m))
+            r = 1.0 / (1.0 + e)
+            sg = r if m >= 0.0 else e * r
+            p = e * r * r
+            t = math.tanh(0.5 * m)
+            return sg - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
+        alo = a0 + min(delta, 0.0)
+        if ad > 700.0 or alo < -668.0:
+            ahi = a0 + max(delta, 0.0)
+            relu_diff = ad if alo >= 0.0 else max(ahi, 0.0)
+            return (relu_diff + math.log1p(math.exp(-abs(ahi))) - math.log1p(math.exp(-abs(alo)))) / ad
+        return math.log1p(math.expm1(ad) / (1.0 + math.exp(-alo))) / ad
+
+    @_njit(inline="always")
+    def _consts(C, CI):
+        """The constants as tuples of loop-invariant values (see _CONSTS)."""
+        c = (C[0], C[1], C[2], C[3], C[4], C[5], C[6], C[7], C[8], C[9], C[10], C[11], C[12], C[13], C[14],
+             C[15], C[16], C[17], C[18], C[19], C[20], C[21], C[22], C[23], C[24], C[25], C[26], C[27], C[28], C[29])
+        ci = (CI[0], CI[1], CI[2], CI[3], CI[4])
+        return c, ci
+
+    @_njit(cache=True, fastmath=_FLAGS, error_model="numpy")
+    def _mean_sigmoid_array(a0, delta, out, C, CI):
+        c, ci = _consts(C, CI)
+        for i in range(a0.size):
+            alo, D, e, X = _exps(a0[i], delta[i], c, ci)
+            v, bad = _finish(alo, D, e, X, 1.0, c, ci)
+            out[i] = _mean_sigmoid_ref(a0[i], delta[i]) if bad else v
+
+    @_njit(inline="always")
+    def _net_segment(W, w2s, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, acc, c, ci):
+        """Add y_scale w2 L g of every unit of one net over the ray segment [ta, ta + L] to acc.
+
+        One branch-free SIMD loop over the units (pre-activations, exp(-|a_lo|), expm1(D),
+        the merged division, log1p, accumulation); flagged lanes are then redone by the
+        reference formulas."""
+        udx = dx * sc[0]
+        udy = dy * sc[1]
+        udz = dz * sc[2]
+        u0x = ((ox - lo[0]) * sc[0] - 1.0) + ta * udx     # normalised start of the sub-domain
+        u0y = ((oy - lo[1]) * sc[1] - 1.0) + ta * udy
+        u0z = ((oz - lo[2]) * sc[2] - 1.0) + ta * udz
+        nbad = 0
+        for k in range(hp):
+            i = off + k
+            wx = W[0, i]
+            wy = W[1, i]
+            wz = W[2, i]
+            a0 = u0x * wx + u0y * wy + u0z * wz + W[3, i]   # eq 2.14: the 1-D net in t
+            delta = (udx * wx + udy * wy + udz * wz) * L
+            alo, D, e, X = _exps(a0, delta, c, ci)
+            v, bad = _finish(alo, D, e, X, L, c, ci)
+            w = w2s[i]
+            acc[k] += 0.0 if bad else w * v
+            nbad += 1 if (bad & (w != 0.0)) else 0
+        if nbad:
+            for k in range(hp):
+                i = off + k
+                w = w2s[i]
+                wx = W[0, i]
+                wy = W[1, i]
+                wz = W[2, i]
+                a0 = u0x * wx + u0y * wy + u0z * wz + W[3, i]
+                delta = (udx * wx + udy * wy + udz * wz) * L
+                alo, D, e, X = _exps(a0, delta, c, ci)
+                v, bad = _finish(alo, D, e, X, L, c, ci)
+                if bad and w != 0.0:
+                    acc[k] += w * (L * _mean_sigmoid_ref(a0, delta))
+
+    @_njit(error_model="numpy")
+    def _ray_setup(o_w, d_w, tmin, tmax, M, r):
+        """World ray r -> (ok, index-space origin, direction per unit world arc length,
+        s_min, s_max): the arithmetic of :func:`.closed_form._rays_to_index` in the same
+        order (no FMA contraction: compiled without fastmath), so faces match bit for bit."""
+        a0, a1, a2 = d_w[r, 0], d_w[r, 1], d_w[r, 2]
+        big = max(abs(a0), max(abs(a1), abs(a2)))
+        if not (big > 0.0):
+            return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        a0 = a0 / big
+        a1 = a1 / big
+        a2 = a2 / big
+        nrm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        a0 = a0 / nrm
+        a1 = a1 / nrm
+        a2 = a2 / nrm
+        dlen = big * nrm
+        p0, p1, p2 = o_w[r, 0], o_w[r, 1], o_w[r, 2]
+        ox = p0 * M[0, 0] + p1 * M[0, 1] + p2 * M[0, 2] + M[0, 3]
+        oy = p0 * M[1, 0] + p1 * M[1, 1] + p2 * M[1, 2] + M[1, 3]
+        oz = p0 * M[2, 0] + p1 * M[2, 1] + p2 * M[2, 2] + M[2, 3]
+        dx = a0 * M[0, 0] + a1 * M[0, 1] + a2 * M[0, 2]
+        dy = a0 * M[1, 0] + a1 * M[1, 1] + a2 * M[1, 2]
+        dz = a0 * M[2, 0] + a1 * M[2, 1] + a2 * M[2, 2]
+        smin = tmin * dlen
+        smin = 0.0 if (smin != smin or smin < 0.0) else smin
+        smax = tmax * dlen
+        smax = np.inf if smax != smax else smax
+        return True, ox, oy, oz, dx, dy, dz, smin, smax
+
+    @_njit(inline="always")
+    def _axis_cell(P, o, d, inv, t0):
+        """Lattice cell along one axis at t0 and the time of its exit plane (inf if parallel)."""
+        n = P.size - 1
+        if d == 0.0:                       # parallel: lo <= o < hi, the outermost upper face closed
+            c = n - 1
+            for i in range(1, n):
+                if o < P[i]:
+                    c = i - 1
+                    break
+            return c, np.inf
+        if d > 0.0:                        # last plane with T <= t0
+            c = 0
+            for i in range(1, n):
+                if (P[i] - o) * inv <= t0:
+                    c = i
+            return c, (P[c + 1] - o) * inv
+        c = n - 1                          # first cell whose lower plane has T <= t0
+        for i in range(n - 1, 0, -1):
+            if (P[i] - o) * inv > t0:
+                break
+            c = i - 1
+        return c, (P[c] - o) * inv
+
+    @_njit(cache=True, fastmath=_FLAGS, error_model="numpy")
+    def _trace_rays(first, last, o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c,
+                    net_off, net_hp, W, w2s, hmax, out, C, CI):
+        """Rays first..last-1, one at a time: setup, union slab test, lattice DDA, net segments."""
+        nx = px.size - 1
+        ny = py.size - 1
+        nz = pz.size - 1
+        acc = np.zeros(hmax)
+        c, ci = _consts(C, CI)
+        for r in range(first, last):
+            out[r] = 0.0
+            ok, ox, oy, oz, dx, dy, dz, t0, t1 = _ray_setup(o_w, d_w, tmin[r], tmax[r], M, r)
+            if not ok:
+                continue
+            # |d| < 1e-300 is parallel to the planes (the reference's rule)
+            dx = 0.0 if abs(dx) < 1e-300 else dx
+            dy = 0.0 if abs(dy) < 1e-300 else dy
+            dz = 0.0 if abs(dz) < 1e-300 else dz
+            ix = 1.0 / dx if dx != 0.0 else 0.0
+            iy = 1.0 / dy if dy != 0.0 else 0.0
+            iz = 1.0 / dz if dz != 0.0 else 0.0
+            # slab test against the union box (closed faces)
+            miss = False
+            for j in range(3):
+                P = px if j == 0 else (py if j == 1 else pz)
+                o = ox if j == 0 else (oy if j == 1 else oz)
+                d = dx if j == 0 else (dy if j == 1 else dz)
+                inv = ix if j == 0 else (iy if j == 1 else iz)
+                if d == 0.0:
+                    if o < P[0] or o > P[P.size - 1]:
+                        miss = True
+                else:
+                    ta = (P[0] - o) * inv
+                    tb = (P[P.size - 1] - o) * inv
+                    t0 = max(t0, min(ta, tb))
+                    t1 = min(t1, max(ta, tb))
+            if miss or not (t1 > t0) or not (np.isfinite(t0) and np.isfinite(t1)):
+                continue
+            cx, tx = _axis_cell(px, ox, dx, ix, t0)
+            cy, ty = _axis_cell(py, oy, dy, iy, t0)
+            cz, tz = _axis_cell(pz, oz, dz, iz, t0)
+            sx = 1 if dx > 0.0 else -1
+            sy = 1 if dy > 0.0 else -1
+            sz = 1 if dz > 0.0 else -1
+            s = 0.0
+            cur = -1               # net of the open segment [seg0, t]
+            seg0 = t0
+            t = t0
+            used = False
+            while True:
+                b = cell_net[cx, cy, cz]
+                if b != cur:
+                    if cur >= 0 and t > seg0:
+                        L = t - seg0
+                        _net_segment(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
+                                     ox, oy, oz, dx, dy, dz, seg0, L, acc, c, ci)
+                        s += L * net_c[cur]
+                        used = True
+                    cur = b
+                    seg0 = t
+                if tx <= ty and tx <= tz:
+                    tn = tx
+                    axis = 0
+                elif ty <= tz:
+                    tn = ty
+                    axis = 1
+                else:
+                    tn = tz
+                    axis = 2
+                if tn >= t1:
+                    t = t1
+                    break
+                t = tn
+                if axis == 0:
+                    cx += sx
+                    if cx < 0 or cx >= nx:
+                        break
+                    tx = (px[cx + 1] - ox) * ix if dx > 0.0 else (px[cx] - ox) * ix
+                elif axis == 1:
+                    cy += sy
+                    if cy < 0 or cy >= ny:
+                        break
+                    ty = (py[cy + 1] - oy) * iy if dy > 0.0 else (py[cy] - oy) * iy
+                else:
+                    cz += sz
+                    if cz < 0 or cz >= nz:
+                        break
+                    tz = (pz[cz + 1] - oz) * iz if dz > 0.0 else (pz[cz] - oz) * iz
+            if cur >= 0 and t > seg0:
+                L = t - seg0
+                _net_segment(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
+                             ox, oy, oz, dx, dy, dz, seg0, L, acc, c, ci)
+                s += L * net_c[cur]
+                used = True
+            if used:                   # four partial sums: independent chains (hmax % 8 == 0)
+                s0 = 0.0
+                s1 = 0.0
+                s2 = 0.0
+                s3 = 0.0
+                for k in range(0, hmax, 4):
+                    s0 += acc[k]
+                    s1 += acc[k + 1]
+                    s2 += acc[k + 2]
+                    s3 += acc[k + 3]
+                    acc[k] = 0.0
+                    acc[k + 1] = 0.0
+                    acc[k + 2] = 0.0
+                    acc[k + 3] = 0.0
+                s += (s0 + s1) + (s2 + s3)
+            out[r] = s
+
+    @_njit(parallel=True, cache=True)
+    def _trace(o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp,
+               W, w2s, hmax, out, C, CI):
+        """All rays, in parallel tasks of _RAYS_PER_TASK rays."""
+        nrays = o_w.shape[0]
+        ntask = (nrays + _RAYS_PER_TASK - 1) // _RAYS_PER_TASK
+        for task in _prange(ntask):
+            _trace_rays(task * _RAYS_PER_TASK, min(nrays, (task + 1) * _RAYS_PER_TASK), o_w, d_w, tmin, tmax, M,
+                        px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, W, w2s, hmax, out, C, CI)
