@@ -780,3 +780,91 @@ def test_plume_sample_matches_brute_force_per_ray(backend, interp):
     rel = np.abs(tau - ref) / np.maximum(np.abs(ref), 1e-300)
     # the issue's done-means: 1e-5 relative per ray (rays that hit nothing: both exactly 0)
     assert np.all((rel <= 1e-5) | ((tau == 0) & (ref == 0))), float(rel[ref > 0].max())
+
+
+# --------------------------------------------------------------------------
+# empty-space skipping (numba backend)
+# --------------------------------------------------------------------------
+
+def _sparse_grid(shape, seed):
+    """Mostly zeros: a blob, and single voxels on and beside the occupancy blocks' faces and corners."""
+    rng = np.random.default_rng(seed)
+    g = np.zeros(shape)
+    g[3:9, 10:13, 5:15] = rng.uniform(0.2, 2.0, (6, 3, 10))
+    b = 1 << dda._BLOCK_SHIFT
+    for _ in range(12):
+        p = [int(rng.choice([b - 2, b - 1, b, 2 * b - 2, 2 * b - 1, 2 * b, 0, n - 1])) % n for n in shape]
+        g[tuple(p)] = rng.uniform(0.5, 3.0)
+    return g
+
+
+@pytest.mark.skipif("numba" not in BACKENDS, reason="numba is not available here")
+def test_occupancy_marks_every_block_a_voxel_can_influence():
+    """A block is empty only if no cell in it reads a non-zero voxel: nearest cell c reads voxel c,
+    trilinear cell c (c = -1 .. n-1) reads voxels c and c+1 on each axis."""
+    b = 1 << dda._BLOCK_SHIFT
+    shape = (2 * b + 3, b + 1, 5)
+    rng = np.random.default_rng(40)
+    for _ in range(40):
+        g = np.zeros(shape)
+        v = tuple(int(rng.integers(0, n)) for n in shape)
+        g[v] = 1.0
+        for interp, cmin in (("nearest", 0), ("trilinear", -1)):
+            occ = dda.occupancy(g, interp)
+            want = np.zeros_like(occ)
+            for cells in np.ndindex(*[n - cmin for n in shape]):
+                c = [ci + cmin for ci in cells]
+                reads = all(vj in ((cj,) if cmin == 0 else (cj, cj + 1)) for vj, cj in zip(v, c))
+                if reads:
+                    want[tuple(ci >> dda._BLOCK_SHIFT for ci in cells)] = 1
+            assert np.array_equal(occ, want), (interp, v)
+
+
+@pytest.mark.skipif("numba" not in BACKENDS, reason="numba is not available here")
+@interp_p
+@matrix_p
+def test_empty_space_skipping_is_bit_exact(interp, mname):
+    """Skipping whole empty blocks gives the same tau bit for bit and the same step counts as
+    stepping through every cell: random rays, rays lying in block faces (with zero direction
+    components), rays starting and ending (t_min / t_max) inside empty blocks."""
+    m = MATRICES[mname]
+    shape = (27, 21, 19)
+    vol = Volume(_sparse_grid(shape, seed=41), m)
+    rng = np.random.default_rng(42)
+    n = 6000
+    b = 1 << dda._BLOCK_SHIFT
+    face = (b * np.arange(4) - 0.5) if interp == "nearest" else (b * np.arange(4) - 1.0)   # block faces, index space
+    o_idx = rng.uniform(-4, np.array(shape) + 3, (n, 3))
+    d_idx = rng.normal(size=(n, 3))
+    aim = rng.uniform(size=n) < 0.4                                 # at the blob
+    d_idx[aim] = rng.uniform([3, 10, 5], [9, 13, 15], (aim.sum(), 3)) - o_idx[aim]
+    for j in range(3):
+        on = rng.uniform(size=n) < 0.3
+        o_idx[on, j] = rng.choice(face, on.sum())
+        d_idx[on & (rng.uniform(size=n) < 0.5), j] = 0.0
+    d_idx[rng.uniform(size=(n, 3)) < 0.05] = -0.0
+    ow, dw = to_world(m, o_idx, d_idx)
+    t_min = np.where(rng.uniform(size=n) < 0.3, rng.uniform(0, 20, n), 0.0)
+    t_max = np.where(rng.uniform(size=n) < 0.3, t_min + rng.uniform(0, 15, n), np.inf)
+    a, sa = march(vol, ow, dw, interp, backend="numba", t_min=t_min, t_max=t_max, return_steps=True, skip_empty=True)
+    c, sc = march(vol, ow, dw, interp, backend="numba", t_min=t_min, t_max=t_max, return_steps=True, skip_empty=False)
+    assert np.count_nonzero(a) > 500
+    assert np.array_equal(a, c)
+    assert np.array_equal(sa, sc)
+    assert dda.occupancy(vol.density, interp).mean() < 0.8       # there was something to skip
+    few = np.flatnonzero(a)[:150]
+    ref = reference_tau(vol, ow[few], dw[few], interp, t_min=t_min[few], t_max=t_max[few])
+    np.testing.assert_allclose(a[few], ref, rtol=RTOL, atol=ATOL)
+
+
+@pytest.mark.skipif("numba" not in BACKENDS, reason="numba is not available here")
+def test_occupancy_is_kept_only_when_the_caller_promises_a_fixed_grid():
+    g = _sparse_grid((20, 20, 20), seed=43)
+    vol = Volume(g, IDENTITY)
+    o, d = np.array([[-1.0, 11.0, 9.0]]), np.array([[1.0, 0.0, 0.0]])
+    first = march(vol, o, d, "nearest", check_finite=False)
+    assert dda.occupancy(vol.density, "nearest", cache=True) is dda.occupancy(vol.density, "nearest", cache=True)
+    vol.density[:] = 0.0
+    vol.density[15, 11, 9] = 1.0            # changed in place: the default (checking) call recomputes
+    assert march(vol, o, d, "nearest") == pytest.approx(1.0)
+    assert first != march(vol, o, d, "nearest")

@@ -240,12 +240,91 @@ if _numba is not None:
     def _clip01(v):
         return 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
 
+    @njit(cache=True, inline="always")
+    def _advance(c, p, dd, inv, tlim, strict):
+        """Step one axis of the DDA over every plane it crosses at t <= tlim (t < tlim when
+        ``strict``), with the traversal's own crossing times; returns (cell, planes crossed)."""
+        c0 = c
+        if dd > 0.0:
+            g = np.floor(p + tlim * dd) - 2.0          # a start at most a few planes short
+            if g > c:
+                c = int(g)
+            while True:
+                tc = (c + 1.0 - p) * inv
+                if tc < tlim or (tc == tlim and not strict):
+                    c += 1
+                else:
+                    break
+            return c, c - c0
+        if dd < 0.0:
+            g = np.ceil(p + tlim * dd) + 1.0
+            if g < c:
+                c = int(g)
+            while True:
+                tc = (c - p) * inv
+                if tc < tlim or (tc == tlim and not strict):
+                    c -= 1
+                else:
+                    break
+            return c, c0 - c
+        return c, 0
+
+    @njit(cache=True, inline="always")
+    def _block_exit(c, p, dd, inv, cmin, n):
+        """Time at which the ray leaves the occupancy block of cell c along one axis."""
+        if dd > 0.0:
+            plane = cmin + ((((c - cmin) >> _BLOCK_SHIFT) + 1) << _BLOCK_SHIFT)
+            return (min(plane, n) - p) * inv
+        if dd < 0.0:
+            plane = cmin + (((c - cmin) >> _BLOCK_SHIFT) << _BLOCK_SHIFT)
+            return (max(plane, cmin) - p) * inv
+        return np.inf
+
+    @njit(parallel=True, cache=True)
+    def _nb_occupancy(grid, cmin, occ):
+        """occ[block] = 1 where some voxel that a cell of the block reads is non-zero.
+
+        Blocks hold 2^_BLOCK_SHIFT cells per axis, cells cmin, cmin+1, ...; a
+        nearest cell c reads voxel c, a trilinear cell c (cmin = -1) the voxels
+        c and c+1 on each axis (its 1-voxel support)."""
+        nx, ny, nz = grid.shape
+        bsz = 1 << _BLOCK_SHIFT
+        halo = 1 if cmin < 0 else 0
+        for bx in prange(occ.shape[0]):
+            x0 = max(cmin + bx * bsz, 0)
+            x1 = min(cmin + bx * bsz + bsz - 1 + halo, nx - 1)
+            for by in range(occ.shape[1]):
+                y0 = max(cmin + by * bsz, 0)
+                y1 = min(cmin + by * bsz + bsz - 1 + halo, ny - 1)
+                for bz in range(occ.shape[2]):
+                    z0 = max(cmin + bz * bsz, 0)
+                    z1 = min(cmin + bz * bsz + bsz - 1 + halo, nz - 1)
+                    hit = 0
+                    for i in range(x0, x1 + 1):
+                        for j in range(y0, y1 + 1):
+                            for k in range(z0, z1 + 1):
+                                if grid[i, j, k] != 0.0:
+                                    hit = 1
+                                    break
+                            if hit:
+                                break
+                        if hit:
+                            break
+                    occ[bx, by, bz] = hit
+
     @njit(parallel=True, cache=True, fastmath=False)
-    def _nb_march(grid, o, d, tmin, tmax, trilinear, acc, steps):
+    def _nb_march(grid, o, d, tmin, tmax, trilinear, acc, steps, occ, skip):
         """Slab test, start cell and traversal of every ray, rays in parallel.
 
         ``o`` is in cell coordinates (cell c spans [c, c+1)); the nearest
         field's cells are 0..n-1, the trilinear field's -1..n-1.
+
+        With ``skip``, whole empty blocks of ``occ`` (see :func:`_nb_occupancy`)
+        are crossed in one step (HDDA-like): every axis jumps over the planes
+        it crosses before the ray leaves the block, with the traversal's own
+        crossing times, so the ray re-enters cell stepping at exactly the t,
+        cell and step count that stepping through the empty cells would give;
+        those cells add exact zeros, so tau is bit for bit the same.
         """
         nx, ny, nz = grid.shape
         cmin = -1 if trilinear else 0
@@ -286,6 +365,27 @@ if _numba is not None:
             s = 0.0
             n = 0
             while True:
+                if skip and occ[(ix - cmin) >> _BLOCK_SHIFT, (iy - cmin) >> _BLOCK_SHIFT,
+                                (iz - cmin) >> _BLOCK_SHIFT] == 0:
+                    te = min(_block_exit(ix, px, dx, invx, cmin, nx),
+                             min(_block_exit(iy, py, dy, invy, cmin, ny), _block_exit(iz, pz, dz, invz, cmin, nz)))
+                    if te >= L:        # the ray ends in this empty block: count the cells to its end
+                        ix, kx = _advance(ix, px, dx, invx, L, True)
+                        iy, ky = _advance(iy, py, dy, invy, L, True)
+                        iz, kz = _advance(iz, pz, dz, invz, L, True)
+                        n += kx + ky + kz + 1
+                        break
+                    ix, kx = _advance(ix, px, dx, invx, te, False)
+                    iy, ky = _advance(iy, py, dy, invy, te, False)
+                    iz, kz = _advance(iz, pz, dz, invz, te, False)
+                    n += kx + ky + kz
+                    if (ix < cmin or ix >= nx or iy < cmin or iy >= ny or iz < cmin or iz >= nz):
+                        break          # left the grid (the last plane crossed is its face)
+                    t = te
+                    tx = _next_t(ix, px, dx, invx)
+                    ty = _next_t(iy, py, dy, invy)
+                    tz = _next_t(iz, pz, dz, invz)
+                    continue
                 if tx <= ty and tx <= tz:
                     tn = tx
                     axis = 0
@@ -353,12 +453,43 @@ def _lengths(v):
     return m * np.sqrt(np.sum((v / safe[:, None]) ** 2, axis=1))
 
 
+_BLOCK_SHIFT = 3                                   # occupancy blocks of 8^3 cells
+_NO_OCCUPANCY = np.ones((1, 1, 1), dtype=np.uint8)  # passed when skipping is off
+_OCCUPANCY_CACHE = {}                              # id(grid) -> (weakref(grid), key, occupancy)
+
+
+def occupancy(grid, interpolation, cache=False):
+    """The coarse occupancy grid the numba DDA skips through: uint8 per block of
+    2^_BLOCK_SHIFT cells per axis, 1 where some voxel that a cell of the block
+    reads is non-zero (for trilinear cells, including their 1-voxel support).
+
+    ``cache=True`` keeps the result for this array object (the caller promises
+    not to change it in place), as render workers do with a shared grid."""
+    import weakref
+    grid = np.asarray(grid)
+    cmin = -1 if interpolation == "trilinear" else 0
+    key = (grid.__array_interface__["data"][0], grid.shape, grid.strides, grid.dtype.str, cmin)
+    if cache:
+        hit = _OCCUPANCY_CACHE.get(id(grid))
+        if hit is not None and hit[0]() is grid and hit[1] == key:
+            return hit[2]
+    nb = tuple(((n - cmin) + (1 << _BLOCK_SHIFT) - 1) >> _BLOCK_SHIFT for n in grid.shape)
+    occ = np.zeros(nb, dtype=np.uint8)
+    _nb_occupancy(grid, cmin, occ)
+    if cache:
+        if len(_OCCUPANCY_CACHE) > 16:
+            for k in [k for k, v in _OCCUPANCY_CACHE.items() if v[0]() is None]:
+                del _OCCUPANCY_CACHE[k]
+        _OCCUPANCY_CACHE[id(grid)] = (weakref.ref(grid), key, occ)
+    return occ
+
+
 # --------------------------------------------------------------------------
 # Public entry point
 # --------------------------------------------------------------------------
 
 def march(volume, origins, directions, interpolation="nearest", density_multiplier=1.0,
-          t_min=None, t_max=None, backend=None, return_steps=False, check_finite=True):
+          t_min=None, t_max=None, backend=None, return_steps=False, check_finite=True, skip_empty=True):
     """Exact optical depth along each ray through ``volume``.
 
     Parameters
@@ -374,10 +505,18 @@ def march(volume, origins, directions, interpolation="nearest", density_multipli
         the integral is always over ``t >= 0``.
     backend : "numba" | "numpy" | None
     return_steps : bool
-        Also return the number of cells each ray visited (for benchmarks).
+        Also return the number of cells each ray crossed (for benchmarks; the
+        same count with and without ``skip_empty``, up to rays that leave the
+        grid exactly through an edge or corner).
     check_finite : bool
         Scan the grid for NaN/inf first (the documented policy).  Callers that
-        march one grid many times (render workers) check once and pass False.
+        march one grid many times (render workers) check once and pass False;
+        that also promises the grid does not change, so its occupancy grid
+        (see ``skip_empty``) is computed once and kept.
+    skip_empty : bool
+        numba backend: cross blocks of 8^3 cells whose field is zero in one
+        step (empty-space skipping through a coarse occupancy grid, exact:
+        tau is bit for bit the one without skipping).
 
     Returns
     -------
@@ -422,8 +561,9 @@ def march(volume, origins, directions, interpolation="nearest", density_multipli
         tmin = np.zeros(n_rays) if t_min is None else np.ascontiguousarray(np.broadcast_to(np.asarray(t_min, np.float64).reshape(-1), (n_rays,)))
         tmax = np.full(n_rays, np.inf) if t_max is None else np.ascontiguousarray(np.broadcast_to(np.asarray(t_max, np.float64).reshape(-1), (n_rays,)))
         acc = np.empty(n_rays)
+        occ = occupancy(grid, interpolation, cache=not check_finite) if skip_empty else _NO_OCCUPANCY
         _nb_march(grid, np.ascontiguousarray(o), np.ascontiguousarray(d), tmin, tmax,
-                  interpolation == "trilinear", acc, steps)
+                  interpolation == "trilinear", acc, steps, occ, bool(skip_empty))
         tau = acc * scale
     else:
         t0, t1 = clip_to_box(o, d, lo, hi, t_min, t_max)
