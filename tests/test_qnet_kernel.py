@@ -79,26 +79,32 @@ def _mp_mean_sigmoid(a0, delta):
 
 
 def test_batch_mean_sigmoid_matches_mpmath_to_its_error_bound():
-    """The polynomial exp/expm1/log1p formula, every regime: |delta| from 0 to 1e7, a0 to +-1e3."""
+    """The polynomial exp/expm1/log1p formula, every regime: |delta| from 0 to 1e7, a0 to +-1e6."""
     rng = np.random.default_rng(1)
     n = 3000
-    a0 = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 3, n)
+    a0 = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 6, n)      # fitted nets reach |a| ~ 1e6
     delta = rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-300, 7, n)
     delta[:20] = 0.0
     delta[20:40] = rng.uniform(-1e-3, 1e-3, 20)           # around the reference's series switch
-    delta[40:60] = rng.choice([-1, 1], 20) * rng.uniform(690, 710, 20)   # around the 700 switch
-    a0[60:80] = -rng.uniform(660, 680, 20)                 # around the -668 switch
+    delta[40:60] = rng.choice([-1, 1], 20) * rng.uniform(39, 41, 20)     # around the wide-form switch
+    a0[60:80] = -rng.uniform(590, 610, 20)                 # around the other one
+    delta[80:100] = rng.choice([-1, 1], 20) * rng.uniform(690, 710, 20)  # around the reference's switches
+    a0[100:120] = -rng.uniform(660, 680, 20)
+    a0[120:200] = rng.uniform(-60, 60, 80)                 # wide steps that the box cuts anywhere
+    delta[120:200] = rng.choice([-1, 1], 80) * 10.0 ** rng.uniform(1.5, 5, 80)
     got = kernel_numba.mean_sigmoid_batch(a0, delta)
     want = np.array([float(_mp_mean_sigmoid(a, d)) for a, d in zip(a0, delta)])
     rel = np.abs(got - want) / np.maximum(np.abs(want), 1e-300)
     # The bound: 1e-14, plus the conditioning of the input itself (rounding a_lo = a0 + min(delta, 0)
     # moves exp(a_lo) by |a_lo| ulp, in any float64 implementation, the reference's included).
-    # Results below 1e-290 only need to be tiny: their absolute error is what counts.
+    # Results below e^-600 only need to be tiny: an absolute error < 1e-250 per unit can never
+    # show in a tau (the bound there is 1e-9 absolute).
     bound = 1e-14 + 2.3e-16 * np.abs(a0 + np.minimum(delta, 0.0))
-    ok = (rel < bound) | (np.abs(got - want) < 1e-290)
+    ok = (rel < bound) | (np.abs(got - want) < 1e-250)
     assert np.all(ok), (a0[~ok][:3], delta[~ok][:3], rel[~ok][:3])
     assert np.max(rel[np.abs(a0) < 1]) < 1e-14
-    np.testing.assert_allclose(got, qnet.mean_sigmoid(a0, delta), rtol=1e-13, atol=1e-300)
+    ref = qnet.mean_sigmoid(a0, delta)                     # the NumPy reference agrees to the same bound
+    assert np.all(np.abs(got - ref) <= 2 * bound * np.abs(want) + 1e-250)
 
 
 # ------------------------------------------------------------ proxies against the reference

@@ -16,27 +16,38 @@ reference, which stays the fallback), organised for the hardware:
   run in one branch-free loop over contiguous (structure-of-arrays, padded to
   a multiple of 8) weights that LLVM vectorises; each unit adds
   ``y_scale w2 L g`` into a per-lane accumulator, reduced once per ray.
-* **The mean sigmoid without libm.**  ``g = log1p(expm1(D) sigmoid(a_lo)) / D``
-  (D = |delta|, a_lo the lower end of the pre-activation; the reference's
-  main formula) with exp, expm1 and log1p written as float64 polynomials
-  (exponent by bit casts), and the two divisions of sigmoid and of ``/ D``
-  merged into one.  A plain numba loop calling libm costs ~40 ns per unit
-  and does not vectorise; this costs ~1.5-3 ns (see bench/bench_kernels.py).
+* **The mean sigmoid without libm.**  Per unit, with a_lo <= a_hi the
+  pre-activations at the segment's ends and D = a_hi - a_lo:
 
-  Error bound of the batch formula, per unit, for 1e-290 <= D <= 700 and
-  a_lo >= -668: exp and expm1 are Taylor series of degree 14 on
-  |r| <= ln2/2 after exact range reduction (truncation < 2e-19 relative),
-  log1p is fdlibm's polynomial (< 2^-58) on [sqrt(1/2), sqrt(2)) after an
-  exact exponent split (its correction term, dropped, is < 5e-16 of the
-  result), so g carries a relative error of about 10 ulp (measured
-  < 1e-14 against mpmath in tests/test_qnet_kernel.py).
-  The other lanes (D < 1e-290 including 0, D > 700, a_lo < -668, or
-  D sigmoid(a_lo) < 1e-280: huge or degenerate weights) are flagged in the batch and recomputed by the
-  reference's own formulas with libm (midpoint series, relu + log1p form).
+  - main form (D <= 40, a_lo >= -600): ``g = log1p(expm1(D) sigmoid(a_lo)) / D``
+    (the reference's formula);
+  - wide form (D > 40 or a_lo < -600; fitted nets have |W1| ~ 1e5, so 10-20 %
+    of their units are steps this wide): ``g D = relu(a_hi) - relu(a_lo)
+    + log1p((e^-|a_hi| - e^-|a_lo|) / (1 + e^-|a_lo|))``, the softplus
+    difference, whose cancellation is harmless there;
 
-Float32 transcendentals were measured and rejected: their 6e-8 per unit is
-amplified by cancellation between units of mixed sign and breaks the
-1e-6 bound on adversarial proxies.
+  both with exp, expm1 and log1p written as float64 polynomials (exponents
+  by bit casts; one range reduction gives exp or expm1), the two divisions
+  of sigmoid and of ``/ D`` merged into one, and the lane's form chosen by
+  selects, so the loop stays SIMD.  A plain numba loop calling libm costs
+  ~40 ns per unit and does not vectorise.
+
+  Error bound per unit: exp and expm1 are Taylor series to degree 12 on
+  |r| <= ln2/2 after exact Cody-Waite reduction (truncation < 2e-16), log1p
+  is fdlibm's polynomial (< 2^-58) after an exact exponent split (its
+  correction term, dropped, moves it by < 2.3e-16 absolute); g is within
+  1e-14 relative, plus the conditioning of rounding a_lo itself (|a_lo| ulp,
+  shared by any float64 implementation), or within 1e-250 absolute where
+  g < e^-600; tests/test_qnet_kernel.py checks this against mpmath over
+  |delta| in [0, 1e7] and |a0| up to 1e6.  Lanes with D < 1e-290 (zero
+  slopes, including padding) or whose expm1(D) sigmoid(a_lo) underflows
+  are flagged in the batch and recomputed by the reference's formulas
+  (libm; midpoint series).
+
+Float32 transcendentals are not used: the float32 unit formula is 2-3x
+faster in NumPy, but its 6e-8 per unit is amplified by cancellation between
+units of mixed sign (tau is a signed sum over units), so it cannot promise
+the 1e-6 bound on adversarial proxies.
 
 The packed arrays are built once per :class:`Proxy` and kept on it
 (``_kernel_pack``), keyed by the identity of its nets and their arrays;
@@ -75,6 +86,7 @@ _CONSTS = np.array([1.0 / math.factorial(n) for n in range(12, 1, -1)] + [
     1.0, 0.5, 2.0,                  # 22-24
     1e-290, 700.0, -708.0, -668.0,  # 25-28: range of the batch formula
     1e-280,                         # 29: below, expm1(D) sigmoid(a_lo) has lost digits to underflow
+    40.0, -600.0,                   # 30-31: the wide form beyond
 ])
 _ICONSTS = np.array([0x4338000000000000,                   # 0: bits of SHIFT
                      1023,                                 # 1: exponent bias
@@ -249,9 +261,11 @@ if _numba is not None:
         return r, _i2f((k + ci[1]) << 52)
 
     @_njit(inline="always")
-    def _log1p_nonneg(z, c, ci):
-        """log1p(z) for 0 <= z < 2^1023: u = 1 + z = 2^k m with m in [sqrt(1/2), sqrt(2)),
-        log u = k ln2 + log1p(m - 1) (fdlibm); for k = 0, m - 1 is z itself (exact)."""
+    def _log1p_gt_m1(z, c, ci):
+        """log1p(z) for -1/2 <= z < 2^1023: u = 1 + z = 2^k m with m in [sqrt(1/2), sqrt(2)),
+        log u = k ln2 + log1p(m - 1) (fdlibm); for k = 0, m - 1 is z itself (exact).  For
+        k != 0 the rounding of 1 + z (fdlibm's correction term, dropped) moves the result by
+        < 2.3e-16 absolute, < 7e-16 of it for z > 0 (the wide form adds it to D > 40)."""
         one = c[22]
         b = _f2i(one + z) + ci[2]
         k = (b >> 52) - ci[1]
@@ -268,24 +282,39 @@ if _numba is not None:
 
     @_njit(inline="always")
     def _exps(a0, delta, c, ci):
-        """(a_lo, D, exp(-|a_lo|), expm1(D)) of one unit, arguments clamped to [-708, 700]."""
+        """The two exponentials of one unit, arguments clamped to [-708, 700].
+
+        Main form (D <= 40 and a_lo >= -600): e1 = exp(-|a_lo|), e2 = expm1(D).
+        Wide form (D > 40 or a_lo < -600, e.g. the steps of fitted nets with
+        weights ~1e5): e1 = exp(-|a_lo|), e2 = exp(-|a_hi|).  One range
+        reduction serves both: e2 = s p + (s - 1) or s p + s."""
         alo = a0 + min(delta, 0.0)
+        ahi = a0 + max(delta, 0.0)
         D = abs(delta)
+        wide = (D > c[30]) | (alo < c[31])
         r, s = _reduce(max(-abs(alo), c[27]), c, ci)
-        e = s + s * _expm1_poly(r, c)
-        r, s = _reduce(min(D, c[26]), c, ci)
-        X = s * _expm1_poly(r, c) + (s - c[22])
-        return alo, D, e, X
+        e1 = s + s * _expm1_poly(r, c)
+        x2 = max(-abs(ahi), c[27]) if wide else min(D, c[26])
+        r, s = _reduce(x2, c, ci)
+        e2 = s * _expm1_poly(r, c) + (s - (0.0 if wide else c[22]))
+        return alo, ahi, D, e1, e2, wide
 
     @_njit(inline="always")
-    def _finish(alo, D, e, X, L, c, ci):
-        """(L g, flagged): sigmoid(a_lo) = num / (1 + e), one division for it and for / D."""
-        num = c[22] if alo >= 0.0 else e
-        den = c[22] + e
+    def _finish(alo, ahi, D, e1, e2, wide, L, c, ci):
+        """(L g, flagged).  sigmoid(a_lo) = num / (1 + e1); one division serves it and / D.
+
+        Main:  g D = log1p(expm1(D) sigmoid(a_lo)).
+        Wide:  g D = softplus(a_hi) - softplus(a_lo)
+                   = relu(a_hi) - relu(a_lo) + log1p((e2 - e1) / (1 + e1)),
+        whose cancellation is harmless for D > 40 (and whose value is < e^-600 otherwise)."""
+        num = c[22] if alo >= 0.0 else e1
+        den = c[22] + e1
         q = c[22] / (den * max(D, c[25]))
-        z = X * num * (D * q)                   # expm1(D) sigmoid(a_lo)
-        y = _log1p_nonneg(z, c, ci)
-        flagged = (D < c[25]) | (D > c[26]) | (alo < c[28]) | (z < c[29])
+        Dq = D * q
+        z = (e2 - e1) * Dq if wide else e2 * num * Dq
+        relu_diff = (D if alo >= 0.0 else max(ahi, 0.0)) if wide else 0.0
+        y = relu_diff + _log1p_gt_m1(z, c, ci)
+        flagged = (D < c[25]) | ((z < c[29]) & ~wide)
         return (y * den) * (q * L), flagged
 
     @_njit(inline="always")
@@ -312,7 +341,8 @@ if _numba is not None:
     def _consts(C, CI):
         """The constants as tuples of loop-invariant values (see _CONSTS)."""
         c = (C[0], C[1], C[2], C[3], C[4], C[5], C[6], C[7], C[8], C[9], C[10], C[11], C[12], C[13], C[14],
-             C[15], C[16], C[17], C[18], C[19], C[20], C[21], C[22], C[23], C[24], C[25], C[26], C[27], C[28], C[29])
+             C[15], C[16], C[17], C[18], C[19], C[20], C[21], C[22], C[23], C[24], C[25], C[26], C[27], C[28], C[29],
+             C[30], C[31])
         ci = (CI[0], CI[1], CI[2], CI[3], CI[4])
         return c, ci
 
@@ -320,8 +350,8 @@ if _numba is not None:
     def _mean_sigmoid_array(a0, delta, out, C, CI):
         c, ci = _consts(C, CI)
         for i in range(a0.size):
-            alo, D, e, X = _exps(a0[i], delta[i], c, ci)
-            v, bad = _finish(alo, D, e, X, 1.0, c, ci)
+            alo, ahi, D, e1, e2, wide = _exps(a0[i], delta[i], c, ci)
+            v, bad = _finish(alo, ahi, D, e1, e2, wide, 1.0, c, ci)
             out[i] = _mean_sigmoid_ref(a0[i], delta[i]) if bad else v
 
     @_njit(inline="always")
@@ -345,8 +375,8 @@ if _numba is not None:
             wz = W[2, i]
             a0 = u0x * wx + u0y * wy + u0z * wz + W[3, i]   # eq 2.14: the 1-D net in t
             delta = (udx * wx + udy * wy + udz * wz) * L
-            alo, D, e, X = _exps(a0, delta, c, ci)
-            v, bad = _finish(alo, D, e, X, L, c, ci)
+            alo, ahi, D, e1, e2, wide = _exps(a0, delta, c, ci)
+            v, bad = _finish(alo, ahi, D, e1, e2, wide, L, c, ci)
             w = w2s[i]
             acc[k] += 0.0 if bad else w * v
             nbad += 1 if (bad & (w != 0.0)) else 0
@@ -359,8 +389,8 @@ if _numba is not None:
                 wz = W[2, i]
                 a0 = u0x * wx + u0y * wy + u0z * wz + W[3, i]
                 delta = (udx * wx + udy * wy + udz * wz) * L
-                alo, D, e, X = _exps(a0, delta, c, ci)
-                v, bad = _finish(alo, D, e, X, L, c, ci)
+                alo, ahi, D, e1, e2, wide = _exps(a0, delta, c, ci)
+                v, bad = _finish(alo, ahi, D, e1, e2, wide, L, c, ci)
                 if bad and w != 0.0:
                     acc[k] += w * (L * _mean_sigmoid_ref(a0, delta))
 
