@@ -12,10 +12,13 @@ reference, which stays the fallback), organised for the hardware:
   tests, so each net's sub-domain [t0, t1] is the reference's, bit for bit;
   faces follow the same rule (bricks own their lower faces, the union's outer
   upper faces are closed; direction components below 1e-300 are parallel).
-* **Units in registers, in SIMD batches.**  Per net segment the hidden units
-  run in one branch-free loop over contiguous (structure-of-arrays, padded to
-  a multiple of 8) weights that LLVM vectorises; each unit adds
-  ``y_scale w2 L g`` into a per-lane accumulator, reduced once per ray.
+* **Units in SIMD batches.**  Per net segment the units' pre-activations
+  (a0, delta) are computed from contiguous structure-of-arrays weights and
+  queued; after the ray's traversal one branch-free loop over all its queued
+  units (padded to a multiple of 16) evaluates ``y_scale w2 L g``, which
+  LLVM vectorises, and four partial sums add them up.  (Per segment, the
+  vector loop's entry cost and scalar remainder made nets of 16 units cost
+  twice their units.)
 * **The mean sigmoid without libm.**  Per unit, with a_lo <= a_hi the
   pre-activations at the segment's ends and D = a_hi - a_lo:
 
@@ -93,7 +96,8 @@ _ICONSTS = np.array([0x4338000000000000,                   # 0: bits of SHIFT
                      0x3ff0000000000000 - 0x3fe6a09e667f3bcd,   # 2: moves sqrt(1/2) to 1
                      0x000fffffffffffff,                   # 3: mantissa
                      0x3fe6a09e667f3bcd], dtype=np.int64)   # 4: bits of sqrt(1/2)
-PAD = 8                  # units per net are padded to a multiple of this (SIMD batch)
+_BATCH = 16             # a ray's queued units are padded to a multiple of this
+PAD = 1                  # units per net are padded to a multiple of this (none: rays pad their queue)
 _RAYS_PER_TASK = 256     # rays per parallel task (one scratch accumulator each)
 
 
@@ -355,44 +359,55 @@ if _numba is not None:
             out[i] = _mean_sigmoid_ref(a0[i], delta[i]) if bad else v
 
     @_njit(inline="always")
-    def _net_segment(W, w2s, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, acc, c, ci):
-        """Add y_scale w2 L g of every unit of one net over the ray segment [ta, ta + L] to acc.
-
-        One branch-free SIMD loop over the units (pre-activations, exp(-|a_lo|), expm1(D),
-        the merged division, log1p, accumulation); flagged lanes are then redone by the
-        reference formulas."""
+    def _gather(W, w2s, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, A, j):
+        """Queue the units of one net over the ray segment [ta, ta + L]: rows of A get each
+        unit's a0 (eq 2.14: the 1-D net in t), delta, L and y_scale w2.  Returns the new count."""
         udx = dx * sc[0]
         udy = dy * sc[1]
         udz = dz * sc[2]
         u0x = ((ox - lo[0]) * sc[0] - 1.0) + ta * udx     # normalised start of the sub-domain
         u0y = ((oy - lo[1]) * sc[1] - 1.0) + ta * udy
         u0z = ((oz - lo[2]) * sc[2] - 1.0) + ta * udz
-        nbad = 0
         for k in range(hp):
             i = off + k
             wx = W[0, i]
             wy = W[1, i]
             wz = W[2, i]
-            a0 = u0x * wx + u0y * wy + u0z * wz + W[3, i]   # eq 2.14: the 1-D net in t
-            delta = (udx * wx + udy * wy + udz * wz) * L
-            alo, ahi, D, e1, e2, wide = _exps(a0, delta, c, ci)
-            v, bad = _finish(alo, ahi, D, e1, e2, wide, L, c, ci)
-            w = w2s[i]
-            acc[k] += 0.0 if bad else w * v
+            A[0, j + k] = u0x * wx + u0y * wy + u0z * wz + W[3, i]
+            A[1, j + k] = (udx * wx + udy * wy + udz * wz) * L
+            A[2, j + k] = L
+            A[3, j + k] = w2s[i]
+        return j + hp
+
+    @_njit(inline="always")
+    def _units_sum(A, V, m, c, ci):
+        """Sum of y_scale w2 L g over the m queued units of a ray: one branch-free SIMD loop
+        (m is padded to a multiple of 16 with zero-weight units), four partial sums, then the
+        flagged lanes redone by the reference formulas."""
+        nbad = 0
+        for j in range(m):
+            alo, ahi, D, e1, e2, wide = _exps(A[0, j], A[1, j], c, ci)
+            v, bad = _finish(alo, ahi, D, e1, e2, wide, A[2, j], c, ci)
+            w = A[3, j]
+            V[j] = 0.0 if bad else w * v
             nbad += 1 if (bad & (w != 0.0)) else 0
         if nbad:
-            for k in range(hp):
-                i = off + k
-                w = w2s[i]
-                wx = W[0, i]
-                wy = W[1, i]
-                wz = W[2, i]
-                a0 = u0x * wx + u0y * wy + u0z * wz + W[3, i]
-                delta = (udx * wx + udy * wy + udz * wz) * L
-                alo, ahi, D, e1, e2, wide = _exps(a0, delta, c, ci)
-                v, bad = _finish(alo, ahi, D, e1, e2, wide, L, c, ci)
+            for j in range(m):
+                w = A[3, j]
+                alo, ahi, D, e1, e2, wide = _exps(A[0, j], A[1, j], c, ci)
+                v, bad = _finish(alo, ahi, D, e1, e2, wide, A[2, j], c, ci)
                 if bad and w != 0.0:
-                    acc[k] += w * (L * _mean_sigmoid_ref(a0, delta))
+                    V[j] = w * (A[2, j] * _mean_sigmoid_ref(A[0, j], A[1, j]))
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        for j in range(0, m, 4):
+            s0 += V[j]
+            s1 += V[j + 1]
+            s2 += V[j + 2]
+            s3 += V[j + 3]
+        return (s0 + s1) + (s2 + s3)
 
     @_njit(error_model="numpy")
     def _ray_setup(o_w, d_w, tmin, tmax, M, r):
@@ -455,7 +470,9 @@ if _numba is not None:
         nx = px.size - 1
         ny = py.size - 1
         nz = pz.size - 1
-        acc = np.zeros(hmax)
+        cap = (nx + ny + nz + 1) * hmax + _BATCH        # units a ray can queue (cells crossed x hmax)
+        A = np.zeros((4, cap))
+        V = np.empty(cap)
         c, ci = _consts(C, CI)
         for r in range(first, last):
             out[r] = 0.0
@@ -496,16 +513,15 @@ if _numba is not None:
             cur = -1               # net of the open segment [seg0, t]
             seg0 = t0
             t = t0
-            used = False
+            m = 0                  # queued units
             while True:
                 b = cell_net[cx, cy, cz]
                 if b != cur:
                     if cur >= 0 and t > seg0:
                         L = t - seg0
-                        _net_segment(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
-                                     ox, oy, oz, dx, dy, dz, seg0, L, acc, c, ci)
+                        m = _gather(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
+                                    ox, oy, oz, dx, dy, dz, seg0, L, A, m)
                         s += L * net_c[cur]
-                        used = True
                     cur = b
                     seg0 = t
                 if tx <= ty and tx <= tz:
@@ -538,25 +554,17 @@ if _numba is not None:
                     tz = (pz[cz + 1] - oz) * iz if dz > 0.0 else (pz[cz] - oz) * iz
             if cur >= 0 and t > seg0:
                 L = t - seg0
-                _net_segment(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
-                             ox, oy, oz, dx, dy, dz, seg0, L, acc, c, ci)
+                m = _gather(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
+                            ox, oy, oz, dx, dy, dz, seg0, L, A, m)
                 s += L * net_c[cur]
-                used = True
-            if used:                   # four partial sums: independent chains (hmax % 8 == 0)
-                s0 = 0.0
-                s1 = 0.0
-                s2 = 0.0
-                s3 = 0.0
-                for k in range(0, hmax, 4):
-                    s0 += acc[k]
-                    s1 += acc[k + 1]
-                    s2 += acc[k + 2]
-                    s3 += acc[k + 3]
-                    acc[k] = 0.0
-                    acc[k + 1] = 0.0
-                    acc[k + 2] = 0.0
-                    acc[k + 3] = 0.0
-                s += (s0 + s1) + (s2 + s3)
+            if m:
+                mp = -(-m // _BATCH) * _BATCH
+                for j in range(m, mp):        # zero-weight padding lanes (flagged, never counted)
+                    A[0, j] = 0.0
+                    A[1, j] = 0.0
+                    A[2, j] = 0.0
+                    A[3, j] = 0.0
+                s += _units_sum(A, V, mp, c, ci)
             out[r] = s
 
     @_njit(parallel=True, cache=True)
