@@ -455,7 +455,7 @@ def _lengths(v):
 
 _BLOCK_SHIFT = 3                                   # occupancy blocks of 8^3 cells
 _NO_OCCUPANCY = np.ones((1, 1, 1), dtype=np.uint8)  # passed when skipping is off
-_OCCUPANCY_CACHE = {}                              # id(grid) -> (weakref(grid), key, occupancy)
+_OCCUPANCY_CACHE = {}                              # (id(grid), cmin) -> (weakref(grid), key, occupancy)
 
 
 def occupancy(grid, interpolation, cache=False):
@@ -470,7 +470,7 @@ def occupancy(grid, interpolation, cache=False):
     cmin = -1 if interpolation == "trilinear" else 0
     key = (grid.__array_interface__["data"][0], grid.shape, grid.strides, grid.dtype.str, cmin)
     if cache:
-        hit = _OCCUPANCY_CACHE.get(id(grid))
+        hit = _OCCUPANCY_CACHE.get((id(grid), cmin))
         if hit is not None and hit[0]() is grid and hit[1] == key:
             return hit[2]
     nb = tuple(((n - cmin) + (1 << _BLOCK_SHIFT) - 1) >> _BLOCK_SHIFT for n in grid.shape)
@@ -480,7 +480,7 @@ def occupancy(grid, interpolation, cache=False):
         if len(_OCCUPANCY_CACHE) > 16:
             for k in [k for k, v in _OCCUPANCY_CACHE.items() if v[0]() is None]:
                 del _OCCUPANCY_CACHE[k]
-        _OCCUPANCY_CACHE[id(grid)] = (weakref.ref(grid), key, occ)
+        _OCCUPANCY_CACHE[(id(grid), cmin)] = (weakref.ref(grid), key, occ)
     return occ
 
 
