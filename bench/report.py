@@ -448,6 +448,29 @@ def _short(p):
     return pr.get("interpolation", "")[:4]
 
 
+def front_staircase(points, key):
+    """The Pareto front of :func:`front` as a staircase (x in ms, y) through its points of
+    error > 0, ending at the fastest exact point's time (error 0 cannot sit on a log axis,
+    but it dominates every slower point: the front stops there).  Returns (xs, ys, t_exact_ms)."""
+    on = set(front(points, key))
+    pts = sorted((p for p in points if p["label"] in on), key=lambda p: p["time_s"])
+    exact = next((p for p in pts if p["error"][key] == 0), None)
+    pos = [p for p in pts if p["error"][key] > 0]
+    xs, ys = [], []
+    for i, p in enumerate(pos):
+        x, y = p["time_s"] * 1e3, p["error"][key]
+        if i:
+            xs.append(x)
+            ys.append(ys[-1])
+        xs.append(x)
+        ys.append(y)
+    t_exact = exact["time_s"] * 1e3 if exact is not None else None
+    if t_exact is not None and pos:
+        xs.append(t_exact)
+        ys.append(ys[-1])
+    return xs, ys, t_exact
+
+
 def plot_pareto(pareto, out_dir):
     from qnet_addon.plot import scatter_chart
 
@@ -463,10 +486,18 @@ def plot_pareto(pareto, out_dir):
                            "labels": [_short(p) for p in pts], "color": color, "marker": marker})
         w, h = pareto["resolution"]
         ref = next(p for p in pareto["points"] if p["label"] == "DDA trilinear (exact)")
+        xs, ys, t_exact = front_staircase(pareto["points"], key)
+        if len(xs) > 1:
+            series.append({"label": "Pareto front", "x": xs, "y": ys, "style": "line", "color": "#8c8c8c"})
+        errs = [p["error"][key] for p in pareto["points"] if p["error"][key] > 0]
+        if t_exact is not None and errs:
+            # the exact method (error 0) as a vertical line at its time, across the plotted errors
+            series.append({"label": f"exact (error 0), {t_exact:.0f} ms", "x": [t_exact, t_exact],
+                           "y": [min(errs), max(errs)], "style": "line", "color": "#d62728"})
         path = os.path.join(out_dir, name)
         scatter_chart(series, title=f"time vs error, {w}x{h} (exact trilinear DDA: error 0, {ref['time_s'] * 1e3:.0f} ms)",
                       xlabel="render time per frame [ms] (log)", ylabel=ylabel + " (log)", path=path,
-                      size=(960, 600), pareto=True)
+                      size=(960, 600), pareto=False)
         paths[key] = name
     return paths
 

@@ -142,3 +142,15 @@ def test_front_and_best_value_rules():
     pts = [pt("a", "qnet", 1.0, 0.5), pt("b", "qnet", 2.0, 0.1), pt("c", "dda", 3.0, 0.0), pt("d", "dda", 4.0, 0.2)]
     assert report.front(pts, "mre_0.1") == ["a", "b", "c"]
     assert report.best_value(pts)["label"] == "b"
+
+
+def test_front_staircase_stops_at_the_exact_method():
+    """The drawn front never passes through points that an exact method (error 0) dominates."""
+    def pt(label, fam, t, e):
+        return {"label": label, "family": fam, "time_s": t, "error": {"mre_0.1": e}}
+    pts = [pt("a", "qnet", 0.001, 0.5), pt("b", "qnet", 0.002, 0.1), pt("e", "qnet", 0.0025, 0.3),
+           pt("c", "dda", 0.003, 0.0), pt("d", "qnet_bricked", 0.004, 0.01)]
+    xs, ys, t_exact = report.front_staircase(pts, "mre_0.1")
+    assert t_exact == pytest.approx(3.0)
+    assert xs == pytest.approx([1.0, 2.0, 2.0, 3.0]) and ys == pytest.approx([0.5, 0.5, 0.1, 0.1])
+    assert max(xs) <= t_exact             # d (slower than the exact DDA) is off the front
