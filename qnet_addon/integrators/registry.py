@@ -474,6 +474,13 @@ register(Integrator(backend="numpy", kernel=_dda_kernel("numpy"), priority=10, *
 
 _QNET = dict(method="qnet", label="Q-Net", description="Closed-form optical depth of the fitted model",
              source="proxy", fields=("proxy",), exact=True)
+def _needs_qnet_numba():
+    from ..proxy import kernel_numba
+    return None if kernel_numba.available() else "numba is not installed or does not match this NumPy"
+
+
+# The compiled kernel is the default where numba imports; NumPy stays the reference and the fallback.
+register(Integrator(backend="numba", kernel=_qnet_kernel("numba"), priority=30, needs=_needs_qnet_numba, **_QNET))
 register(Integrator(backend="numpy", kernel=_qnet_kernel("numpy"), priority=20, **_QNET))
 register(Integrator(backend="torch", kernel=_qnet_kernel("torch"), priority=10, needs=_needs_torch, **_QNET))
 
