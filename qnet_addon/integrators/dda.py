@@ -174,6 +174,7 @@ def _np_trilinear(grid, p0, d, length, cell):
 
 if _numba is not None:
     from ..jit import cached_njit
+    from ..walk import next_crossing
 
     njit = cached_njit(__name__)   # a cache per module name: the workers' is not Blender's
     prange = _numba.prange
@@ -362,15 +363,7 @@ if _numba is not None:
                     ty = _next_t(iy, py, dy, invy)
                     tz = _next_t(iz, pz, dz, invz)
                     continue
-                if tx <= ty and tx <= tz:
-                    tn = tx
-                    axis = 0
-                elif ty <= tz:
-                    tn = ty
-                    axis = 1
-                else:
-                    tn = tz
-                    axis = 2
+                tn, axis = next_crossing(tx, ty, tz)
                 end = tn if tn < L else L
                 seg = end - t
                 if seg > 0.0:

@@ -220,6 +220,7 @@ def mean_sigmoid_batch(a0, delta):
 # --------------------------------------------------------------------------
 if _numba is not None:
     from ..jit import cached_njit
+    from ..walk import next_crossing
     _njit = cached_njit(__name__)   # a cache per module name: the workers' is not Blender's
     _prange = _numba.prange
     _FLAGS = {"contract"}      # FMA contraction only: no reassociation of the careful arithmetic
@@ -525,15 +526,7 @@ if _numba is not None:
                         s += L * net_c[cur]
                     cur = b
                     seg0 = t
-                if tx <= ty and tx <= tz:
-                    tn = tx
-                    axis = 0
-                elif ty <= tz:
-                    tn = ty
-                    axis = 1
-                else:
-                    tn = tz
-                    axis = 2
+                tn, axis = next_crossing(tx, ty, tz)
                 if tn >= t1:
                     t = t1
                     break
