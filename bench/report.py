@@ -69,7 +69,7 @@ MODES = {
         net_seconds={16: 10, 32: 12, 64: 15, 128: 20, 256: 30, 512: 75, 1024: 120},
         bricks=[((2, 2, 2), 16), ((2, 2, 2), 32), ((2, 2, 2), 64), ((4, 4, 4), 16), ((4, 4, 4), 32),
                 ((4, 4, 4), 64)],
-        brick_seconds=35, max_iter=None, fit_subprocess=True,
+        brick_seconds=35, max_iter=None,
         fixed_n=[8, 16, 32, 64, 128], down=[2, 4],
         tt_step=2.5, tt_repeats=3, tt_resolution=(160, 120), tt_axes=["X", "Y", "Z", "ZSIN"],
         pixels=[(80, 60), (160, 120), (320, 240), (640, 480), (1280, 960)],
@@ -84,7 +84,7 @@ MODES = {
         nets=[16, 64, 256],
         net_seconds={16: 6, 64: 8, 256: 12},
         bricks=[((2, 2, 2), 16), ((4, 4, 4), 16)],
-        brick_seconds=8, max_iter=None, fit_subprocess=True,
+        brick_seconds=8, max_iter=None,
         fixed_n=[8, 16, 32, 64, 128], down=[2, 4],
         tt_step=30.0, tt_repeats=2, tt_resolution=(80, 60), tt_axes=["X", "Y", "Z", "ZSIN"],
         pixels=[(80, 60), (160, 120), (320, 240)],
@@ -235,87 +235,23 @@ def _proxy_label(p):
 # 1. Pareto
 # --------------------------------------------------------------------------
 
-def _fit_child(vol_path, out_path, seconds, kw):
-    """Child-process body of a guarded fit: load the volume, fit, save the proxy and the fit's wall time."""
-    from qnet_addon.fitting.train import fit
-    from qnet_addon.io.volume import Volume
-
-    vol = Volume.load(vol_path)
-    t0 = time.perf_counter()
-    p = fit(vol, seconds=seconds, seed=0, **kw)
-    wall = time.perf_counter() - t0
-    # pickled, not Proxy.save: a bricked proxy with empty bricks does not survive save/load_proxy
-    # ("brick_grid (4, 4, 4) does not match the 60 nets of the proxy")
-    import pickle
-
-    with open(out_path, "wb") as fh:
-        pickle.dump((p, wall), fh)
-
-
-def _fit_guarded(fit, vol, seconds, quiet, subprocess_dir=None, **kw):
-    """``fit`` with a watchdog.  In a child process (``subprocess_dir`` given) the fit is killed once it runs
-    past 3x its budget + 30 s; in-process it is cancelled then (if the optimiser polls).  Returns
-    (proxy or None, wall seconds of the fit itself)."""
-    limit = 3.0 * seconds + 30.0
-    if subprocess_dir is not None:
-        import multiprocessing
-
-        vol_path = os.path.join(subprocess_dir, "volume.npz")
-        if not os.path.exists(vol_path):
-            vol.save(vol_path)
-        out_path = os.path.join(subprocess_dir, f"proxy_{len(os.listdir(subprocess_dir))}.pickle")
-        ctx = multiprocessing.get_context("spawn")
-        t0 = time.perf_counter()
-        proc = ctx.Process(target=_fit_child, args=(vol_path, out_path, seconds, kw), daemon=True)
-        proc.start()
-        proc.join(limit + 30.0)
-        if proc.is_alive():
-            proc.kill()
-            proc.join()
-            _log(f"fit {kw} killed after {time.perf_counter() - t0:.0f} s (budget {seconds} s): skipped", quiet)
-            return None, time.perf_counter() - t0
-        if proc.exitcode != 0 or not os.path.exists(out_path):
-            _log(f"fit {kw} failed in its child process (exit {proc.exitcode}): skipped", quiet)
-            return None, time.perf_counter() - t0
-        import pickle
-
-        with open(out_path, "rb") as fh:
-            p, wall = pickle.load(fh)
-        return p, float(wall)
-
-    from qnet_addon.fitting.train import FitCancelled
-
-    t0 = time.perf_counter()
-    try:
-        return fit(vol, seconds=seconds, seed=0, cancel=lambda: time.perf_counter() - t0 > limit, **kw), \
-            time.perf_counter() - t0
-    except FitCancelled:
-        _log(f"fit {kw} cancelled after {time.perf_counter() - t0:.0f} s (budget {seconds} s): skipped", quiet)
-        return None, time.perf_counter() - t0
-
-
-def fit_models(vol, cfg, quiet=False, skipped=None):
+def fit_models(vol, cfg, quiet=False):
     """Every proxy of the Pareto plot: [(kind, params, proxy, fit wall seconds)]."""
     from qnet_addon.fitting.train import fit
 
     out = []
-    tmp = tempfile.mkdtemp(prefix="qnet_report_fits_") if cfg.get("fit_subprocess") else None
     jobs = [("qnet", n, None, cfg["net_seconds"][n]) for n in cfg["nets"]]
     jobs += [("qnet_bricked", n, grid, cfg["brick_seconds"]) for grid, n in cfg["bricks"]]
     for kind, n, grid, secs in jobs:
         kw = dict(neurons=n, max_iter=cfg["max_iter"], max_samples=cfg.get("max_samples"))
         if grid is not None:
             kw["bricks"] = grid
-        p, wall = _fit_guarded(fit, vol, secs, quiet, subprocess_dir=tmp, **kw)
+        t0 = time.perf_counter()
+        p = fit(vol, seconds=secs, seed=0, **kw)
+        wall = time.perf_counter() - t0
         params = {"neurons": n, "bricks": list(grid) if grid else [1, 1, 1]}
-        if p is None:
-            if skipped is not None:
-                skipped.append(dict(kind=kind, params=params, seconds_budget=secs, seconds_wall=wall))
-            continue
         out.append((kind, params, p, wall))
         _log(f"fit {kind} {params}: {wall:.1f} s, rmse {p.meta['training']['rmse']:.4f}", quiet)
-    if tmp:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
@@ -1129,8 +1065,7 @@ def run(mode="full", out="report", sample="plume", frame=40, blender=True, quiet
         fig["sections_s"][name] = time.perf_counter() - t0
         return r
 
-    fig["fits_skipped"] = []
-    models = section("fits", lambda: fit_models(vol, cfg, quiet, fig["fits_skipped"]))
+    models = section("fits", lambda: fit_models(vol, cfg, quiet))
     pareto, tau_ref = section("pareto", lambda: run_pareto(vol, cam, cfg, models, quiet))
     fig["pareto"] = pareto
     fig["pareto_front"] = {k: front(pareto["points"], k) for k in HEADLINE_KEYS}

@@ -335,3 +335,57 @@ def test_missing_torch_gives_install_sentence(monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)
     with pytest.raises(QNetError, match=r"pip install torch==2\.13\.0"):
         fit(_volume(_blob()), neurons=4, seconds=5)
+
+
+# ------------------------------------------------------------------ no hang
+_HANG_SCRIPT = r"""
+import sys
+import numpy as np
+import torch
+torch.set_num_threads(2)
+sys.path.insert(0, sys.argv[1])
+from qnet_addon import Volume
+from qnet_addon.fitting import train
+
+x = np.stack(np.meshgrid(*[np.arange(24.0)] * 3, indexing="ij"), axis=-1)
+d = sum(np.exp(-((x - c) ** 2).sum(-1) / 18.0) for c in ((6, 7, 6), (17, 16, 17), (7, 17, 12)))
+vol = Volume(d.astype(np.float32), np.eye(4))
+# The solves that deadlocked with two threads: 27 batched 257x257 output-layer
+# systems (3x3x3 bricks x 256 neurons, variable projection) and 8 batched
+# 512x512 LM systems (2x2x2 bricks x 128 neurons).
+p = train.fit(vol, neurons=256, bricks=3, method="vp-lbfgs", seconds=300, max_iter=2, seed=0)
+q = train.fit(vol, neurons=128, bricks=2, method="vp-lm", seconds=300, max_iter=2, seed=0)
+A = torch.randn(27, 1028, 257, dtype=torch.float64)
+A = A.transpose(1, 2) @ A
+x, ok = train._spd_solve(torch, A, torch.ones(27, 257, 1, dtype=torch.float64))
+assert bool(ok.all()) and torch.get_num_threads() == 2
+print("OK", len(p.nets), len(q.nets), p.meta["torch_threads"], q.meta["torch_threads"])
+"""
+
+
+def test_batched_solves_with_two_threads_do_not_hang():
+    # pytorch#141358 / #142815: a batched torch.linalg.solve with more than one
+    # CPU thread deadlocked (MKL getrf inside torch's parallel_for).  Run the
+    # configurations that hung in a child process so a regression fails here
+    # instead of hanging the suite; the limit is generous (they take ~10 s).
+    import os
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        r = subprocess.run([sys.executable, "-c", _HANG_SCRIPT, root], capture_output=True, text=True, timeout=240)
+    except subprocess.TimeoutExpired:
+        pytest.fail("a bricked fit with two torch threads did not finish in 240 s (the batched-solve deadlock)")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["OK", "27", "8", "2", "2"]
+    assert "DLASWP" not in r.stderr
+
+
+def test_spd_solve_recovers_from_an_indefinite_matrix():
+    A = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
+    A[1] = torch.diag(torch.tensor([1.0, 1.0, -1e-12, 1.0], dtype=torch.float64))   # jitter makes it PD
+    A[2] = -torch.eye(4, dtype=torch.float64)                                        # hopeless
+    b = torch.ones(3, 4, 1, dtype=torch.float64)
+    x, ok = train._spd_solve(torch, A, b)
+    assert ok.tolist() == [True, True, False]
+    torch.testing.assert_close(x[0], b[0])
+    assert torch.isfinite(x).all() and bool((x[2] == 0).all())

@@ -87,6 +87,56 @@ class _OutOfTime(Exception):
     """Internal: the time budget ran out inside an optimiser step."""
 
 
+# Relative diagonal jitters tried, in order, for the matrices whose Cholesky
+# factorisation failed (info != 0) at the first attempt.
+SPD_JITTER = (1e-10, 1e-7, 1e-4, 1e-1)
+
+
+def _spd_solve(torch, A, b):
+    """Solve the batched symmetric positive definite systems ``A x = b``.
+
+    A (B, P, P), b (B, P, 1) -> (x (B, P, 1), ok (B,) bool).  Batched Cholesky
+    (``cholesky_ex`` + ``cholesky_solve``) with torch pinned to one thread on
+    CPU: a batched ``torch.linalg.solve`` with more than one thread runs MKL's
+    getrf inside torch's OpenMP ``parallel_for`` and deadlocks or fails with
+    "Parameter 6 was incorrect on entry to DLASWP" (pytorch#141358, #142815;
+    reproduced here at 8 x 512^2 and 27 x 257^2).  One thread runs the batch
+    loop inline, so no nested parallel region exists to deadlock, and it was
+    also the fastest (``bench/bench_solve.py``).  A matrix whose factorisation
+    fails (numerically indefinite) is retried with growing diagonal jitter
+    (``SPD_JITTER``, relative to its mean diagonal); where all fail, x is 0 and
+    ok False, so the caller treats that brick as a rejected step.
+    """
+    pin = A.device.type == "cpu" and torch.get_num_threads() > 1
+    threads = torch.get_num_threads()
+    if pin:
+        torch.set_num_threads(1)
+    try:
+        L, info = torch.linalg.cholesky_ex(A)
+        ok = info == 0
+        if not bool(ok.all()):
+            bad = torch.nonzero(~ok)[:, 0]
+            Ab = A[bad]
+            scale = torch.diagonal(Ab, dim1=1, dim2=2).abs().mean(dim=1).clamp_min(1e-30)
+            eye = torch.eye(A.shape[1], dtype=A.dtype, device=A.device)
+            for jit in SPD_JITTER:
+                Lb, ib = torch.linalg.cholesky_ex(Ab + (jit * scale)[:, None, None] * eye)
+                fixed = ib == 0
+                L[bad[fixed]] = Lb[fixed]
+                ok[bad[fixed]] = True
+                bad, Ab, scale = bad[~fixed], Ab[~fixed], scale[~fixed]
+                if bad.numel() == 0:
+                    break
+            if bad.numel():
+                L[bad] = eye
+        x = torch.cholesky_solve(b, L)
+        x = torch.where(ok[:, None, None] & torch.isfinite(x), x, torch.zeros_like(x))
+    finally:
+        if pin:
+            torch.set_num_threads(threads)
+    return x, ok
+
+
 _WARM = []
 
 
@@ -370,7 +420,7 @@ class _Trainer:
                 r += torch.bmm(Pw.transpose(1, 2), self.Y[:, s0:s0 + step, None].double())
             lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
             G = G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device)
-            c = torch.linalg.solve(G, r)[:, :, 0]
+            c = _spd_solve(torch, G, r)[0][:, :, 0]
             c_t = c.to(self.dtype)
             f = self.predict(S, c_t[:, :-1], c_t[:, -1])
             loss = ((f - self.Y) ** 2 * self.Wt).sum(dim=1).double() + lam * (c * c).sum(dim=1)
@@ -510,12 +560,11 @@ class _Trainer:
                 for _ in range(8):
                     self.clock.tick()
                     A = JtJ + (mu[:, None, None] * (diag + 1e-6 * dmean)[:, :, None]) * eye
-                    try:
-                        delta = -torch.linalg.solve(A, g[:, :, None])[:, :, 0]
-                    except RuntimeError:
+                    x, solved = _spd_solve(torch, A, g[:, :, None])
+                    if not bool(solved.any()):
                         mu *= 10
                         continue
-                    delta = delta.to(self.dtype)
+                    delta = (-x[:, :, 0]).to(self.dtype)
                     W1n = self.W1 + torch.stack([delta[:, 0:H], delta[:, H:2 * H], delta[:, 2 * H:3 * H]], dim=2)
                     b1n = self.b1 + delta[:, 3 * H:4 * H]
                     if full:
@@ -524,7 +573,7 @@ class _Trainer:
                         lossn = self.data_loss(W1n, b1n, w2n, b2n).double()
                     else:
                         w2n, b2n, lossn = self.project(W1n, b1n)
-                    ok = torch.isfinite(lossn) & (lossn < loss)
+                    ok = solved & torch.isfinite(lossn) & (lossn < loss)
                     mu = torch.where(ok, (mu / 3).clamp_min(1e-12), (mu * 4).clamp_max(1e12))
                     if ok.any():
                         self.W1 = torch.where(ok[:, None, None], W1n, self.W1)
