@@ -97,8 +97,14 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
         s = result["summary"]
         rel = s.get("rmse_rel")
         rel_txt = f" ({100 * rel:.2f} % of the maximum)" if isinstance(rel, (int, float)) else ""
-        self.report({'INFO'}, f"Fitted '{obj.name}' frame {s.get('frame')}: density RMSE {s.get('rmse', 0):.4g}"
-                              f"{rel_txt}, {s['floats']} floats for {s['voxel_floats']} voxels.")
+        msg = (f"Fitted '{obj.name}' frame {s.get('frame')}: density RMSE {s.get('rmse', 0):.4g}"
+               f"{rel_txt}, {s['floats']} floats for {s['voxel_floats']} voxels.")
+        if s.get("target_met") is False and isinstance(s.get("target_rmse"), (int, float)):
+            # a shortfall is never silent: say the target and what was reached
+            self.report({'WARNING'}, f"{msg} The target {s['target_rmse']:.4g} was NOT met in the time budget; "
+                                     "give the fit more time or a larger target error.")
+        else:
+            self.report({'INFO'}, msg)
         state.tag_redraw(context)
         return {'FINISHED'}
 

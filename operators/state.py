@@ -61,14 +61,14 @@ class QNET_PG_settings(PropertyGroup):
     # ------------------------------------------------------------------- fit
     neurons: IntProperty(name="Neurons", default=64, min=1, max=4096,
                          description="Hidden neurons of each net")
-    neurons_auto: BoolProperty(name="Auto Neurons", default=False,
-                               description="Search for the fewest neurons that meet the target error")
+    neurons_auto: BoolProperty(name="Auto Neurons", default=True,
+                               description="Per brick: more units where the error misses the target, fewer where the smoke is smooth")
     bricks: IntProperty(name="Bricks", default=1, min=1, max=16,
                         description="Bricks per axis (1: one net over the whole smoke)")
-    bricks_auto: BoolProperty(name="Auto Bricks", default=False,
-                              description="Search the brick grid too")
+    bricks_auto: BoolProperty(name="Auto Bricks", default=True,
+                              description="Bricks of about 10 voxels; empty ones get no net, each brick its own unit count")
     stop: EnumProperty(
-        name="Stop", default='TIME',
+        name="Stop", default='TARGET',
         items=[('TIME', "Time Budget", "Train for the time budget"),
                ('TARGET', "Target Error", "Stop as soon as the density error meets the target (time budget caps it)")])
     seconds: FloatProperty(name="Time Budget", default=30.0, min=0.5, max=36000.0, unit='TIME_ABSOLUTE',

@@ -136,16 +136,46 @@ def cmd_fit(args):
                   f"elapsed {p.get('elapsed', 0):.1f}s eta {p.get('eta', 0) or 0:.1f}s", file=sys.stderr, flush=True)
 
     vol.meta.setdefault("source", os.path.abspath(args.input))
-    proxy = fit(vol, neurons=args.neurons, bricks=args.bricks, seconds=args.seconds, target_rmse=args.target_rmse,
-                device=args.device, seed=args.seed, progress=progress)
+    neurons, bricks = args.neurons, args.bricks
+    if neurons is None and bricks is None:
+        neurons = bricks = "auto"
+    t_fit = time.perf_counter()
+    proxy = fit(vol, neurons=neurons if neurons is not None else "auto", bricks=bricks, seconds=args.seconds,
+                target_rmse=args.target_rmse, device=args.device, seed=args.seed, progress=progress,
+                max_floats=args.max_floats)
+    fit_seconds = time.perf_counter() - t_fit
     proxy.meta.update({"source": os.path.abspath(args.input), "frame": info.get("frame", vol.meta.get("frame")),
                        "grid": vol.meta.get("grid", args.grid)})
     proxy.save(args.output)
+    closing = _fit_closing(proxy, vol)
+    if not args.quiet or proxy.meta.get("target_met") is False:
+        print(f"fit: {closing}", file=sys.stderr, flush=True)
     return {"output": args.output, "volume": volume_summary(vol), **info, "model": {
         "floats": int(proxy.n_floats()), "voxels": int(vol.density.size), "nets": len(proxy.nets),
         "training": proxy.meta.get("training"), "neurons": proxy.meta.get("neurons"),
-        "bricks": proxy.meta.get("bricks"), "method": proxy.meta.get("method")},
-        "seconds": time.perf_counter() - t0}
+        "bricks": proxy.meta.get("bricks"), "method": proxy.meta.get("method"),
+        "render_cost": proxy.meta.get("render_cost"), "fit_seconds": fit_seconds,
+        "target_rmse": proxy.meta.get("target_rmse"), "target_met": proxy.meta.get("target_met")},
+        "closing": closing, "seconds": time.perf_counter() - t0}
+
+
+def _fit_closing(proxy, vol):
+    """One sentence on what the fit reached, the target and a shortfall (never silent)."""
+    m = proxy.meta
+    t = m.get("training") or {}
+    peak = max(float(t.get("max_density") or 0.0), 1e-30)
+    rmse = float(t.get("rmse", float("nan")))
+    size = (f"{proxy.n_floats()} floats ({vol.density.size / max(proxy.n_floats(), 1):.1f}x fewer than the "
+            f"{vol.density.size} voxels), {m.get('render_cost', 0):.1f} units per ray, {m.get('seconds', 0):.1f} s")
+    target = m.get("target_rmse")
+    if target is None:
+        return f"density RMSE {rmse:.4g} ({100 * rmse / peak:.2f} % of peak), {size}."
+    head = (f"density RMSE {rmse:.4g} ({100 * rmse / peak:.2f} % of peak) against the target {target:.4g} "
+            f"({100 * target / peak:.2f} %)")
+    if m.get("target_met"):
+        return f"{head}: met; {size}."
+    return (f"{head}: TARGET MISSED within the {m.get('seconds_budget', 0):.0f} s budget; {size}. "
+            "Give more --seconds or a larger --target-rmse.")
 
 
 def _suffixed(path, tag):
@@ -265,10 +295,15 @@ def build_parser():
     sp = sub.add_parser("fit", help="fit a Q-Net density proxy to a volume and save it as .npz")
     common(sp)
     sp.add_argument("-o", "--output", required=True, help="model .npz")
-    sp.add_argument("--neurons", type=_neurons, default=None, help="hidden units per net, or auto")
-    sp.add_argument("--bricks", type=_bricks, default=None, help="N, NxNxN or auto (default: one net)")
-    sp.add_argument("--seconds", type=float, default=60.0, help="time budget (default 60)")
-    sp.add_argument("--target-rmse", type=float, default=None, help="stop when the density RMSE reaches this")
+    sp.add_argument("--neurons", type=_neurons, default=None,
+                    help="hidden units per net, or auto (default auto; per brick in auto mode)")
+    sp.add_argument("--bricks", type=_bricks, default=None,
+                    help="N, NxNxN or auto (default auto; 1 = one net)")
+    sp.add_argument("--seconds", type=float, default=60.0, help="time budget, kept within 10 %% (default 60)")
+    sp.add_argument("--target-rmse", type=float, default=None,
+                    help="density RMSE to reach (default in auto mode: 3 %% of the peak density)")
+    sp.add_argument("--max-floats", type=int, default=None,
+                    help="auto mode: most floats the model may store (default voxels / 10)")
     sp.add_argument("--device", default="cpu", help="cpu or cuda")
     sp.add_argument("--seed", type=int, default=0)
     sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

@@ -101,6 +101,7 @@ def model_summary(proxy):
         "method": m.get("method"), "iterations": m.get("iterations"),
         "rmse": tr.get("rmse"), "rmse_rel": tr.get("rmse_rel"), "max_abs": tr.get("max_abs"),
         "max_density": tr.get("max_density"), "target_met": m.get("target_met"),
+        "target_rmse": m.get("target_rmse"), "render_cost": m.get("render_cost"),
         "seconds": m.get("seconds"), "floats": floats, "voxel_floats": voxels,
         "compression": (voxels / floats) if floats else 0.0,
     }

@@ -171,3 +171,25 @@ def test_image_writers_reject_bad_shapes():
         exr_bytes({"Y": np.zeros((0, 3))})
     with pytest.raises(QNetError):
         png_bytes(np.zeros((2, 2, 5)))
+
+
+def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
+    # no --neurons/--bricks: auto mode, target 3 % of the peak, the float cap
+    x = np.stack(np.meshgrid(*[np.arange(20.0)] * 3, indexing="ij"), axis=-1)
+    d = np.exp(-((x - 9.5) ** 2).sum(-1) / 12.0).astype(np.float32)
+    d[d < 1e-3] = 0
+    vol = tmp_path / "v.npz"
+    np.savez(vol, density=d, index_to_world=np.eye(4))
+    r = cli("fit", vol, "-o", tmp_path / "m.npz", "--seconds", 20, "--json", "--quiet")
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)["model"]
+    assert m["target_rmse"] == pytest.approx(0.03 * float(d.max()))
+    assert m["target_met"] is True and m["training"]["rmse"] <= m["target_rmse"]
+    assert m["floats"] <= d.size // 10 and m["render_cost"] > 0
+    assert "met" in json.loads(r.stdout)["closing"]
+    # an unreachable target in a tiny budget: exit 0, but said on stderr and in the JSON
+    r = cli("fit", vol, "-o", tmp_path / "m2.npz", "--seconds", 2, "--target-rmse", 1e-7, "--json", "--quiet")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["model"]["target_met"] is False and "TARGET MISSED" in out["closing"]
+    assert "TARGET MISSED" in r.stderr and "1e-07" in r.stderr

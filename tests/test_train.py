@@ -275,36 +275,94 @@ def test_fitted_proxy_survives_save_and_load(tmp_path):
 
 # ---------------------------------------------------------------- auto mode
 def test_auto_mode_meets_target_and_uses_fewer_neurons_for_easier_volume():
-    # one wide blob (met with 16 neurons when measured) vs two narrow ones (>= 64)
+    # one wide blob vs two narrow ones, one net each: the unit ladder climbs further for the hard one
     easy = _volume(_blob(12, centre=(5.5, 5.5, 5.5), sigma=2.5, amp=1.0, cut=1e-2))
     hard = _volume(_blob(12, centre=(3.0, 3.5, 3.0), sigma=1.3, amp=1.0, cut=1e-2)
                    + _blob(12, centre=(8.5, 8.0, 8.5), sigma=1.3, amp=1.0, cut=1e-2))
     target = 0.03
-    pe = fit(easy, neurons="auto", seconds=30, target_rmse=target, seed=0)
-    ph = fit(hard, neurons="auto", seconds=30, target_rmse=target, seed=0)
+    pe = fit(easy, neurons="auto", bricks=1, seconds=30, target_rmse=target, seed=0, max_floats=10_000)
+    ph = fit(hard, neurons="auto", bricks=1, seconds=30, target_rmse=target, seed=0, max_floats=10_000)
     assert pe.meta["target_met"] is True
     assert _rmse(pe, easy) <= target
     assert pe.meta["neurons"] < ph.meta["neurons"]
-    tried = pe.meta["auto_search"]["tried"]
-    assert tried[-1]["met"] and not any(t["met"] for t in tried[:-1])
-    assert [t["neurons"] for t in tried] == list(train.AUTO_NEURONS[:len(tried)])
+    s = pe.meta["auto_search"]
+    assert s["target_rmse"] == target and s["reached_rmse"] == pytest.approx(_rmse(pe, easy), rel=1e-6)
+    assert s["rounds"][-1]["rmse"] == pytest.approx(s["reached_rmse"])
 
 
-def test_auto_bricks_picks_the_cheapest_candidate_that_met_the_target():
+def _detail_and_smooth(n=24):
+    """A gentle ramp filling whole 8-voxel bricks on one side (x < 16, z < 8), a
+    cluster of sharp blobs in the far corner brick, empty bricks between."""
+    d = np.zeros((n, n, n), np.float32)
+    d[:16, :, :8] = 0.3 + 0.01 * np.arange(16)[:, None, None]
+    rng = np.random.default_rng(3)
+    for c in rng.uniform(17.5, 21.5, (6, 3)):
+        d = d + _blob(n, centre=tuple(c), sigma=0.9, amp=0.8, cut=2e-2)
+    return d
+
+
+def test_auto_mode_is_adaptive_per_brick_and_within_the_float_cap():
+    vol = _volume(_detail_and_smooth())
+    peak = float(vol.density.max())
+    target = 0.03 * peak
+    p = fit(vol, neurons="auto", bricks="auto", seconds=60, target_rmse=target, seed=0)
+    assert p.meta["target_met"] is True and _rmse(p, vol) <= target
+    # never more floats than voxels / 10
+    assert p.n_floats() == p.meta["floats"] <= vol.density.size // train.AUTO_FLOAT_RATIO
+    units = p.meta["units_per_brick"]
+    assert units == p.hidden and len(set(units)) > 1      # the unit count differs per brick
+    assert p.meta["bricks_empty"] > 0                       # the empty middle gets no net
+    # the sharp corner carries more units than any brick of the ramp
+    centre = [0.5 * (n.lo + n.hi) for n in p.nets]
+    sharp = [n.hidden for n, c in zip(p.nets, centre) if c.min() > 16]
+    ramp = [n.hidden for n, c in zip(p.nets, centre) if c[0] < 16 and c[2] < 8]
+    assert sharp and ramp and min(sharp) > max(ramp)
+    assert p.meta["render_cost"] > 0
+
+
+def test_auto_mode_says_when_the_target_was_missed():
+    vol = _volume(_detail_and_smooth())
+    target = 1e-4 * float(vol.density.max())
+    p = fit(vol, neurons="auto", bricks="auto", seconds=3, target_rmse=target, seed=0)
+    s = p.meta["auto_search"]
+    assert p.meta["target_met"] is False and s["target_met"] is False
+    assert s["reached_rmse"] > s["target_rmse"] == target
+    assert p.n_floats() <= vol.density.size // train.AUTO_FLOAT_RATIO
+
+
+def test_auto_mode_default_target_is_three_percent_of_peak():
     vol = _volume(_two_blobs())
-    target = 0.05 * float(vol.density.max())
-    p = fit(vol, neurons="auto", bricks="auto", seconds=30, target_rmse=target, seed=0)
-    tried = p.meta["auto_search"]["tried"]
-    met = [t for t in tried if t["met"]]
-    assert p.meta["target_met"] is True and met
-    cheapest = min(met, key=lambda t: (t["render_cost"], t["floats"]))
-    assert (p.meta["bricks"], p.meta["neurons"]) == (cheapest["bricks"], cheapest["neurons"])
-    assert _rmse(p, vol) <= target
-    # pruning: a candidate is only tried when it is cheaper than every success before it
-    for i, t in enumerate(tried):
-        earlier = [(u["render_cost"], u["floats"]) for u in tried[:i] if u["met"]]
-        if earlier:
-            assert (t["render_cost"], t["floats"]) < min(earlier)
+    p = fit(vol, neurons="auto", bricks="auto", seconds=20, seed=0)
+    assert p.meta["auto_search"]["target_rmse"] == pytest.approx(0.03 * float(vol.density.max()))
+
+
+def test_render_cost_counts_units_along_axis_rays():
+    # 2x1x1 bricks, 4 and 0 units: x rays cross 4 units; y and z rays hit half the columns, 4 each
+    edges = [[0, 2, 4], [0, 3], [0, 5]]
+    assert train.render_cost((2, 1, 1), edges, [[[4]], [[0]]]) == 4.0
+    # 4 and 8 units: x rays cross both (12); y/z rays cross one, the two halves equally wide (6)
+    assert train.render_cost((2, 1, 1), edges, [[[4]], [[8]]]) == pytest.approx((12 + 6 + 6) / 3)
+
+
+# ------------------------------------------------------------------ budget
+@pytest.mark.parametrize("kw", [dict(neurons=64, bricks=None, method="vp-lm"),
+                                dict(neurons=256, bricks=None),
+                                dict(neurons=24, bricks=3, method="adam"),
+                                dict(neurons="auto", bricks="auto", target_rmse=1e-6)])
+def test_the_budget_is_a_promise(kw):
+    # A fit asked for far more than its budget allows returns within
+    # 1.1 x seconds + SETUP_S (the one-time torch warm-up is done before).
+    train._import_torch()
+    vol = _volume(_detail_and_smooth(32))
+    seconds = 2.0
+    events = []
+    import time
+    t0 = time.perf_counter()
+    p = fit(vol, seconds=seconds, seed=0, progress=events.append, **kw)
+    elapsed = time.perf_counter() - t0
+    assert elapsed <= 1.1 * seconds + train.SETUP_S
+    assert events[-1]["stage"] == "done" and p.meta["seconds"] <= elapsed
+    assert len(p.nets) >= 1
 
 
 def test_target_rmse_stops_early():

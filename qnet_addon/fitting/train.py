@@ -75,10 +75,22 @@ PROGRESS_INTERVAL = 0.1
 SMALL_WORK = 1_000_000      # samples x neurons below which CPU fits use one thread
 STALL_WINDOW = 25
 STALL_REL = 1e-4
-# Auto-search ladders (see _auto_fit).
-AUTO_NEURONS = (4, 8, 16, 32, 64, 128, 256, 512)
-AUTO_BRICKS = ((1, 1, 1), (2, 2, 2), (3, 3, 3), (4, 4, 4), (6, 6, 6))
+# Auto search (see _auto_fit).
+AUTO_UNITS = (2, 4, 8, 16, 32, 64, 128, 256, 512)   # the per-brick unit ladder
+AUTO_START_UNITS = 8
+AUTO_BRICK_EDGE = 10          # voxels per brick side of the auto grid
+AUTO_FLOAT_RATIO = 10         # never more floats than grid voxels / this, unless asked
+AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
+AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
+AUTO_MAX_SAMPLES = 262144
+AUTO_FIRST_ROUND = 0.4        # share of the budget left for the first round
+AUTO_LATER_ROUND = 0.35       # ... and for each later one
+AUTO_MIN_ROUND_S = 0.3
+AUTO_MIN_GAIN = 1e-3          # a round that moves no brick must lower the error by this much
 AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
+# The budget promise: fit() returns within 1.1 x seconds + SETUP_S (the
+# one-time torch/optimiser warm-up of a process is not counted in seconds).
+SETUP_S = 2.0
 
 
 
@@ -168,6 +180,9 @@ class _Clock:
         self.iteration = 0
         self.loss = float("nan")
         self.rmse = float("nan")
+        # While strict, every tick past the deadline raises _OutOfTime: the
+        # optimisers keep their last accepted parameters, so any step can stop.
+        self.strict = False
 
     def elapsed(self):
         return time.perf_counter() - self.start
@@ -192,6 +207,8 @@ class _Clock:
             self.last = now
             self.progress(dict(iteration=int(self.iteration), loss=float(self.loss), rmse=float(self.rmse),
                                elapsed=now - self.start, eta=max(0.0, self.deadline - now), stage=self.stage))
+        if self.strict and now > self.deadline:
+            raise _OutOfTime()
 
 
 # ------------------------------------------------------------------ bricking
@@ -263,6 +280,7 @@ class _Problem:
         grads = np.gradient(t / self.y_scale) if min(t.shape) > 1 else [np.zeros_like(t)] * 3
         self.grid = _normalise_bricks(bricks, self.shape)
         e = [_edges(n, b) for n, b in zip(self.shape, self.grid)]
+        self.edges = e
         self.bricks = []   # dicts for the non-empty bricks
         self.empty = 0
         sizes = []
@@ -314,18 +332,6 @@ class _Problem:
             b["grad_p"] = gn[sel] / gn[sel].sum() if len(sel) else gn[sel]
             b["extent"] = np.array(vals.shape, dtype=np.float64)
 
-    # Brick-ray statistics for the auto search.
-    def bricks_crossed(self):
-        occ = np.zeros(self.grid, dtype=bool)
-        for b in self.bricks:
-            occ[b["index"]] = True
-        vals = []
-        for axis in range(3):
-            cnt = occ.sum(axis=axis)
-            if (cnt > 0).any():
-                vals.append(float(cnt[cnt > 0].mean()))
-        return float(np.mean(vals)) if vals else 0.0
-
 
 # ------------------------------------------------------------- the trainer
 class _Trainer:
@@ -333,21 +339,25 @@ class _Trainer:
     ridge_override = None
     edge_steep = (0.1, 1.0)
 
-    def __init__(self, torch, prob, neurons, dtype, device, seed, clock):
+    def __init__(self, torch, prob, neurons, dtype, device, seed, clock, bricks=None, init=None):
+        """``bricks``: the subset of ``prob.bricks`` to train (default all).
+        ``init``: optional warm start, a list with one (W1 (h, 3), b1 (h,)) per
+        brick (h <= neurons): those hidden units replace the first h random ones."""
         self.torch = torch
         self.prob = prob
+        self.bricks = bricks = list(prob.bricks if bricks is None else bricks)
         self.H = H = int(neurons)
         self.dtype = dtype
         self.dev = device
         self.clock = clock
-        B = len(prob.bricks)
+        B = len(bricks)
         self.B = B
         rng = np.random.default_rng(seed)
-        nmax = max(len(b["y"]) for b in prob.bricks)
+        nmax = max(len(b["y"]) for b in bricks)
         U = np.zeros((B, nmax, 3))
         Y = np.zeros((B, nmax))
         Wt = np.zeros((B, nmax))
-        for i, b in enumerate(prob.bricks):
+        for i, b in enumerate(bricks):
             n = len(b["y"])
             U[i, :n], Y[i, :n], Wt[i, :n] = b["u"], b["y"], b["w"]
         Wt /= prob.n_total     # weighted sum of squares = full-grid MSE estimate (normalised units)
@@ -358,7 +368,7 @@ class _Trainer:
         # random unit normals and random steepness (transition 1 voxel .. the box).
         W1 = np.zeros((B, H, 3))
         b1 = np.zeros((B, H))
-        for i, b in enumerate(prob.bricks):
+        for i, b in enumerate(bricks):
             occ = b["occ_u"]
             ext = b["extent"]
             p = occ[rng.integers(0, len(occ), H)] + rng.uniform(-1, 1, (H, 3)) / ext
@@ -378,6 +388,10 @@ class _Trainer:
             v /= np.linalg.norm(v, axis=1, keepdims=True)
             W1[i] = (s[:, None] * v) * (ext / 2.0)[None, :]
             b1[i] = -np.einsum("hd,hd->h", W1[i], p)
+            if init is not None:
+                w_old, b_old = init[i]
+                h = min(H, len(b_old))
+                W1[i, :h], b1[i, :h] = w_old[:h], b_old[:h]
         self.W1, self.b1 = t(W1), t(b1)
         self.ridge = self.ridge_override if self.ridge_override is not None else 1e-9
         self.w2, self.b2, loss0 = self.project(self.W1, self.b1)
@@ -439,8 +453,9 @@ class _Trainer:
         c.tick()
 
     # ------------------------------------------------------ full-grid error
-    def full_error(self, W1=None, b1=None, w2=None, b2=None, chunk_elems=1 << 22):
-        """(sse, max_abs) over every voxel of the tight bounds, ORIGINAL units.
+    def full_error(self, W1=None, b1=None, w2=None, b2=None, chunk_elems=1 << 22, per_brick=False):
+        """(sse, max_abs) over every voxel of the trained bricks, ORIGINAL units
+        (with ``per_brick``: sse and max_abs as arrays, one entry per brick).
 
         Always in float64, like the proxy's own evaluation."""
         torch = self.torch
@@ -449,11 +464,11 @@ class _Trainer:
         b1 = (self.b1 if b1 is None else b1).to(f64)
         w2 = (self.w2 if w2 is None else w2).to(f64)
         b2 = (self.b2 if b2 is None else b2).to(f64)
-        sse = 0.0
-        mx = 0.0
+        sse = np.zeros(self.B)
+        mx = np.zeros(self.B)
         step = max(1, chunk_elems // max(1, self.H))
         with torch.no_grad():
-            for i, b in enumerate(self.prob.bricks):
+            for i, b in enumerate(self.bricks):
                 u, y = b["u_full"], b["y_full"]
                 for s in range(0, len(y), step):
                     self.clock.tick()
@@ -461,9 +476,11 @@ class _Trainer:
                     S = self.feats(W1[i:i + 1], b1[i:i + 1], U)
                     f = self.predict(S, w2[i:i + 1], b2[i:i + 1])[0].double().cpu().numpy()
                     err = (f - y[s:s + step]) * self.prob.y_scale
-                    sse += float(np.dot(err, err))
-                    mx = max(mx, float(np.abs(err).max()))
-        return sse, mx
+                    sse[i] += float(np.dot(err, err))
+                    mx[i] = max(mx[i], float(np.abs(err).max()))
+        if per_brick:
+            return sse, mx
+        return float(sse.sum()), float(mx.max())
 
     def full_rmse(self, **kw):
         sse, _ = self.full_error(**kw)
@@ -486,7 +503,13 @@ class _Trainer:
         self.clock.tick(force=True)
         if max_iter is not None and max_iter <= 0:
             return
-        fn()
+        self.clock.strict = True
+        try:
+            fn()
+        except _OutOfTime:
+            pass        # the last accepted parameters stand
+        finally:
+            self.clock.strict = False
 
     def _stop(self, loss_total):
         """True when time or iterations are up or the target is met on the full grid."""
@@ -641,7 +664,8 @@ class _Trainer:
                 opt.step(closure)
             except _OutOfTime:
                 self.iterations = base + int(opt.state[params[0]].get("n_iter", 0))
-                self.W1, self.b1, self.w2, self.b2 = best["W1"], best["b1"], best["w2"], best["b2"]
+                if "W1" in best:
+                    self.W1, self.b1, self.w2, self.b2 = best["W1"], best["b1"], best["w2"], best["b2"]
                 return
             self.iterations = base + per
             self.W1, self.b1, self.w2, self.b2 = best["W1"], best["b1"], best["w2"], best["b2"]
@@ -701,6 +725,11 @@ class _Trainer:
     def params_numpy(self):
         return [a.detach().double().cpu().numpy() for a in (self.W1, self.b1, self.w2, self.b2)]
 
+    def brick_params(self):
+        """One (W1, b1, w2, b2) tuple of numpy arrays per trained brick."""
+        W1, b1, w2, b2 = self.params_numpy()
+        return [(W1[i], b1[i], w2[i], float(b2[i])) for i in range(self.B)]
+
 
 # ------------------------------------------------------------------ public
 def _resolve_dtype(torch, dtype):
@@ -738,53 +767,62 @@ def _pick_method(method, neurons):
     return method
 
 
-def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, clock, method, max_iter=None):
-    method = _pick_method(method, neurons)
+def _train(torch, prob, bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method, max_iter=None,
+           init=None):
+    """Train one batch of bricks with the same unit count for at most ``seconds``
+    (the final float64 evaluation included).  Returns (trainer, sse, max_abs),
+    sse and max_abs per brick over every voxel, original units."""
     clock.stage = "init"
     clock.tick(force=True)
-    t0 = clock.elapsed()
     outer = clock.deadline
+    n_vox = sum(len(b["y_full"]) for b in bricks)
     # Reserve time for the final float64 full-grid evaluation (measured ~4e7
     # voxel x neuron evaluations a second on one busy core).
-    reserve = min(0.25 * seconds, 0.05 + prob.n_total * neurons / 3e7)
+    reserve = min(0.25 * seconds, 0.05 + n_vox * neurons / 3e7)
     clock.deadline = min(outer, time.perf_counter() + seconds - reserve)
     # Tiny problems run single-threaded on CPU: their ops are too small to
     # split, and OpenMP threads on a busy machine cost more than they give
     # (measured: 60 LM steps of a 16^3, 32-neuron fit, 0.3 s vs 10+ s).
     threads = torch.get_num_threads()
-    work = len(prob.bricks) * max(len(b["y"]) for b in prob.bricks) * neurons
+    work = len(bricks) * max(len(b["y"]) for b in bricks) * neurons
     small = dev.type == "cpu" and work < SMALL_WORK and threads > 1
     if small:
         torch.set_num_threads(1)
     try:
-        tr = _Trainer(torch, prob, neurons, dt, dev, seed, clock)
+        tr = _Trainer(torch, prob, neurons, dt, dev, seed, clock, bricks=bricks, init=init)
         tr.run(method, target_rmse, max_iter)
         clock.deadline = outer
         clock.stage = "evaluating"
         clock.tick(force=True)
-        sse, mx = tr.full_error()
+        sse, mx = tr.full_error(per_brick=True)
     finally:
         clock.deadline = outer
         if small:
             torch.set_num_threads(threads)
-    mse = sse / prob.n_total
+    return tr, sse, mx
+
+
+def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, clock, method, max_iter=None):
+    method = _pick_method(method, neurons)
+    t0 = clock.elapsed()
+    tr, sse, mx = _train(torch, prob, prob.bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method,
+                         max_iter)
+    mse = float(sse.sum()) / prob.n_total
     rmse = math.sqrt(mse)
-    W1, b1, w2, b2 = tr.params_numpy()
     info = dict(method=method, neurons=int(neurons), iterations=int(tr.iterations),
-                mse=mse, rmse=rmse, max_abs=mx, rmse_rel=rmse / prob.y_scale,
+                mse=mse, rmse=rmse, max_abs=float(mx.max()), rmse_rel=rmse / prob.y_scale,
                 train_seconds=clock.elapsed() - t0, target_met=(None if target_rmse is None else bool(rmse <= target_rmse)),
                 history=tr.history)
-    return (W1, b1, w2, b2), info
+    return tr.brick_params(), info
 
 
 def _build_proxy(volume, prob, params, info, extra_meta):
     from .. import __version__
     from ..proxy import Net, Proxy
-    W1, b1, w2, b2 = params
     nets = []
-    for i, b in enumerate(prob.bricks):
-        nets.append(Net(W1=np.ascontiguousarray(W1[i]), b1=np.ascontiguousarray(b1[i]),
-                        w2=np.ascontiguousarray(w2[i]), b2=float(b2[i]),
+    for b, (W1, b1, w2, b2) in zip(prob.bricks, params):
+        nets.append(Net(W1=np.ascontiguousarray(W1), b1=np.ascontiguousarray(b1),
+                        w2=np.ascontiguousarray(w2), b2=float(b2),
                         lo=np.asarray(b["lo"], dtype=np.float64), hi=np.asarray(b["hi"], dtype=np.float64),
                         y_scale=float(prob.y_scale), y_shift=float(prob.y_shift)))
     grid = None if prob.grid == (1, 1, 1) else tuple(int(v) for v in prob.grid)
@@ -805,13 +843,32 @@ def _build_proxy(volume, prob, params, info, extra_meta):
     return Proxy(brick_grid=grid, **args)
 
 
-def _proxy_floats(n_bricks, neurons):
+def _net_floats(neurons):
     # W1 (3H) + b1 (H) + w2 (H) + b2 + lo/hi (6) + y_scale/y_shift (2) per net
-    return n_bricks * (5 * neurons + 1 + 8)
+    return 5 * int(neurons) + 1 + 8
+
+
+def render_cost(grid_shape, edges, units):
+    """Mean hidden units a ray evaluates, summed over the bricks it crosses,
+    over the axis-aligned rays through the tight bounds that cross a brick
+    with units (one ray per voxel column, the three axes averaged).
+
+    ``units``: (nx, ny, nz) array of units per brick cell (0 = empty)."""
+    units = np.asarray(units, dtype=np.float64).reshape(grid_shape)
+    widths = [np.diff(e).astype(np.float64) for e in edges]
+    vals = []
+    for axis in range(3):
+        per_ray = units.sum(axis=axis)                      # units along a ray of this brick column
+        o = [w for i, w in enumerate(widths) if i != axis]
+        rays = np.outer(o[0], o[1])                         # voxel columns in each brick column
+        hit = per_ray > 0
+        if hit.any():
+            vals.append(float((per_ray[hit] * rays[hit]).sum() / rays[hit].sum()))
+    return float(np.mean(vals)) if vals else 0.0
 
 
 def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, device="cpu", seed=0,
-        dtype=None, progress=None, cancel=None, method=None, max_samples=None, max_iter=None):
+        dtype=None, progress=None, cancel=None, method=None, max_samples=None, max_iter=None, max_floats=None):
     """Fit a neural density proxy to ``volume`` and return a ``Proxy``.
 
     neurons: hidden units per net (default 256 single / 24 per brick), or "auto".
@@ -819,7 +876,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
              ints for a grid of bricks over the tight bounds (empty bricks get no
              net); or "auto".
     seconds: wall-clock budget for the whole call (sampling, training, final
-             evaluation).  target_rmse: stop as soon as the density RMSE over
+             evaluation), a promise: the call returns within 1.1 x seconds +
+             SETUP_S, whatever the mode (``tests/test_train.py`` checks it).
+             target_rmse: stop as soon as the density RMSE over
              every voxel of the tight bounds (original units) is at most this.
     method:  None (the measured default) or one of METHODS.
     max_iter: optional cap on optimiser iterations (with it, and no target, a
@@ -827,6 +886,8 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
              a pure time budget is not, since it decides the iteration count).
     max_samples: training-sample budget (see the module docstring); default
              DEFAULT_MAX_SAMPLES["single"] for one net, ["bricked"] for bricks.
+    max_floats: auto mode only: the most floats the proxy may store (default
+             the voxel count of the grid / AUTO_FLOAT_RATIO).
     progress(dict(iteration, loss, rmse, elapsed, eta, stage)) is called at
     every stage change and then at most every PROGRESS_INTERVAL (0.1 s); the
     work between two polls is chunked so the longest gap measured on the plume
@@ -844,19 +905,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     in ``meta["bricks"]``.  Tiny CPU problems run with one torch thread
     (restored afterwards).
 
-    Auto mode (``neurons="auto"`` and/or ``bricks="auto"``) needs a target
-    (default 3 % of the maximum density).  For each brick grid on the ladder
-    AUTO_BRICKS, finest first (just the given grid when bricks is fixed), it
-    doubles the neurons along AUTO_NEURONS (just the given count when fixed)
-    until a fit meets the target, skipping every candidate whose render cost
-    (neurons x mean non-empty bricks crossed by an axis-aligned ray) is not
-    below the best found so far; ties go to fewer stored floats.  Each grid
-    gets an equal share of the remaining budget, each candidate at most half
-    of its grid's share; a candidate stops as soon as it meets the target,
-    stalls, or reaches AUTO_MAX_ITER iterations (so the search does not depend
-    on the machine's speed while the budget lasts).  The cheapest candidate
-    that met the target wins; if none did, the one with the lowest RMSE is returned and
-    ``meta['target_met']`` is False.
+    Auto mode (``neurons="auto"`` and/or ``bricks="auto"``): see _auto_fit.
+    ``meta["target_met"]`` says whether the target was reached;
+    ``meta["auto_search"]`` holds the rounds, the reached error and the target.
     """
     # One-time imports are not counted in ``seconds``; only the L-BFGS/Adam
     # paths use torch.optim (whose first optimiser imports torch._dynamo).
@@ -882,6 +933,8 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
         raise FitError(f"neurons must be a positive int or 'auto', got {neurons!r}.")
     if target_rmse is not None and not (target_rmse > 0):
         raise FitError(f"target_rmse must be positive, got {target_rmse!r}.")
+    if max_floats is not None and not (max_floats >= 1):
+        raise FitError(f"max_floats must be a positive number, got {max_floats!r}.")
     threads = torch.get_num_threads()
     rng = np.random.default_rng(seed)
     clock.stage = "sampling"
@@ -895,10 +948,13 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
         search = None
     else:
         prob, params, info, search = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples,
-                                              dev, seed, dt, clock, method)
+                                              dev, seed, dt, clock, method, max_floats)
+        target_rmse = search["target_rmse"]
+    units = [len(p[1]) for p in params]
     extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
                  seconds=clock.elapsed(), seconds_budget=float(seconds), target_rmse=target_rmse,
-                 target_met=info["target_met"], floats=_proxy_floats(len(prob.bricks), info["neurons"]),
+                 target_met=info["target_met"], floats=int(sum(_net_floats(h) for h in units)),
+                 units_per_brick=units, render_cost=_prob_render_cost(prob, units),
                  train_samples=int(sum(len(b["y"]) for b in prob.bricks)))
     if search is not None:
         extra["auto_search"] = search
@@ -909,51 +965,178 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     return _build_proxy(volume, prob, params, info, extra)
 
 
-def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method):
+def _prob_render_cost(prob, units):
+    cells = np.zeros(prob.grid)
+    for b, h in zip(prob.bricks, units):
+        cells[b["index"]] = h
+    return render_cost(prob.grid, prob.edges, cells)
+
+
+def _auto_grid(shape, edge):
+    return tuple(max(1, int(math.ceil(n / edge))) for n in shape)
+
+
+def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats):
+    """Adaptive search for the least render cost that meets the target.
+
+    The grid: ``bricks`` when given, else bricks of about AUTO_BRICK_EDGE
+    voxels a side over the tight bounds (coarsened while even the smallest nets
+    would not fit the float cap).  Empty bricks get nothing.  Every non-empty
+    brick starts at AUTO_START_UNITS units (or the given ``neurons``); then
+    rounds, each training the bricks that changed (batched per unit count,
+    warm-started from their previous hidden layer):
+
+    * while the full-grid RMSE misses the target, the bricks with the largest
+      error (those above the target per voxel, worst first, until they carry
+      the excess) move one step up AUTO_UNITS, within the float cap
+      (``max_floats``, default grid voxels / AUTO_FLOAT_RATIO);
+    * once it is met, the smoothest bricks (error per voxel under
+      AUTO_SMOOTH x target^2) try one step down, keeping the step where the
+      total stays within the target;
+    * bricks that did not move keep training where they stopped.
+
+    A brick keeps whichever of its candidates had the lower error (upward) or
+    the fewer units within the error budget (downward).  It stops when the
+    target is met and nothing is left to shrink, or the budget runs out; the
+    result says the reached RMSE and the target either way.
+    """
     rng = np.random.default_rng(seed)
-    probe = _Problem(volume, None, 1, rng)     # cheap: only for the max density
+    d = np.asarray(volume.density)
     if target_rmse is None:
-        target_rmse = 0.03 * probe.y_scale
-    # Finest grid first: small nets on small bricks fit fast and usually meet
-    # the target early, which bounds the cost every later candidate must beat.
-    grids = tuple(reversed(AUTO_BRICKS)) if bricks == "auto" else (bricks,)
-    ladder = AUTO_NEURONS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),)
-    best = None       # (cost, floats, prob, params, info)
-    fallback = None
-    tried = []
-    seen = set()
-    for gi, g in enumerate(grids):
-        prob = _Problem(volume, g, max_samples, np.random.default_rng(seed))
-        if tuple(prob.grid) in seen:
-            continue
-        seen.add(tuple(prob.grid))
-        crossed = max(prob.bricks_crossed(), 1.0)
-        # each grid gets an equal share of what is left
-        grid_end = time.perf_counter() + clock.left() / (len(grids) - gi)
-        for H in ladder:
-            cost = H * crossed
-            floats = _proxy_floats(len(prob.bricks), H)
-            if best is not None and (cost, floats) >= best[:2]:
+        peak = float(np.max(np.abs(d))) if d.size else 0.0
+        target_rmse = AUTO_TARGET_FRACTION * peak
+    voxels = int(d.size)
+    cap = int(max_floats) if max_floats is not None else max(1, voxels // AUTO_FLOAT_RATIO)
+    ladder = AUTO_UNITS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),)
+    start = ladder.index(AUTO_START_UNITS) if neurons == "auto" else 0
+    if bricks == "auto":
+        probe = _Problem(volume, (1, 1, 1), 1, rng)
+        edge = AUTO_BRICK_EDGE
+        while True:
+            grid = _auto_grid(probe.shape, edge)
+            prob = _Problem(volume, grid, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed))
+            if len(prob.bricks) * _net_floats(ladder[0]) <= cap or grid == (1, 1, 1):
                 break
-            left = min(clock.left(), grid_end - time.perf_counter())
-            if left <= 0.05:
+            edge *= 1.5
+    else:
+        prob = _Problem(volume, bricks, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed))
+    B = len(prob.bricks)
+    n_b = np.array([len(b["y_full"]) for b in prob.bricks], dtype=np.float64)
+    T2 = target_rmse ** 2
+    budget_sse = T2 * prob.n_total
+    level = np.full(B, start)
+    while level.max() > 0 and sum(_net_floats(ladder[v]) for v in level) > cap:
+        level = np.maximum(level - 1, 0)
+    params = [None] * B
+    sse = np.full(B, np.inf)
+    mx = np.zeros(B)
+    trial = level.copy()           # the unit level each brick trains at next
+    floor = np.zeros(B, dtype=int)  # the lowest level a brick may still try
+    todo = np.ones(B, dtype=bool)  # bricks trained in the next round
+    rounds = []
+    iterations = 0
+    history = []
+    seconds0 = clock.left()
+    rnd = 0
+    total_prev = float("inf")
+    level_prev = level.copy()
+    while clock.left() > AUTO_MIN_ROUND_S and todo.any():
+        rnd += 1
+        share = clock.left() * (AUTO_FIRST_ROUND if rnd == 1 else AUTO_LATER_ROUND)
+        share = max(share, min(clock.left(), AUTO_MIN_ROUND_S))
+        idx = np.flatnonzero(todo)
+        work = {lv: float(sum(n_b[i] for i in idx if trial[i] == lv)) * ladder[lv] for lv in set(trial[idx])}
+        total_work = sum(work.values())
+        moved = []
+        for lv in sorted(work):
+            members = [int(i) for i in idx if trial[i] == lv]
+            H = ladder[lv]
+            secs = min(clock.left(), share * work[lv] / total_work)
+            if secs <= 0.05:
                 break
-            clock.stage = f"auto bricks={prob.grid} neurons={H}"
+            init = None
+            if any(params[i] is not None for i in members):
+                init = [_shrink(params[i], H) if params[i] is not None else (np.zeros((0, 3)), np.zeros(0))
+                        for i in members]
+            clock.stage = f"auto round {rnd}: {len(members)} bricks x {H} units"
             m = _pick_method(method, H)
-            params, info = _fit_one(torch, volume, prob, H, left / 2 if len(ladder) > 1 else left, target_rmse,
-                                    dev, seed, dt, clock, m, max_iter=AUTO_MAX_ITER[m])
-            tried.append(dict(bricks=list(prob.grid), neurons=H, render_cost=cost, floats=floats,
-                              rmse=info["rmse"], met=bool(info["rmse"] <= target_rmse),
-                              seconds=info["train_seconds"]))
-            if info["rmse"] <= target_rmse:
-                best = (cost, floats, prob, params, info)
+            tr, s_new, m_new = _train(torch, prob, [prob.bricks[i] for i in members], H, secs, None, dev,
+                                      seed + rnd, dt, clock, m, max_iter=AUTO_MAX_ITER[m], init=init)
+            iterations += tr.iterations
+            history += tr.history
+            for j, i in enumerate(tr.brick_params()):
+                k = members[j]
+                moved.append((k, lv, s_new[j], m_new[j], i))
+        # accept: upward / same level if the error dropped; downward within the budget
+        down = []
+        for k, lv, s_k, m_k, p_k in moved:
+            if params[k] is None or lv >= level[k]:
+                if params[k] is None or s_k < sse[k]:
+                    params[k], sse[k], mx[k], level[k] = p_k, s_k, m_k, lv
+            else:
+                down.append((s_k - sse[k], k, lv, s_k, m_k, p_k))
+        slack = budget_sse - float(sse.sum())
+        for inc, k, lv, s_k, m_k, p_k in sorted(down, key=lambda t: t[0]):
+            if inc <= slack:
+                slack -= max(inc, 0.0)
+                params[k], sse[k], mx[k], level[k] = p_k, s_k, m_k, lv
+            else:
+                floor[k] = level[k]       # this brick does not try fewer units again
+        before = total_prev
+        total = total_prev = float(sse.sum())
+        floats = sum(_net_floats(ladder[v]) for v in level)
+        units = [ladder[v] for v in level]
+        changed = any(lv != level_prev[k] for k, lv in enumerate(level))
+        level_prev = level.copy()
+        rounds.append(dict(round=rnd, rmse=math.sqrt(total / prob.n_total), floats=int(floats),
+                           render_cost=_prob_render_cost(prob, units), trained=int(len(moved)),
+                           seconds=round(seconds0 - clock.left(), 3)))
+        if not moved or (not changed and total > before * (1.0 - AUTO_MIN_GAIN)):
+            break                  # nothing trained, or no brick moved and the error stood still
+        # next round
+        trial = level.copy()
+        todo = np.zeros(B, dtype=bool)
+        if total > budget_sse:
+            per = sse / n_b
+            order = np.argsort(-sse)
+            excess = total - budget_sse
+            gained = 0.0
+            for k in order:
+                if per[k] <= T2 or gained >= excess:
+                    break
+                if level[k] + 1 < len(ladder):
+                    extra = _net_floats(ladder[level[k] + 1]) - _net_floats(ladder[level[k]])
+                    if floats + extra <= cap:
+                        trial[k] = level[k] + 1
+                        floats += extra
+                        todo[k] = True
+                        gained += sse[k] * 0.5          # a step up roughly halves a brick's error
+            # the rest keep training where they are
+            todo |= sse / n_b > 0.25 * T2
+        else:
+            per = sse / n_b
+            for k in np.flatnonzero((per < AUTO_SMOOTH * T2) & (level > floor)):
+                trial[k] = level[k] - 1
+                todo[k] = True
+            if not todo.any():
                 break
-            if fallback is None or info["rmse"] < fallback[4]["rmse"]:
-                fallback = (cost, floats, prob, params, info)
-        if clock.left() <= 0.05:
-            break
-    chosen = best if best is not None else fallback
-    _, _, prob, params, info = chosen
-    info["target_met"] = best is not None
-    return prob, params, info, dict(target_rmse=target_rmse, tried=tried,
-                                    rule="least neurons x bricks-crossed meeting the target; floats break ties")
+    total = float(sse.sum())
+    rmse = math.sqrt(total / prob.n_total)
+    units = [ladder[v] for v in level]
+    met = bool(rmse <= target_rmse)
+    info = dict(method=_pick_method(method, max(units)), neurons=int(max(units)), iterations=int(iterations),
+                mse=total / prob.n_total, rmse=rmse, max_abs=float(mx.max()), rmse_rel=rmse / prob.y_scale,
+                target_met=met, history=history)
+    search = dict(target_rmse=float(target_rmse), reached_rmse=rmse, target_met=met, max_floats=int(cap),
+                  rounds=rounds, units_ladder=list(ladder),
+                  rule="per-brick units: up where the error misses, down where smooth; least render cost "
+                       "meeting the target within the float cap")
+    return prob, params, info, search
+
+
+def _shrink(p, H):
+    """Warm start for H units from a brick's (W1, b1, w2, b2): its units by
+    decreasing |w2| (the largest contributions survive a step down)."""
+    W1, b1, w2, _ = p
+    order = np.argsort(-np.abs(w2))[:H]
+    return W1[order], b1[order]
