@@ -351,7 +351,7 @@ def test_render_cost_counts_units_along_axis_rays():
                                 dict(neurons="auto", bricks="auto", target_rmse=1e-6)])
 def test_the_budget_is_a_promise(kw):
     # A fit asked for far more than its budget allows returns within
-    # 1.1 x seconds + SETUP_S (the one-time torch warm-up is done before).
+    # 1.1 x seconds + SETUP_S, counted from the call.
     train._import_torch()
     vol = _volume(_detail_and_smooth(32))
     seconds = 2.0
@@ -447,3 +447,37 @@ def test_spd_solve_recovers_from_an_indefinite_matrix():
     assert ok.tolist() == [True, True, False]
     torch.testing.assert_close(x[0], b[0])
     assert torch.isfinite(x).all() and bool((x[2] == 0).all())
+
+
+# -------------------------------------------------------------- warm start
+def test_warm_units_are_the_same_planes_in_the_new_brick():
+    # a hidden unit's plane, re-expressed for another box, has the same value at every point
+    vol = _volume(_two_blobs())
+    old = fit(vol, neurons=6, bricks=2, seconds=20, max_iter=3, seed=0)
+    prob = train._Problem(vol, (3, 3, 3), None, np.random.default_rng(0))
+    units = train._warm_units(prob, old)
+    rng = np.random.default_rng(1)
+    checked = 0
+    for b, u in zip(prob.bricks, units):
+        if u is None:
+            continue
+        lo, hi = np.asarray(b["lo"]), np.asarray(b["hi"])
+        src = next(n for n in old.nets if n.contains((0.5 * (lo + hi))[None])[0])
+        x = rng.uniform(lo, hi, (50, 3))
+        z_old = src.to_unit(x) @ src.W1.T + src.b1
+        z_new = (2 * (x - lo) / (hi - lo) - 1) @ u[0].T + u[1]
+        np.testing.assert_allclose(z_new, z_old, rtol=1e-10, atol=1e-10)
+        checked += 1
+    assert checked >= 2
+
+
+def test_warm_start_from_the_previous_frame_fits_the_next_faster():
+    # frame 2 is frame 1 moved by half a voxel: warm, it is better after the same few iterations
+    d1 = _blob(16, centre=(7.5, 7.0, 8.0), sigma=2.0)
+    d2 = _blob(16, centre=(8.0, 7.3, 8.2), sigma=2.0)
+    p1 = fit(_volume(d1), neurons=16, bricks=2, seconds=30, max_iter=40, seed=0, method="vp-lm")
+    cold = fit(_volume(d2), neurons=16, bricks=2, seconds=30, max_iter=3, seed=0, method="vp-lm")
+    warm = fit(_volume(d2), neurons=16, bricks=2, seconds=30, max_iter=3, seed=0, method="vp-lm", warm_start=p1)
+    assert warm.meta["training"]["rmse"] < 0.7 * cold.meta["training"]["rmse"]
+    auto = fit(_volume(d2), neurons="auto", bricks="auto", seconds=30, seed=0, warm_start=p1)
+    assert auto.meta["target_met"] is True

@@ -78,7 +78,7 @@ STALL_REL = 1e-4
 # Auto search (see _auto_fit).
 AUTO_UNITS = (2, 4, 8, 16, 32, 64, 128, 256, 512)   # the per-brick unit ladder
 AUTO_START_UNITS = 8
-AUTO_BRICK_EDGE = 10          # voxels per brick side of the auto grid
+AUTO_BRICK_EDGE = 8           # voxels per brick side of the auto grid (8 beat 10 and 14: bench notes)
 AUTO_FLOAT_RATIO = 10         # never more floats than grid voxels / this, unless asked
 AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
@@ -88,8 +88,11 @@ AUTO_LATER_ROUND = 0.35       # ... and for each later one
 AUTO_MIN_ROUND_S = 0.3
 AUTO_MIN_GAIN = 1e-3          # a round that moves no brick must lower the error by this much
 AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
-# The budget promise: fit() returns within 1.1 x seconds + SETUP_S (the
-# one-time torch/optimiser warm-up of a process is not counted in seconds).
+# The budget promise: fit() returns within 1.1 x seconds + SETUP_S, counted
+# from the call (torch's first import included).  SETUP_S covers what runs
+# after the deadline: the last optimiser step's final float64 evaluation and
+# building the Proxy (measured under 0.5 s for a 475k-voxel grid on the loaded
+# 2-core machine; 2 s leaves a margin for a machine 4x busier).
 SETUP_S = 2.0
 
 
@@ -802,11 +805,37 @@ def _train(torch, prob, bricks, neurons, seconds, target_rmse, dev, seed, dt, cl
     return tr, sse, mx
 
 
-def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, clock, method, max_iter=None):
+def _warm_units(prob, warm):
+    """Warm start from ``warm`` (a Proxy, e.g. the previous frame's): per brick
+    of ``prob``, the hidden units (W1, b1) of the warm net whose box holds the
+    brick's centre, re-expressed exactly in this brick's normalised coordinates
+    (an affine transform of each unit's plane), or None where no net does.
+
+    Old input u_o = a (x - lo_o) - 1 with a = 2 / (hi_o - lo_o); this brick's
+    x = m + h u_n (centre m, half-size h).  So W1 u_o + b1 = (W1 a h) u_n +
+    W1 (a (m - lo_o) - 1) + b1."""
+    out = []
+    for b in prob.bricks:
+        lo_n, hi_n = np.asarray(b["lo"], dtype=np.float64), np.asarray(b["hi"], dtype=np.float64)
+        m, h = 0.5 * (lo_n + hi_n), 0.5 * (hi_n - lo_n)
+        src = next((n for n in warm.nets if n.contains(m[None, :])[0]), None)
+        if src is None:
+            out.append(None)
+            continue
+        a = 2.0 / (src.hi - src.lo)
+        out.append((src.W1 * (a * h)[None, :], src.b1 + src.W1 @ (a * (m - src.lo) - 1.0)))
+    return out
+
+
+def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, clock, method, max_iter=None,
+             warm=None):
     method = _pick_method(method, neurons)
     t0 = clock.elapsed()
+    init = None
+    if warm is not None:
+        init = [u if u is not None else (np.zeros((0, 3)), np.zeros(0)) for u in _warm_units(prob, warm)]
     tr, sse, mx = _train(torch, prob, prob.bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method,
-                         max_iter)
+                         max_iter, init=init)
     mse = float(sse.sum()) / prob.n_total
     rmse = math.sqrt(mse)
     info = dict(method=method, neurons=int(neurons), iterations=int(tr.iterations),
@@ -868,7 +897,8 @@ def render_cost(grid_shape, edges, units):
 
 
 def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, device="cpu", seed=0,
-        dtype=None, progress=None, cancel=None, method=None, max_samples=None, max_iter=None, max_floats=None):
+        dtype=None, progress=None, cancel=None, method=None, max_samples=None, max_iter=None, max_floats=None,
+        warm_start=None):
     """Fit a neural density proxy to ``volume`` and return a ``Proxy``.
 
     neurons: hidden units per net (default 256 single / 24 per brick), or "auto".
@@ -876,8 +906,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
              ints for a grid of bricks over the tight bounds (empty bricks get no
              net); or "auto".
     seconds: wall-clock budget for the whole call (sampling, training, final
-             evaluation), a promise: the call returns within 1.1 x seconds +
-             SETUP_S, whatever the mode (``tests/test_train.py`` checks it).
+             evaluation, counted from the call), a promise: the call returns
+             within 1.1 x seconds + SETUP_S, whatever the mode
+             (``tests/test_train.py`` checks it).
              target_rmse: stop as soon as the density RMSE over
              every voxel of the tight bounds (original units) is at most this.
     method:  None (the measured default) or one of METHODS.
@@ -888,6 +919,10 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
              DEFAULT_MAX_SAMPLES["single"] for one net, ["bricked"] for bricks.
     max_floats: auto mode only: the most floats the proxy may store (default
              the voxel count of the grid / AUTO_FLOAT_RATIO).
+    warm_start: a Proxy (the previous frame's) whose hidden units start the
+             fit: each brick takes the units of the warm net holding its centre
+             (see _warm_units); in auto mode also its unit count.  The output
+             layer is solved afresh (variable projection).
     progress(dict(iteration, loss, rmse, elapsed, eta, stage)) is called at
     every stage change and then at most every PROGRESS_INTERVAL (0.1 s); the
     work between two polls is chunked so the longest gap measured on the plume
@@ -909,15 +944,17 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     ``meta["target_met"]`` says whether the target was reached;
     ``meta["auto_search"]`` holds the rounds, the reached error and the target.
     """
-    # One-time imports are not counted in ``seconds``; only the L-BFGS/Adam
-    # paths use torch.optim (whose first optimiser imports torch._dynamo).
+    # The budget counts from the call, one-time imports included (torch, and
+    # torch._dynamo with the first optimiser: up to several seconds on a loaded
+    # machine), so that the promise holds for a fresh process too.
+    called = time.perf_counter()
     auto = isinstance(neurons, str) or isinstance(bricks, str)
     may_optim = (method in ("vp-lbfgs", "lbfgs", "adam") or auto
                  or (method is None and isinstance(neurons, (int, np.integer)) and neurons > LM_MAX_NEURONS)
                  or (method is None and neurons is None and bricks in (None, 1, (1, 1, 1))
                      and DEFAULT_NEURONS_SINGLE > LM_MAX_NEURONS))
     torch = _import_torch(warm=may_optim)
-    clock = _Clock(seconds, progress, cancel)
+    clock = _Clock(seconds, progress, cancel, start=called)
     clock.tick(force=True)
     dt = _resolve_dtype(torch, dtype)
     dev = _resolve_device(torch, device)
@@ -944,11 +981,11 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
             neurons = DEFAULT_NEURONS_SINGLE if prob.grid == (1, 1, 1) else DEFAULT_NEURONS_BRICK
         left = clock.left()
         params, info = _fit_one(torch, volume, prob, int(neurons), left, target_rmse, dev, seed, dt, clock, method,
-                                max_iter)
+                                max_iter, warm=warm_start)
         search = None
     else:
         prob, params, info, search = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples,
-                                              dev, seed, dt, clock, method, max_floats)
+                                              dev, seed, dt, clock, method, max_floats, warm_start)
         target_rmse = search["target_rmse"]
     units = [len(p[1]) for p in params]
     extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
@@ -976,7 +1013,8 @@ def _auto_grid(shape, edge):
     return tuple(max(1, int(math.ceil(n / edge))) for n in shape)
 
 
-def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats):
+def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
+              warm=None):
     """Adaptive search for the least render cost that meets the target.
 
     The grid: ``bricks`` when given, else bricks of about AUTO_BRICK_EDGE
@@ -1028,6 +1066,15 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     while level.max() > 0 and sum(_net_floats(ladder[v]) for v in level) > cap:
         level = np.maximum(level - 1, 0)
     params = [None] * B
+    warm_init = [None] * B
+    if warm is not None:
+        # each brick starts where the warm proxy's net over it stopped: its units and its unit count
+        for k, u in enumerate(_warm_units(prob, warm)):
+            if u is not None:
+                warm_init[k] = u
+                level[k] = int(np.argmin([abs(h - len(u[1])) for h in ladder]))
+        while level.max() > 0 and sum(_net_floats(ladder[v]) for v in level) > cap:
+            level = np.maximum(level - 1, 0)
     sse = np.full(B, np.inf)
     mx = np.zeros(B)
     trial = level.copy()           # the unit level each brick trains at next
@@ -1040,7 +1087,10 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     rnd = 0
     total_prev = float("inf")
     level_prev = level.copy()
-    while clock.left() > AUTO_MIN_ROUND_S and todo.any():
+    # The first round always runs to the end: every brick needs a net, if only
+    # its initial one (out of time, _train returns the initial hidden layer
+    # with its exact output layer).
+    while (rnd == 0 or clock.left() > AUTO_MIN_ROUND_S) and todo.any():
         rnd += 1
         share = clock.left() * (AUTO_FIRST_ROUND if rnd == 1 else AUTO_LATER_ROUND)
         share = max(share, min(clock.left(), AUTO_MIN_ROUND_S))
@@ -1051,12 +1101,13 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         for lv in sorted(work):
             members = [int(i) for i in idx if trial[i] == lv]
             H = ladder[lv]
-            secs = min(clock.left(), share * work[lv] / total_work)
-            if secs <= 0.05:
+            secs = max(0.0, min(clock.left(), share * work[lv] / total_work))
+            if secs <= 0.05 and all(params[i] is not None for i in members):
                 break
             init = None
-            if any(params[i] is not None for i in members):
-                init = [_shrink(params[i], H) if params[i] is not None else (np.zeros((0, 3)), np.zeros(0))
+            if any(params[i] is not None or warm_init[i] is not None for i in members):
+                init = [_shrink(params[i], H) if params[i] is not None else
+                        (warm_init[i] if warm_init[i] is not None else (np.zeros((0, 3)), np.zeros(0)))
                         for i in members]
             clock.stage = f"auto round {rnd}: {len(members)} bricks x {H} units"
             m = _pick_method(method, H)
