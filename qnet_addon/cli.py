@@ -6,7 +6,7 @@ Sub-commands::
     export-camera  FILE.blend -o camera.json
     render         INPUT -o tau.exr|tau.npy  (camera from the .blend or --camera-json)
                    --method dda|qnet|both [--model model.npz]
-    fit            INPUT -o model.npz [--neurons N|auto] [--bricks B|auto] [--seconds S]
+    fit            INPUT -o model.npz [--neurons N|auto] [--bricks B|auto] [--seconds S] [--frames A-B]
 
 Errors are reported as one sentence on stderr with exit status 2; nothing is
 written unless the command succeeds.
@@ -115,15 +115,20 @@ def _neurons(text):
     return text if text == "auto" else int(text)
 
 
-def cmd_fit(args):
-    from .fitting.train import fit
+def _frame_range(text):
+    """'30-40' or '30' -> [30, ..., 40]."""
+    try:
+        parts = [int(v) for v in str(text).split("-")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or parts[0] > parts[1] or parts[0] < 0:
+        raise QNetError(f"--frames takes FIRST-LAST (e.g. 30-40), got {text!r}.")
+    return list(range(parts[0], parts[1] + 1))
 
-    t0 = time.perf_counter()
-    vol, _, info = load_input(args.input, args.frame, args.domain, args.grid)
-    from .render import check_renderable
-    check_renderable(vol)
-    if not args.output.lower().endswith(".npz"):
-        raise QNetError(f"Output {args.output!r} must end in .npz.")
+
+def _fit_progress(args, tag=""):
     last = [0.0]
 
     def progress(p):
@@ -132,31 +137,93 @@ def cmd_fit(args):
             last[0] = now
             rmse = p.get("rmse")
             shown = f"{rmse:.4g}" if isinstance(rmse, (int, float)) else "-"
-            print(f"fit: {p.get('stage', '')} it {p.get('iteration', 0)} rmse {shown} "
+            print(f"fit{tag}: {p.get('stage', '')} it {p.get('iteration', 0)} rmse {shown} "
                   f"elapsed {p.get('elapsed', 0):.1f}s eta {p.get('eta', 0) or 0:.1f}s", file=sys.stderr, flush=True)
+    return progress
 
-    vol.meta.setdefault("source", os.path.abspath(args.input))
+
+def _fit_volume(vol, args, progress, warm=None):
+    """One fit with the CLI's settings (auto unless --neurons/--bricks say otherwise); (proxy, fit seconds)."""
+    from .fitting.train import fit
+
     neurons, bricks = args.neurons, args.bricks
     if neurons is None and bricks is None:
         neurons = bricks = "auto"
     t_fit = time.perf_counter()
     proxy = fit(vol, neurons=neurons if neurons is not None else "auto", bricks=bricks, seconds=args.seconds,
                 target_rmse=args.target_rmse, device=args.device, seed=args.seed, progress=progress,
-                max_floats=args.max_floats)
-    fit_seconds = time.perf_counter() - t_fit
+                max_floats=args.max_floats, warm_start=warm)
+    return proxy, time.perf_counter() - t_fit
+
+
+def _model_figures(proxy, vol, fit_seconds):
+    return {"floats": int(proxy.n_floats()), "voxels": int(vol.density.size), "nets": len(proxy.nets),
+            "training": proxy.meta.get("training"), "neurons": proxy.meta.get("neurons"),
+            "bricks": proxy.meta.get("bricks"), "method": proxy.meta.get("method"),
+            "render_cost": proxy.meta.get("render_cost"), "fit_seconds": fit_seconds,
+            "target_rmse": proxy.meta.get("target_rmse"), "target_met": proxy.meta.get("target_met")}
+
+
+def cmd_fit(args):
+    t0 = time.perf_counter()
+    if not args.output.lower().endswith(".npz"):
+        raise QNetError(f"Output {args.output!r} must end in .npz.")
+    if args.frames:
+        return _fit_frames(args, t0)
+    vol, _, info = load_input(args.input, args.frame, args.domain, args.grid)
+    from .render import check_renderable
+    check_renderable(vol)
+    vol.meta.setdefault("source", os.path.abspath(args.input))
+    proxy, fit_seconds = _fit_volume(vol, args, _fit_progress(args))
     proxy.meta.update({"source": os.path.abspath(args.input), "frame": info.get("frame", vol.meta.get("frame")),
                        "grid": vol.meta.get("grid", args.grid)})
     proxy.save(args.output)
     closing = _fit_closing(proxy, vol)
     if not args.quiet or proxy.meta.get("target_met") is False:
         print(f"fit: {closing}", file=sys.stderr, flush=True)
-    return {"output": args.output, "volume": volume_summary(vol), **info, "model": {
-        "floats": int(proxy.n_floats()), "voxels": int(vol.density.size), "nets": len(proxy.nets),
-        "training": proxy.meta.get("training"), "neurons": proxy.meta.get("neurons"),
-        "bricks": proxy.meta.get("bricks"), "method": proxy.meta.get("method"),
-        "render_cost": proxy.meta.get("render_cost"), "fit_seconds": fit_seconds,
-        "target_rmse": proxy.meta.get("target_rmse"), "target_met": proxy.meta.get("target_met")},
-        "closing": closing, "seconds": time.perf_counter() - t0}
+    return {"output": args.output, "volume": volume_summary(vol), **info,
+            "model": _model_figures(proxy, vol, fit_seconds), "closing": closing,
+            "seconds": time.perf_counter() - t0}
+
+
+def _fit_frames(args, t0):
+    """``fit --frames A-B``: every frame of a baked .blend, each warm-started from
+    the previous frame's proxy, saved as one proxy sequence."""
+    from .io.blend import extract
+    from .io.mantaflow import DomainSpec, load_domain_volume
+    from .proxy import ProxySequence
+    from .render import check_renderable
+
+    frames = _frame_range(args.frames)
+    if os.path.splitext(args.input)[1].lower() != ".blend":
+        raise QNetError("--frames needs a .blend input (a baked smoke domain); a .npz or .vdb holds one frame.")
+    if args.frame is not None:
+        raise QNetError("Give either --frame or --frames, not both.")
+    if not os.path.exists(args.input):
+        raise QNetError(f"The input {args.input!r} does not exist; check the path.")
+    scene = extract(args.input, frame=frames[0], domain=args.domain)
+    spec = DomainSpec.from_dict(scene["domain"])
+    proxies, rows, warm = {}, [], None
+    for f in frames:
+        vol = load_domain_volume(spec, f)
+        if not np.any(vol.density):
+            raise QNetError(f"Frame {f} of '{spec.name}' has no smoke (every voxel is 0); start --frames later.")
+        check_renderable(vol)
+        proxy, fit_seconds = _fit_volume(vol, args, _fit_progress(args, f" frame {f}"), warm=warm)
+        proxy.meta.update({"source": os.path.abspath(args.input), "frame": f, "domain": spec.name,
+                           "warm_started": warm is not None})
+        closing = _fit_closing(proxy, vol)
+        if not args.quiet or proxy.meta.get("target_met") is False:
+            print(f"fit frame {f}: {closing}", file=sys.stderr, flush=True)
+        proxies[f] = warm = proxy
+        rows.append({"frame": f, **_model_figures(proxy, vol, fit_seconds), "closing": closing})
+    seq = ProxySequence(proxies, meta={"source": os.path.abspath(args.input), "domain": spec.name,
+                                       "frames": frames, "seconds_per_frame": args.seconds,
+                                       "warm_start": "previous frame's hidden units"})
+    seq.save(args.output)
+    missed = [r["frame"] for r in rows if r["target_met"] is False]
+    return {"output": args.output, "frames": rows, "frames_missed_target": missed,
+            "seconds": time.perf_counter() - t0}
 
 
 def _fit_closing(proxy, vol):
@@ -204,8 +271,14 @@ def cmd_render(args):
     if args.method in ("qnet", "both"):
         if not args.model:
             raise QNetError(f"--method {args.method} needs --model MODEL.npz; fit one with `python -m qnet_addon fit`.")
-        from .proxy import load_proxy
-        proxy = load_proxy(args.model)
+        from .proxy import ProxySequence, load_model
+        proxy = load_model(args.model)
+        if isinstance(proxy, ProxySequence):
+            frame = info.get("frame", args.frame)
+            if frame is None:
+                raise QNetError(f"{args.model!r} is a proxy sequence of frames {proxy.frame_range_text()}; "
+                                "give --frame to pick one.")
+            proxy = proxy.proxy_for(frame)
     elif args.model:
         raise QNetError("--model is only used with --method qnet or both.")
     t1 = time.perf_counter()
@@ -302,6 +375,8 @@ def build_parser():
     sp.add_argument("--seconds", type=float, default=60.0, help="time budget, kept within 10 %% (default 60)")
     sp.add_argument("--target-rmse", type=float, default=None,
                     help="density RMSE to reach (default in auto mode: 3 %% of the peak density)")
+    sp.add_argument("--frames", help="FIRST-LAST: fit every frame of a .blend (each warm-started from the one "
+                                     "before) into one proxy sequence file")
     sp.add_argument("--max-floats", type=int, default=None,
                     help="auto mode: most floats the model may store (default voxels / 10)")
     sp.add_argument("--device", default="cpu", help="cpu or cuda")

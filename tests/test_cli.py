@@ -193,3 +193,26 @@ def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
     out = json.loads(r.stdout)
     assert out["model"]["target_met"] is False and "TARGET MISSED" in out["closing"]
     assert "TARGET MISSED" in r.stderr and "1e-07" in r.stderr
+
+
+def test_fit_frames_writes_one_sequence_and_render_picks_the_frame(tmp_path):
+    seq = tmp_path / "seq.npz"
+    r = cli("fit", PLUME, "--frames", "39-40", "--seconds", 6, "-o", seq, "--json", "--quiet")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert [f["frame"] for f in out["frames"]] == [39, 40]
+    from qnet_addon.proxy import ProxySequence, load_model
+    model = load_model(seq)
+    assert isinstance(model, ProxySequence) and model.frames == [39, 40]
+    assert model.proxy_for(40).meta["warm_started"] is True and model.proxy_for(39).meta["warm_started"] is False
+    # each frame's proxy carries its own bounds and metadata
+    assert model.proxy_for(39).meta["frame"] == 39 and model.proxy_for(40).meta["frame"] == 40
+    r = cli("render", PLUME, "--frame", 40, "--method", "qnet", "--model", seq, "--resolution", "32x24",
+            "-o", tmp_path / "t.npy", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["frame"] == 40
+    r = cli("render", PLUME, "--frame", 38, "--method", "qnet", "--model", seq, "--resolution", "32x24",
+            "-o", tmp_path / "t.npy")
+    assert_one_sentence_error(r, r"Frame 38 was not fitted; this proxy sequence holds frames 39-40")
+    r = cli("fit", PLUME, "--frames", "40-39", "-o", tmp_path / "x.npz")
+    assert_one_sentence_error(r, r"--frames takes FIRST-LAST")

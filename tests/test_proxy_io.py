@@ -182,3 +182,40 @@ def test_invalid_nets_are_refused():
         Proxy(np.eye(4), (2, 2, 2), two, brick_grid=(2, 0, 1))
     # Fewer nets than bricks: empty bricks are stored as nothing.
     assert Proxy(np.eye(4), (2, 2, 2), two[:1], brick_grid=(2, 1, 1)).brick_grid == (2, 1, 1)
+
+
+# ------------------------------------------------------------ sequences
+def test_proxy_sequence_round_trips_and_picks_each_frame(tmp_path):
+    from qnet_addon.proxy import ProxySequence, load_model
+    rng = np.random.default_rng(7)
+    single = Proxy(index_to_world=np.eye(4), shape=(6, 6, 6), nets=[_net(rng, 4, [-0.5] * 3, [5.5] * 3)],
+                   meta={"frame": 3})
+    seq = ProxySequence({3: single, 4: _bricked(rng)}, meta={"frames": [3, 4]})
+    path = tmp_path / "seq.npz"
+    seq.save(path)
+    back = load_model(path)
+    assert isinstance(back, ProxySequence) and back.frames == [3, 4] and back.meta == {"frames": [3, 4]}
+    pts = rng.uniform(-1, 8, (200, 3))
+    for f in (3, 4):
+        p, q = seq.proxy_for(f), back.proxy_for(f)
+        np.testing.assert_array_equal(q.density_index(pts), p.density_index(pts))
+        np.testing.assert_array_equal(q.index_to_world, p.index_to_world)
+        assert q.meta == p.meta and q.brick_grid == p.brick_grid and q.hidden == p.hidden
+    with pytest.raises(ProxyError, match=r"Frame 5 was not fitted; this proxy sequence holds frames 3-4"):
+        back.proxy_for(5)
+    # a single-frame file is still a single-frame file; load_proxy refuses a sequence in one sentence
+    single.save(tmp_path / "one.npz")
+    assert isinstance(load_model(tmp_path / "one.npz"), Proxy)
+    with pytest.raises(ProxyError, match="proxy sequence of frames 3-4"):
+        load_proxy(path)
+
+
+def test_proxy_sequence_of_a_future_version_is_refused(tmp_path):
+    from qnet_addon.proxy import ProxySequence, load_model
+    rng = np.random.default_rng(8)
+    seq = ProxySequence({1: _bricked(rng)})
+    arrays = seq._arrays()
+    arrays["qnet_format_version"] = np.array(99)
+    np.savez(tmp_path / "future.npz", **arrays)
+    with pytest.raises(ProxyError, match="proxy sequence of format version 99"):
+        load_model(tmp_path / "future.npz")

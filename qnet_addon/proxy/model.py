@@ -291,7 +291,20 @@ def load_proxy(path) -> Proxy:
     """Read a proxy ``.npz`` written by :meth:`Proxy.save`.
 
     Raises :class:`ProxyError` (one sentence) for missing, corrupt, truncated or
-    foreign files."""
+    foreign files, and for a proxy sequence (use :func:`load_model`)."""
+    model = load_model(path)
+    if isinstance(model, ProxySequence):
+        name = os.fspath(path) if not isinstance(path, (io.IOBase,)) else "<stream>"
+        raise ProxyError(f"{name!r} is a proxy sequence of frames {model.frame_range_text()}; "
+                         "pick a frame with ProxySequence.proxy_for(frame) (load it with load_model).")
+    return model
+
+
+def load_model(path):
+    """Read a proxy file: a :class:`Proxy` (format ``qnet-proxy``, version
+    FORMAT_VERSION) or a :class:`ProxySequence` (``qnet-proxy-sequence``,
+    SEQUENCE_VERSION).  Raises :class:`ProxyError` (one sentence) for missing,
+    corrupt, truncated or foreign files."""
     name = os.fspath(path) if not isinstance(path, (io.IOBase,)) else "<stream>"
     if isinstance(path, (str, os.PathLike)) and not os.path.exists(name):
         raise ProxyError(f"Proxy file {name!r} does not exist; {_FIT_HINT}")
@@ -306,38 +319,120 @@ def load_proxy(path) -> Proxy:
             if "qnet_format" not in files:
                 raise ProxyError(f"{name!r} is not a Q-Net proxy file (missing 'qnet_format'); {_FIT_HINT}")
             marker = str(z["qnet_format"][()])
-            if marker != FORMAT_MARKER:
+            if marker not in (FORMAT_MARKER, SEQUENCE_MARKER):
                 raise ProxyError(f"{name!r} is not a Q-Net proxy file (qnet_format is {marker!r}); {_FIT_HINT}")
+            want = FORMAT_VERSION if marker == FORMAT_MARKER else SEQUENCE_VERSION
             version = int(z["qnet_format_version"][()]) if "qnet_format_version" in files else -1
-            if version != FORMAT_VERSION:
-                raise ProxyError(f"{name!r} is a Q-Net proxy of format version {version}, but this library "
-                                 f"({__version__}) reads version {FORMAT_VERSION}; refit it with `python -m qnet_addon fit`.")
-            missing = [k for k in _ARRAY_KEYS if k not in files]
-            if missing:
-                raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (missing {', '.join(missing)}); {_FIT_HINT}")
-            a = {k: z[k] for k in _ARRAY_KEYS}
-        hidden = a["hidden"].astype(np.int64).reshape(-1)
-        n = hidden.size
-        total = int(hidden.sum())
-        ok = (n > 0 and np.all(hidden > 0) and a["W1"].shape == (total, 3) and a["b1"].shape == (total,)
-              and a["w2"].shape == (total,) and a["b2"].shape == (n,) and a["lo"].shape == (n, 3)
-              and a["hi"].shape == (n, 3) and a["y_scale"].shape == (n,) and a["y_shift"].shape == (n,)
-              and a["shape"].shape == (3,) and a["brick_grid"].shape in ((0,), (3,)))
-        if not ok:
-            raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (inconsistent array shapes); {_FIT_HINT}")
-        meta = json.loads(str(a["meta_json"][()]))
-        if not isinstance(meta, dict):
-            raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (metadata is not a JSON object); {_FIT_HINT}")
-        nets = []
-        offsets = np.concatenate([[0], np.cumsum(hidden)])
-        for i in range(n):
-            s, e = offsets[i], offsets[i + 1]
-            nets.append(Net(W1=a["W1"][s:e], b1=a["b1"][s:e], w2=a["w2"][s:e], b2=a["b2"][i],
-                            lo=a["lo"][i], hi=a["hi"][i], y_scale=a["y_scale"][i], y_shift=a["y_shift"][i]))
-        brick_grid = tuple(int(v) for v in a["brick_grid"]) if a["brick_grid"].size else None
-        return Proxy(index_to_world=a["index_to_world"], shape=tuple(int(v) for v in a["shape"]),
-                     nets=nets, brick_grid=brick_grid, meta=meta)
+            if version != want:
+                kind = "Q-Net proxy" if marker == FORMAT_MARKER else "Q-Net proxy sequence"
+                raise ProxyError(f"{name!r} is a {kind} of format version {version}, but this library "
+                                 f"({__version__}) reads version {want}; refit it with `python -m qnet_addon fit`.")
+            if marker == FORMAT_MARKER:
+                return _proxy_from_arrays({k: z[k] for k in _ARRAY_KEYS if k in files}, name)
+            if "frames" not in files or "meta_json" not in files:
+                raise ProxyError(f"{name!r} is a damaged Q-Net proxy sequence (missing frames or meta_json); {_FIT_HINT}")
+            frames = [int(v) for v in z["frames"].reshape(-1)]
+            out = {}
+            for fr in frames:
+                pre = f"frame{fr}/"
+                out[fr] = _proxy_from_arrays({k: z[pre + k] for k in _ARRAY_KEYS if pre + k in files}, name)
+            meta = json.loads(str(z["meta_json"][()]))
+        return ProxySequence(out, meta=meta)
     except ProxyError:
         raise
     except Exception as exc:  # BadZipFile, EOFError, ValueError (pickled object arrays), OSError, JSON ...
         raise ProxyError(f"{name!r} is not a readable Q-Net proxy file ({type(exc).__name__}: {exc}); {_FIT_HINT}") from None
+
+
+def _proxy_from_arrays(a, name) -> Proxy:
+    """One proxy from its arrays (the keys of Proxy._arrays), checked."""
+    missing = [k for k in _ARRAY_KEYS if k not in a]
+    if missing:
+        raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (missing {', '.join(missing)}); {_FIT_HINT}")
+    hidden = a["hidden"].astype(np.int64).reshape(-1)
+    n = hidden.size
+    total = int(hidden.sum())
+    ok = (n > 0 and np.all(hidden > 0) and a["W1"].shape == (total, 3) and a["b1"].shape == (total,)
+          and a["w2"].shape == (total,) and a["b2"].shape == (n,) and a["lo"].shape == (n, 3)
+          and a["hi"].shape == (n, 3) and a["y_scale"].shape == (n,) and a["y_shift"].shape == (n,)
+          and a["shape"].shape == (3,) and a["brick_grid"].shape in ((0,), (3,)))
+    if not ok:
+        raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (inconsistent array shapes); {_FIT_HINT}")
+    meta = json.loads(str(a["meta_json"][()]))
+    if not isinstance(meta, dict):
+        raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (metadata is not a JSON object); {_FIT_HINT}")
+    nets = []
+    offsets = np.concatenate([[0], np.cumsum(hidden)])
+    for i in range(n):
+        s, e = offsets[i], offsets[i + 1]
+        nets.append(Net(W1=a["W1"][s:e], b1=a["b1"][s:e], w2=a["w2"][s:e], b2=a["b2"][i],
+                        lo=a["lo"][i], hi=a["hi"][i], y_scale=a["y_scale"][i], y_shift=a["y_shift"][i]))
+    brick_grid = tuple(int(v) for v in a["brick_grid"]) if a["brick_grid"].size else None
+    return Proxy(index_to_world=a["index_to_world"], shape=tuple(int(v) for v in a["shape"]),
+                 nets=nets, brick_grid=brick_grid, meta=meta)
+
+
+# ------------------------------------------------------------ sequences
+SEQUENCE_MARKER = "qnet-proxy-sequence"
+SEQUENCE_VERSION = 1
+
+
+class ProxySequence:
+    """Per-frame proxies of an animated volume, one file.
+
+    Each frame keeps its own proxy (bounds, matrix, bricks, metadata).  File
+    format (one ``.npz``, no pickle): ``qnet_format`` = "qnet-proxy-sequence",
+    ``qnet_format_version`` = 1, ``frames`` (n,) int64, ``meta_json`` (the
+    sequence's JSON metadata), and for each frame F every array of the
+    single-proxy format under the key ``frame{F}/<key>``.  Single-proxy files
+    (``qnet-proxy`` v1) are unchanged and still load (:func:`load_model`)."""
+
+    def __init__(self, proxies, meta=None):
+        try:
+            self.proxies = {int(f): p for f, p in dict(proxies).items()}
+        except (TypeError, ValueError):
+            raise ProxyError("A proxy sequence maps integer frames to proxies.") from None
+        if not self.proxies or not all(isinstance(p, Proxy) for p in self.proxies.values()):
+            raise ProxyError("A proxy sequence needs at least one frame with a Proxy.")
+        self.meta = json.loads(json.dumps(dict(meta or {}), sort_keys=True, default=_json_default))
+
+    @property
+    def frames(self):
+        return sorted(self.proxies)
+
+    def frame_range_text(self):
+        f = self.frames
+        return f"{f[0]}-{f[-1]}" if len(f) > 1 and f == list(range(f[0], f[-1] + 1)) else ", ".join(map(str, f))
+
+    def proxy_for(self, frame):
+        """The proxy fitted to ``frame``; ProxyError naming the fitted frames otherwise."""
+        p = self.proxies.get(int(frame))
+        if p is None:
+            raise ProxyError(f"Frame {int(frame)} was not fitted; this proxy sequence holds frames "
+                             f"{self.frame_range_text()} (fit the frame with `fit --frames`).")
+        return p
+
+    def _arrays(self):
+        out = {"qnet_format": np.array(SEQUENCE_MARKER),
+               "qnet_format_version": np.array(SEQUENCE_VERSION, dtype=np.int64),
+               "library_version": np.array(__version__),
+               "frames": np.array(self.frames, dtype=np.int64),
+               "meta_json": np.array(json.dumps(self.meta, sort_keys=True, default=_json_default))}
+        for f in self.frames:
+            for k, v in self.proxies[f]._arrays().items():
+                if k in _ARRAY_KEYS:
+                    out[f"frame{f}/{k}"] = v
+        return out
+
+    def save(self, path):
+        """Write the sequence as one ``.npz`` (atomic: temp file + rename)."""
+        arrays = self._arrays()
+
+        def write(f):
+            np.savez(f, **arrays)
+        atomic_write(path, write)
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, **self._arrays())
+        return buf.getvalue()
