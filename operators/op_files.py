@@ -51,11 +51,11 @@ class QNET_OT_import_model(Operator, ImportHelper):
         return poll_ok(cls, state.domain_problem(context))
 
     def execute(self, context):
-        from ..qnet_addon.proxy import load_proxy
+        from ..qnet_addon.proxy import load_model
 
         obj = state.resolve_domain(context)
         try:
-            proxy = load_proxy(bpy.path.abspath(self.filepath))
+            proxy = load_model(bpy.path.abspath(self.filepath))   # a proxy or a proxy sequence
             text = work.model_to_text(proxy)
         except Exception as exc:  # noqa: BLE001
             self.report({'ERROR'}, sentence(exc))

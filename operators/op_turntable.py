@@ -29,7 +29,7 @@ def turntable_task(spec, frame, cam_dict, model_text, settings, axis, distance, 
 
     progress({"stage": "reading", "fraction": 0.0})
     vol = work.load_volume(spec, frame)
-    proxy = work.model_from_text(model_text)
+    proxy = work.model_for_frame(work.model_from_text(model_text), frame)
     work.check_model_matches(proxy, vol, spec.get("name"), frame)
     w, h = settings["resolution"]
     base = CameraSpec.from_dict(cam_dict).with_resolution(w, h)

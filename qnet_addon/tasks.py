@@ -80,17 +80,31 @@ def model_to_text(proxy):
 
 
 def model_from_text(text):
-    from .proxy import ProxyError, load_proxy
+    """The stored model: a Proxy, or a ProxySequence (per-frame proxies)."""
+    from .proxy import ProxyError, load_model
 
     try:
         raw = base64.b64decode(text.encode("ascii"), validate=True)
     except Exception:  # noqa: BLE001
         raise ProxyError("The model stored with this object is damaged; fit again or import a model (.npz).") from None
-    return load_proxy(io.BytesIO(raw))
+    return load_model(io.BytesIO(raw))
+
+
+def model_for_frame(model, frame):
+    """The proxy to render ``frame`` with: a sequence's proxy of that frame (or
+    one sentence saying the frame was not fitted), a single proxy as it is."""
+    from .proxy import ProxySequence
+
+    return model.proxy_for(frame) if isinstance(model, ProxySequence) else model
 
 
 def model_summary(proxy):
-    """The figures the panel shows for a model (JSON-able)."""
+    """The figures the panel shows for a model (JSON-able); of a sequence, its
+    first frame's figures and the fitted frames."""
+    from .proxy import ProxySequence
+
+    if isinstance(proxy, ProxySequence):
+        return {**model_summary(proxy.proxy_for(proxy.frames[0])), "frames": proxy.frames}
     m = proxy.meta
     tr = m.get("training", {}) or {}
     voxels = int(m.get("voxel_floats") or int(np.prod(proxy.shape)))
@@ -331,7 +345,7 @@ def render_task(spec_dict, frame, camera_dict, model_text, settings, progress, c
     if "qnet" in methods:
         if not model_text:
             raise QNetError(f"'{spec_dict.get('name')}' has no Q-Net model yet; fit one (Fit Model) or import one.")
-        proxy = model_from_text(model_text)
+        proxy = model_for_frame(model_from_text(model_text), frame)
         check_model_matches(proxy, vol, spec_dict.get("name"), frame)
     images, timings, stats = render_images(
         camera, methods, volume=vol, proxy=proxy, interpolation=settings.get("interpolation", "trilinear"),

@@ -696,3 +696,23 @@ def test_other_samples_read_and_render(ext, tmp_path, name):
     assert bpy.ops.qnet.render(method='DDA', width=W, height=H) == {'FINISHED'}
     np.testing.assert_allclose(pixels(bpy, "OD DDA")[::-1, :, 0], core_dda(bpy), rtol=1e-6)
     assert core_dda(bpy).max() > 0
+
+
+def test_render_with_a_proxy_sequence_picks_the_frame_or_says_it_was_not_fitted(ext, tmp_path):
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    state, work = ext_mod("state"), ext_mod("work")
+    proxy = work.model_from_text(dom.qnet.data)                  # fitted to frame 38
+    ProxySequence = sys.modules[f"{PKG}.qnet_addon.proxy"].ProxySequence
+    QNetError = sys.modules[f"{PKG}.qnet_addon.errors"].QNetError
+    dom.qnet.data = work.model_to_text(ProxySequence({38: proxy}))
+    spec = state.domain_spec(dom)
+    cam = state.camera_spec(bpy.context)
+    settings = state.render_settings(bpy.context, ("qnet",), W, H)
+    out = work.render_task(spec, 38, cam, dom.qnet.data, settings, lambda p: None, threading.Event())
+    single = work.render_task(spec, 38, cam, work.model_to_text(proxy), settings, lambda p: None, threading.Event())
+    np.testing.assert_array_equal(out["images"]["qnet"], single["images"]["qnet"])
+    with pytest.raises(QNetError, match=r"Frame 40 was not fitted; this proxy sequence holds frames 38"):
+        work.render_task(spec, 40, cam, dom.qnet.data, settings, lambda p: None, threading.Event())
+    assert work.model_summary(ProxySequence({38: proxy}))["frames"] == [38]
+    no_leaks()
