@@ -115,8 +115,25 @@ class Net:
         return np.all((p >= self.lo) & upper, axis=-1)
 
 
+class _NpzWritable:
+    """``save`` / ``to_bytes`` of a model whose ``_arrays()`` is its ``.npz``."""
+
+    def save(self, path):
+        """Write the model as one ``.npz`` (atomic: temp file + rename)."""
+        arrays = self._arrays()
+
+        def write(f):
+            np.savez(f, **arrays)
+        atomic_write(path, write)
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, **self._arrays())
+        return buf.getvalue()
+
+
 @dataclass
-class Proxy:
+class Proxy(_NpzWritable):
     """A Q-Net proxy of a volume: bricks of sigmoid MLPs in index space."""
 
     index_to_world: np.ndarray
@@ -258,19 +275,6 @@ class Proxy:
             "meta_json": np.array(meta_json),
         }
 
-    def save(self, path):
-        """Write the proxy as one ``.npz`` (atomic: temp file + rename)."""
-        arrays = self._arrays()
-
-        def write(f):
-            np.savez(f, **arrays)
-        atomic_write(path, write)
-
-    def to_bytes(self) -> bytes:
-        buf = io.BytesIO()
-        np.savez(buf, **self._arrays())
-        return buf.getvalue()
-
 
 def _json_default(obj):
     if isinstance(obj, np.generic):
@@ -377,7 +381,7 @@ SEQUENCE_MARKER = "qnet-proxy-sequence"
 SEQUENCE_VERSION = 1
 
 
-class ProxySequence:
+class ProxySequence(_NpzWritable):
     """Per-frame proxies of an animated volume, one file.
 
     Each frame keeps its own proxy (bounds, matrix, bricks, metadata).  File
@@ -424,15 +428,3 @@ class ProxySequence:
                     out[f"frame{f}/{k}"] = v
         return out
 
-    def save(self, path):
-        """Write the sequence as one ``.npz`` (atomic: temp file + rename)."""
-        arrays = self._arrays()
-
-        def write(f):
-            np.savez(f, **arrays)
-        atomic_write(path, write)
-
-    def to_bytes(self) -> bytes:
-        buf = io.BytesIO()
-        np.savez(buf, **self._arrays())
-        return buf.getvalue()
