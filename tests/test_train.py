@@ -462,10 +462,14 @@ def test_warm_units_are_the_same_planes_in_the_new_brick():
         if u is None:
             continue
         lo, hi = np.asarray(b["lo"]), np.asarray(b["hi"])
-        src = next(n for n in old.nets if n.contains((0.5 * (lo + hi))[None])[0])
+        W1, b1, src, live = u
+        assert src.contains((0.5 * (lo + hi))[None])[0] and live.any()
         x = rng.uniform(lo, hi, (50, 3))
-        z_old = src.to_unit(x) @ src.W1.T + src.b1
-        z_new = (2 * (x - lo) / (hi - lo) - 1) @ u[0].T + u[1]
+        z_old = src.to_unit(x) @ src.W1[live].T + src.b1[live]
+        z_new = (2 * (x - lo) / (hi - lo) - 1) @ W1.T + b1
+        # the units left out are saturated over the whole brick
+        z_out = src.to_unit(x) @ src.W1[~live].T + src.b1[~live]
+        assert np.all(np.abs(z_out) > train.WARM_MARGIN)
         np.testing.assert_allclose(z_new, z_old, rtol=1e-10, atol=1e-10)
         checked += 1
     assert checked >= 2

@@ -88,6 +88,7 @@ AUTO_LATER_ROUND = 0.35       # ... and for each later one
 AUTO_MIN_ROUND_S = 0.3
 AUTO_MIN_GAIN = 1e-3          # a round that moves no brick must lower the error by this much
 AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
+WARM_MARGIN = 2.0             # sigmoid(+-2) = 0.12 / 0.88: still a live unit inside the brick
 # The budget promise: fit() returns within 1.1 x seconds + SETUP_S, counted
 # from the call (torch's first import included).  SETUP_S covers what runs
 # after the deadline: the last optimiser step's final float64 evaluation and
@@ -809,7 +810,8 @@ def _warm_units(prob, warm):
     """Warm start from ``warm`` (a Proxy, e.g. the previous frame's): per brick
     of ``prob``, the hidden units (W1, b1) of the warm net whose box holds the
     brick's centre, re-expressed exactly in this brick's normalised coordinates
-    (an affine transform of each unit's plane), or None where no net does.
+    (an affine transform of each unit's plane), or None where no net does:
+    (W1, b1, the warm net, the mask of its units kept).
 
     Old input u_o = a (x - lo_o) - 1 with a = 2 / (hi_o - lo_o); this brick's
     x = m + h u_n (centre m, half-size h).  So W1 u_o + b1 = (W1 a h) u_n +
@@ -823,7 +825,14 @@ def _warm_units(prob, warm):
             out.append(None)
             continue
         a = 2.0 / (src.hi - src.lo)
-        out.append((src.W1 * (a * h)[None, :], src.b1 + src.W1 @ (a * (m - src.lo) - 1.0)))
+        W1 = src.W1 * (a * h)[None, :]
+        b1 = src.b1 + src.W1 @ (a * (m - src.lo) - 1.0)
+        # Only units whose transition crosses this brick carry over: a unit
+        # saturated over the whole brick (|b1| > |W1|_1 + WARM_MARGIN on
+        # [-1, 1]^3) is a constant here, collinear with the bias and with no
+        # gradient to move it; those rows are drawn afresh by the trainer.
+        live = np.abs(b1) <= np.abs(W1).sum(axis=1) + WARM_MARGIN
+        out.append((W1[live], b1[live], src, live))
     return out
 
 
@@ -833,7 +842,7 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
     t0 = clock.elapsed()
     init = None
     if warm is not None:
-        init = [u if u is not None else (np.zeros((0, 3)), np.zeros(0)) for u in _warm_units(prob, warm)]
+        init = [u[:2] if u is not None else (np.zeros((0, 3)), np.zeros(0)) for u in _warm_units(prob, warm)]
     tr, sse, mx = _train(torch, prob, prob.bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method,
                          max_iter, init=init)
     mse = float(sse.sum()) / prob.n_total
@@ -1071,8 +1080,8 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         # each brick starts where the warm proxy's net over it stopped: its units and its unit count
         for k, u in enumerate(_warm_units(prob, warm)):
             if u is not None:
-                warm_init[k] = u
-                level[k] = int(np.argmin([abs(h - len(u[1])) for h in ladder]))
+                warm_init[k] = u[:2]
+                level[k] = int(np.argmin([abs(h - u[2].hidden) for h in ladder]))
         while level.max() > 0 and sum(_net_floats(ladder[v]) for v in level) > cap:
             level = np.maximum(level - 1, 0)
     sse = np.full(B, np.inf)
