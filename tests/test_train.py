@@ -451,11 +451,16 @@ def test_spd_solve_recovers_from_an_indefinite_matrix():
 
 # -------------------------------------------------------------- warm start
 def test_warm_units_are_the_same_planes_in_the_new_brick():
-    # a hidden unit's plane, re-expressed for another box, has the same value at every point
+    # A hidden unit's plane, re-expressed for another box of another frame's
+    # index space (each frame is cropped to its smoke: a shifted, here also
+    # rotated, index_to_world), has the same value at every world point.
     vol = _volume(_two_blobs())
     old = fit(vol, neurons=6, bricks=2, seconds=20, max_iter=3, seed=0)
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    turn = np.array([[c, -s_, 0, 1.5], [s_, c, 0, -0.7], [0, 0, 1, 0.4], [0, 0, 0, 1.0]])
+    m_new = vol.index_to_world @ turn
     prob = train._Problem(vol, (3, 3, 3), None, np.random.default_rng(0))
-    units = train._warm_units(prob, old)
+    units = train._warm_units(prob, old, m_new)
     rng = np.random.default_rng(1)
     checked = 0
     for b, u in zip(prob.bricks, units):
@@ -463,14 +468,13 @@ def test_warm_units_are_the_same_planes_in_the_new_brick():
             continue
         lo, hi = np.asarray(b["lo"]), np.asarray(b["hi"])
         W1, b1, src, live = u
-        assert src.contains((0.5 * (lo + hi))[None])[0] and live.any()
-        x = rng.uniform(lo, hi, (50, 3))
-        z_old = src.to_unit(x) @ src.W1[live].T + src.b1[live]
+        x = rng.uniform(lo, hi, (50, 3))                       # new index space
+        x_old = (np.c_[x, np.ones(len(x))] @ (np.linalg.inv(vol.index_to_world) @ m_new).T)[:, :3]
+        z_old = src.to_unit(x_old) @ src.W1.T + src.b1
         z_new = (2 * (x - lo) / (hi - lo) - 1) @ W1.T + b1
+        np.testing.assert_allclose(z_new, z_old[:, live], rtol=1e-9, atol=1e-9)
         # the units left out are saturated over the whole brick
-        z_out = src.to_unit(x) @ src.W1[~live].T + src.b1[~live]
-        assert np.all(np.abs(z_out) > train.WARM_MARGIN)
-        np.testing.assert_allclose(z_new, z_old, rtol=1e-10, atol=1e-10)
+        assert np.all(np.abs(z_old[:, ~live]) > train.WARM_MARGIN)
         checked += 1
     assert checked >= 2
 

@@ -86,6 +86,7 @@ AUTO_MAX_SAMPLES = 262144
 AUTO_FIRST_ROUND = 0.4        # share of the budget left for the first round
 AUTO_LATER_ROUND = 0.35       # ... and for each later one
 AUTO_MIN_ROUND_S = 0.3
+AUTO_MIN_GROUP_S = 0.5
 AUTO_MIN_GAIN = 1e-3          # a round that moves no brick must lower the error by this much
 AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
 WARM_MARGIN = 2.0             # sigmoid(+-2) = 0.12 / 0.88: still a live unit inside the brick
@@ -392,13 +393,27 @@ class _Trainer:
             v /= np.linalg.norm(v, axis=1, keepdims=True)
             W1[i] = (s[:, None] * v) * (ext / 2.0)[None, :]
             b1[i] = -np.einsum("hd,hd->h", W1[i], p)
-            if init is not None:
+        fresh_W1, fresh_b1 = W1.copy(), b1.copy()
+        if init is not None:
+            for i in range(B):
                 w_old, b_old = init[i]
                 h = min(H, len(b_old))
                 W1[i, :h], b1[i, :h] = w_old[:h], b_old[:h]
         self.W1, self.b1 = t(W1), t(b1)
         self.ridge = self.ridge_override if self.ridge_override is not None else 1e-9
         self.w2, self.b2, loss0 = self.project(self.W1, self.b1)
+        if init is not None:
+            # Warm where it helps: per brick, the warm start only where its
+            # projected loss beats the fresh initialisation's.
+            fW1, fb1 = t(fresh_W1), t(fresh_b1)
+            fw2, fb2, floss = self.project(fW1, fb1)
+            use = floss < loss0
+            if bool(use.any()):
+                self.W1 = torch.where(use[:, None, None], fW1, self.W1)
+                self.b1 = torch.where(use[:, None], fb1, self.b1)
+                self.w2 = torch.where(use[:, None], fw2, self.w2)
+                self.b2 = torch.where(use, fb2, self.b2)
+                loss0 = torch.where(use, floss, loss0)
         clock.loss = float(loss0.sum())
         clock.rmse = math.sqrt(max(clock.loss, 0.0)) * prob.y_scale
         self.iterations = 0
@@ -806,27 +821,32 @@ def _train(torch, prob, bricks, neurons, seconds, target_rmse, dev, seed, dt, cl
     return tr, sse, mx
 
 
-def _warm_units(prob, warm):
+def _warm_units(prob, warm, index_to_world):
     """Warm start from ``warm`` (a Proxy, e.g. the previous frame's): per brick
     of ``prob``, the hidden units (W1, b1) of the warm net whose box holds the
     brick's centre, re-expressed exactly in this brick's normalised coordinates
     (an affine transform of each unit's plane), or None where no net does:
     (W1, b1, the warm net, the mask of its units kept).
 
-    Old input u_o = a (x - lo_o) - 1 with a = 2 / (hi_o - lo_o); this brick's
-    x = m + h u_n (centre m, half-size h).  So W1 u_o + b1 = (W1 a h) u_n +
-    W1 (a (m - lo_o) - 1) + b1."""
+    The two index spaces differ (each frame's volume is cropped to its smoke):
+    x_o = R x_n + q with [R q] = warm.world_to_index @ index_to_world.  This
+    brick's x_n = m + h u_n (centre m, half-size h); the warm net's input is
+    u_o = a (x_o - lo_o) - 1 with a = 2 / (hi_o - lo_o).  So
+    W1 u_o + b1 = (W1 diag(a) R diag(h)) u_n + W1 (a (R m + q - lo_o) - 1) + b1."""
+    A = warm.world_to_index @ np.asarray(index_to_world, dtype=np.float64)
+    R, q = A[:3, :3], A[:3, 3]
     out = []
     for b in prob.bricks:
         lo_n, hi_n = np.asarray(b["lo"], dtype=np.float64), np.asarray(b["hi"], dtype=np.float64)
         m, h = 0.5 * (lo_n + hi_n), 0.5 * (hi_n - lo_n)
-        src = next((n for n in warm.nets if n.contains(m[None, :])[0]), None)
+        c = R @ m + q
+        src = next((n for n in warm.nets if n.contains(c[None, :])[0]), None)
         if src is None:
             out.append(None)
             continue
         a = 2.0 / (src.hi - src.lo)
-        W1 = src.W1 * (a * h)[None, :]
-        b1 = src.b1 + src.W1 @ (a * (m - src.lo) - 1.0)
+        W1 = src.W1 @ (a[:, None] * R * h[None, :])
+        b1 = src.b1 + src.W1 @ (a * (c - src.lo) - 1.0)
         # Only units whose transition crosses this brick carry over: a unit
         # saturated over the whole brick (|b1| > |W1|_1 + WARM_MARGIN on
         # [-1, 1]^3) is a constant here, collinear with the bias and with no
@@ -842,7 +862,7 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
     t0 = clock.elapsed()
     init = None
     if warm is not None:
-        init = [u[:2] if u is not None else (np.zeros((0, 3)), np.zeros(0)) for u in _warm_units(prob, warm)]
+        init = [u[:2] if u is not None else (np.zeros((0, 3)), np.zeros(0)) for u in _warm_units(prob, warm, volume.index_to_world)]
     tr, sse, mx = _train(torch, prob, prob.bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method,
                          max_iter, init=init)
     mse = float(sse.sum()) / prob.n_total
@@ -1078,7 +1098,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     warm_init = [None] * B
     if warm is not None:
         # each brick starts where the warm proxy's net over it stopped: its units and its unit count
-        for k, u in enumerate(_warm_units(prob, warm)):
+        for k, u in enumerate(_warm_units(prob, warm, volume.index_to_world)):
             if u is not None:
                 warm_init[k] = u[:2]
                 level[k] = int(np.argmin([abs(h - u[2].hidden) for h in ladder]))
@@ -1110,9 +1130,11 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         for lv in sorted(work):
             members = [int(i) for i in idx if trial[i] == lv]
             H = ladder[lv]
-            secs = max(0.0, min(clock.left(), share * work[lv] / total_work))
+            # every group gets at least AUTO_MIN_GROUP_S (a small group's share
+            # would be too short for one LM step), within what is left
+            secs = max(0.0, min(clock.left(), max(share * work[lv] / total_work, AUTO_MIN_GROUP_S)))
             if secs <= 0.05 and all(params[i] is not None for i in members):
-                break
+                continue
             init = None
             if any(params[i] is not None or warm_init[i] is not None for i in members):
                 init = [_shrink(params[i], H) if params[i] is not None else
