@@ -275,36 +275,94 @@ def test_fitted_proxy_survives_save_and_load(tmp_path):
 
 # ---------------------------------------------------------------- auto mode
 def test_auto_mode_meets_target_and_uses_fewer_neurons_for_easier_volume():
-    # one wide blob (met with 16 neurons when measured) vs two narrow ones (>= 64)
+    # one wide blob vs two narrow ones, one net each: the unit ladder climbs further for the hard one
     easy = _volume(_blob(12, centre=(5.5, 5.5, 5.5), sigma=2.5, amp=1.0, cut=1e-2))
     hard = _volume(_blob(12, centre=(3.0, 3.5, 3.0), sigma=1.3, amp=1.0, cut=1e-2)
                    + _blob(12, centre=(8.5, 8.0, 8.5), sigma=1.3, amp=1.0, cut=1e-2))
     target = 0.03
-    pe = fit(easy, neurons="auto", seconds=30, target_rmse=target, seed=0)
-    ph = fit(hard, neurons="auto", seconds=30, target_rmse=target, seed=0)
+    pe = fit(easy, neurons="auto", bricks=1, seconds=30, target_rmse=target, seed=0, max_floats=10_000)
+    ph = fit(hard, neurons="auto", bricks=1, seconds=30, target_rmse=target, seed=0, max_floats=10_000)
     assert pe.meta["target_met"] is True
     assert _rmse(pe, easy) <= target
     assert pe.meta["neurons"] < ph.meta["neurons"]
-    tried = pe.meta["auto_search"]["tried"]
-    assert tried[-1]["met"] and not any(t["met"] for t in tried[:-1])
-    assert [t["neurons"] for t in tried] == list(train.AUTO_NEURONS[:len(tried)])
+    s = pe.meta["auto_search"]
+    assert s["target_rmse"] == target and s["reached_rmse"] == pytest.approx(_rmse(pe, easy), rel=1e-6)
+    assert s["rounds"][-1]["rmse"] == pytest.approx(s["reached_rmse"])
 
 
-def test_auto_bricks_picks_the_cheapest_candidate_that_met_the_target():
+def _detail_and_smooth(n=24):
+    """A gentle ramp filling whole 8-voxel bricks on one side (x < 16, z < 8), a
+    cluster of sharp blobs in the far corner brick, empty bricks between."""
+    d = np.zeros((n, n, n), np.float32)
+    d[:16, :, :8] = 0.3 + 0.01 * np.arange(16)[:, None, None]
+    rng = np.random.default_rng(3)
+    for c in rng.uniform(17.5, 21.5, (6, 3)):
+        d = d + _blob(n, centre=tuple(c), sigma=0.9, amp=0.8, cut=2e-2)
+    return d
+
+
+def test_auto_mode_is_adaptive_per_brick_and_within_the_float_cap():
+    vol = _volume(_detail_and_smooth())
+    peak = float(vol.density.max())
+    target = 0.03 * peak
+    p = fit(vol, neurons="auto", bricks="auto", seconds=60, target_rmse=target, seed=0)
+    assert p.meta["target_met"] is True and _rmse(p, vol) <= target
+    # never more floats than voxels / 10
+    assert p.n_floats() == p.meta["floats"] <= vol.density.size // train.AUTO_FLOAT_RATIO
+    units = p.meta["units_per_brick"]
+    assert units == p.hidden and len(set(units)) > 1      # the unit count differs per brick
+    assert p.meta["bricks_empty"] > 0                       # the empty middle gets no net
+    # the sharp corner carries more units than any brick of the ramp
+    centre = [0.5 * (n.lo + n.hi) for n in p.nets]
+    sharp = [n.hidden for n, c in zip(p.nets, centre) if c.min() > 16]
+    ramp = [n.hidden for n, c in zip(p.nets, centre) if c[0] < 16 and c[2] < 8]
+    assert sharp and ramp and min(sharp) > max(ramp)
+    assert p.meta["render_cost"] > 0
+
+
+def test_auto_mode_says_when_the_target_was_missed():
+    vol = _volume(_detail_and_smooth())
+    target = 1e-4 * float(vol.density.max())
+    p = fit(vol, neurons="auto", bricks="auto", seconds=3, target_rmse=target, seed=0)
+    s = p.meta["auto_search"]
+    assert p.meta["target_met"] is False and s["target_met"] is False
+    assert s["reached_rmse"] > s["target_rmse"] == target
+    assert p.n_floats() <= vol.density.size // train.AUTO_FLOAT_RATIO
+
+
+def test_auto_mode_default_target_is_three_percent_of_peak():
     vol = _volume(_two_blobs())
-    target = 0.05 * float(vol.density.max())
-    p = fit(vol, neurons="auto", bricks="auto", seconds=30, target_rmse=target, seed=0)
-    tried = p.meta["auto_search"]["tried"]
-    met = [t for t in tried if t["met"]]
-    assert p.meta["target_met"] is True and met
-    cheapest = min(met, key=lambda t: (t["render_cost"], t["floats"]))
-    assert (p.meta["bricks"], p.meta["neurons"]) == (cheapest["bricks"], cheapest["neurons"])
-    assert _rmse(p, vol) <= target
-    # pruning: a candidate is only tried when it is cheaper than every success before it
-    for i, t in enumerate(tried):
-        earlier = [(u["render_cost"], u["floats"]) for u in tried[:i] if u["met"]]
-        if earlier:
-            assert (t["render_cost"], t["floats"]) < min(earlier)
+    p = fit(vol, neurons="auto", bricks="auto", seconds=20, seed=0)
+    assert p.meta["auto_search"]["target_rmse"] == pytest.approx(0.03 * float(vol.density.max()))
+
+
+def test_render_cost_counts_units_along_axis_rays():
+    # 2x1x1 bricks, 4 and 0 units: x rays cross 4 units; y and z rays hit half the columns, 4 each
+    edges = [[0, 2, 4], [0, 3], [0, 5]]
+    assert train.render_cost((2, 1, 1), edges, [[[4]], [[0]]]) == 4.0
+    # 4 and 8 units: x rays cross both (12); y/z rays cross one, the two halves equally wide (6)
+    assert train.render_cost((2, 1, 1), edges, [[[4]], [[8]]]) == pytest.approx((12 + 6 + 6) / 3)
+
+
+# ------------------------------------------------------------------ budget
+@pytest.mark.parametrize("kw", [dict(neurons=64, bricks=None, method="vp-lm"),
+                                dict(neurons=256, bricks=None),
+                                dict(neurons=24, bricks=3, method="adam"),
+                                dict(neurons="auto", bricks="auto", target_rmse=1e-6)])
+def test_the_budget_is_a_promise(kw):
+    # A fit asked for far more than its budget allows returns within
+    # 1.1 x seconds + SETUP_S, counted from the call.
+    train._import_torch()
+    vol = _volume(_detail_and_smooth(32))
+    seconds = 2.0
+    events = []
+    import time
+    t0 = time.perf_counter()
+    p = fit(vol, seconds=seconds, seed=0, progress=events.append, **kw)
+    elapsed = time.perf_counter() - t0
+    assert elapsed <= 1.1 * seconds + train.SETUP_S
+    assert events[-1]["stage"] == "done" and p.meta["seconds"] <= elapsed
+    assert len(p.nets) >= 1
 
 
 def test_target_rmse_stops_early():
@@ -335,3 +393,99 @@ def test_missing_torch_gives_install_sentence(monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)
     with pytest.raises(QNetError, match=r"pip install torch==2\.13\.0"):
         fit(_volume(_blob()), neurons=4, seconds=5)
+
+
+# ------------------------------------------------------------------ no hang
+_HANG_SCRIPT = r"""
+import sys
+import numpy as np
+import torch
+torch.set_num_threads(2)
+sys.path.insert(0, sys.argv[1])
+from qnet_addon import Volume
+from qnet_addon.fitting import train
+
+x = np.stack(np.meshgrid(*[np.arange(24.0)] * 3, indexing="ij"), axis=-1)
+d = sum(np.exp(-((x - c) ** 2).sum(-1) / 18.0) for c in ((6, 7, 6), (17, 16, 17), (7, 17, 12)))
+vol = Volume(d.astype(np.float32), np.eye(4))
+# The solves that deadlocked with two threads: 27 batched 257x257 output-layer
+# systems (3x3x3 bricks x 256 neurons, variable projection) and 8 batched
+# 512x512 LM systems (2x2x2 bricks x 128 neurons).
+p = train.fit(vol, neurons=256, bricks=3, method="vp-lbfgs", seconds=300, max_iter=2, seed=0)
+q = train.fit(vol, neurons=128, bricks=2, method="vp-lm", seconds=300, max_iter=2, seed=0)
+A = torch.randn(27, 1028, 257, dtype=torch.float64)
+A = A.transpose(1, 2) @ A
+x, ok = train._spd_solve(torch, A, torch.ones(27, 257, 1, dtype=torch.float64))
+assert bool(ok.all()) and torch.get_num_threads() == 2
+print("OK", len(p.nets), len(q.nets), p.meta["torch_threads"], q.meta["torch_threads"])
+"""
+
+
+def test_batched_solves_with_two_threads_do_not_hang():
+    # pytorch#141358 / #142815: a batched torch.linalg.solve with more than one
+    # CPU thread deadlocked (MKL getrf inside torch's parallel_for).  Run the
+    # configurations that hung in a child process so a regression fails here
+    # instead of hanging the suite; the limit is generous (they take ~10 s).
+    import os
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        r = subprocess.run([sys.executable, "-c", _HANG_SCRIPT, root], capture_output=True, text=True, timeout=240)
+    except subprocess.TimeoutExpired:
+        pytest.fail("a bricked fit with two torch threads did not finish in 240 s (the batched-solve deadlock)")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["OK", "27", "8", "2", "2"]
+    assert "DLASWP" not in r.stderr
+
+
+def test_spd_solve_recovers_from_an_indefinite_matrix():
+    A = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
+    A[1] = torch.diag(torch.tensor([1.0, 1.0, -1e-12, 1.0], dtype=torch.float64))   # jitter makes it PD
+    A[2] = -torch.eye(4, dtype=torch.float64)                                        # hopeless
+    b = torch.ones(3, 4, 1, dtype=torch.float64)
+    x, ok = train._spd_solve(torch, A, b)
+    assert ok.tolist() == [True, True, False]
+    torch.testing.assert_close(x[0], b[0])
+    assert torch.isfinite(x).all() and bool((x[2] == 0).all())
+
+
+# -------------------------------------------------------------- warm start
+def test_warm_units_are_the_same_planes_in_the_new_brick():
+    # A hidden unit's plane, re-expressed for another box of another frame's
+    # index space (each frame is cropped to its smoke: a shifted, here also
+    # rotated, index_to_world), has the same value at every world point.
+    vol = _volume(_two_blobs())
+    old = fit(vol, neurons=6, bricks=2, seconds=20, max_iter=3, seed=0)
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    turn = np.array([[c, -s_, 0, 1.5], [s_, c, 0, -0.7], [0, 0, 1, 0.4], [0, 0, 0, 1.0]])
+    m_new = vol.index_to_world @ turn
+    prob = train._Problem(vol, (3, 3, 3), None, np.random.default_rng(0))
+    units = train._warm_units(prob, old, m_new)
+    rng = np.random.default_rng(1)
+    checked = 0
+    for b, u in zip(prob.bricks, units):
+        if u is None:
+            continue
+        lo, hi = np.asarray(b["lo"]), np.asarray(b["hi"])
+        W1, b1, src, live = u
+        x = rng.uniform(lo, hi, (50, 3))                       # new index space
+        x_old = (np.c_[x, np.ones(len(x))] @ (np.linalg.inv(vol.index_to_world) @ m_new).T)[:, :3]
+        z_old = src.to_unit(x_old) @ src.W1.T + src.b1
+        z_new = (2 * (x - lo) / (hi - lo) - 1) @ W1.T + b1
+        np.testing.assert_allclose(z_new, z_old[:, live], rtol=1e-9, atol=1e-9)
+        # the units left out are saturated over the whole brick
+        assert np.all(np.abs(z_old[:, ~live]) > train.WARM_MARGIN)
+        checked += 1
+    assert checked >= 2
+
+
+def test_warm_start_from_the_previous_frame_fits_the_next_faster():
+    # frame 2 is frame 1 moved by half a voxel: warm, it is better after the same few iterations
+    d1 = _blob(16, centre=(7.5, 7.0, 8.0), sigma=2.0)
+    d2 = _blob(16, centre=(8.0, 7.3, 8.2), sigma=2.0)
+    p1 = fit(_volume(d1), neurons=16, bricks=2, seconds=30, max_iter=40, seed=0, method="vp-lm")
+    cold = fit(_volume(d2), neurons=16, bricks=2, seconds=30, max_iter=3, seed=0, method="vp-lm")
+    warm = fit(_volume(d2), neurons=16, bricks=2, seconds=30, max_iter=3, seed=0, method="vp-lm", warm_start=p1)
+    assert warm.meta["training"]["rmse"] < 0.7 * cold.meta["training"]["rmse"]
+    auto = fit(_volume(d2), neurons="auto", bricks="auto", seconds=30, seed=0, warm_start=p1)
+    assert auto.meta["target_met"] is True
