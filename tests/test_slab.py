@@ -114,12 +114,14 @@ def _core_sources():
 
 def test_each_formula_is_written_once():
     """The sigmoid from exp(-|a|), the slab's min/max of two crossings and the JSON default of numpy values each
-    stand in one place of the core (the compiled DDA kernel's scalar ``_slab`` is the one mirror, see dda.py)."""
+    stand in one place of the core.  The compiled kernels' scalar mirrors are the exceptions, each tested
+    against its reference: the DDA's ``_slab`` (see dda.py) and the Q-Net kernel's ``_mean_sigmoid_ref``
+    (tests/test_qnet_kernel.py)."""
     where = {"1.0 / (1.0 + ": [], "minimum(ta, tb)": [], "def _json_default": []}
     for rel, text in _core_sources():
         for needle in where:
             where[needle] += [rel] * text.count(needle)
-    assert where == {"1.0 / (1.0 + ": ["qnet_addon/proxy/closed_form.py"],
+    assert where == {"1.0 / (1.0 + ": ["qnet_addon/proxy/closed_form.py", "qnet_addon/proxy/kernel_numba.py"],
                      "minimum(ta, tb)": ["qnet_addon/slab.py"],
                      "def _json_default": ["qnet_addon/proxy/model.py"]}
     bench = open(os.path.join(ROOT, "bench", "report.py"), encoding="utf-8").read()

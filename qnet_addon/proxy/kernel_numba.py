@@ -64,6 +64,7 @@ import math
 import numpy as np
 
 from ..errors import ProxyError
+from .closed_form import _HUGE_DELTA, _TINY_DELTA
 
 try:  # pragma: no cover - exercised when numba is installed
     import numba as _numba
@@ -325,9 +326,10 @@ if _numba is not None:
 
     @_njit(inline="always")
     def _mean_sigmoid_ref(a0, delta):
-        """The reference's formulas for the lanes the batch formula flags (libm, scalar)."""
+        """The reference's formulas for the lanes the batch formula flags (libm, scalar): a compiled
+        scalar mirror of ``closed_form.mean_sigmoid``, with its thresholds."""
         ad = abs(delta)
-        if ad < 1e-3:
+        if ad < _TINY_DELTA:
             m = a0 + 0.5 * delta
             d2 = delta * delta
             e = math.exp(-abs(m))
@@ -337,7 +339,7 @@ if _numba is not None:
             t = math.tanh(0.5 * m)
             return sg - p * t * (d2 / 24.0) * (1.0 + (1.0 - 12.0 * p) * (d2 / 80.0))
         alo = a0 + min(delta, 0.0)
-        if ad > 700.0 or alo < -668.0:
+        if ad > _HUGE_DELTA or alo < -668.0:
             ahi = a0 + max(delta, 0.0)
             relu_diff = ad if alo >= 0.0 else max(ahi, 0.0)
             return (relu_diff + math.log1p(math.exp(-abs(ahi))) - math.log1p(math.exp(-abs(alo)))) / ad
