@@ -530,8 +530,10 @@ def march(volume, origins, directions, interpolation=None, density_multiplier=1.
     scale = _lengths(d_w) * float(density_multiplier)
     if backend == "numba":
         n_rays = o.shape[0]
-        tmin = np.zeros(n_rays) if t_min is None else np.ascontiguousarray(np.broadcast_to(np.asarray(t_min, np.float64).reshape(-1), (n_rays,)))
-        tmax = np.full(n_rays, np.inf) if t_max is None else np.ascontiguousarray(np.broadcast_to(np.asarray(t_max, np.float64).reshape(-1), (n_rays,)))
+        # Writable copies: numba compiles a read-only array (np.broadcast_to's) as another type,
+        # and every such variant costs the kernel a compile of its own (about 17 s each, cold).
+        tmin = np.zeros(n_rays) if t_min is None else np.array(np.broadcast_to(np.asarray(t_min, np.float64).reshape(-1), (n_rays,)))
+        tmax = np.full(n_rays, np.inf) if t_max is None else np.array(np.broadcast_to(np.asarray(t_max, np.float64).reshape(-1), (n_rays,)))
         acc = np.empty(n_rays)
         occ = occupancy(grid, interpolation, cache=not check_finite) if skip_empty else _NO_OCCUPANCY
         _nb_march(grid, np.ascontiguousarray(o), np.ascontiguousarray(d), tmin, tmax,

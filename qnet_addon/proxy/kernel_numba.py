@@ -191,9 +191,11 @@ def proxy_optical_depth_numba(proxy, origins, directions, density_multiplier=1.0
     o = np.ascontiguousarray(o.reshape(-1, 3))
     d = np.ascontiguousarray(d.reshape(-1, 3))
     n = o.shape[0]
-    tmin = np.zeros(n) if t_min is None else np.ascontiguousarray(
+    # Writable copies: a read-only array (np.broadcast_to gives one) is another numba type, and
+    # would compile the kernel a second time (about 8 s).
+    tmin = np.zeros(n) if t_min is None else np.array(
         np.broadcast_to(np.asarray(t_min, dtype=np.float64), shape).reshape(-1))
-    tmax = np.full(n, np.inf) if t_max is None else np.ascontiguousarray(
+    tmax = np.full(n, np.inf) if t_max is None else np.array(
         np.broadcast_to(np.asarray(t_max, dtype=np.float64), shape).reshape(-1))
     tau = np.empty(n)
     if n:
