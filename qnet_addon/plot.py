@@ -12,7 +12,7 @@ entry points:
 
 Both return an ``(H, W, 3)`` float64 image in [0, 1] (row 0 at the top) and,
 when ``path`` is given, write it as an 8-bit PNG with
-:func:`qnet_addon.imageio.write_png` (atomically).  With ``return_axes=True``
+:func:`qnet_addon.io.imageio.write_png` (atomically).  With ``return_axes=True``
 they return ``(image, axes)`` where :class:`Axes` maps data coordinates to
 pixel coordinates (what the tests use to find the data in the image).
 

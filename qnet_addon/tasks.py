@@ -1,7 +1,7 @@
 """The jobs behind the operators, as plain functions of plain data (no bpy).
 
 Each ``*_task`` takes what the operator read off Blender (dicts from
-``domain_state`` / ``scene_state``, settings as Python values, a model as
+``io.blender_domain`` / ``io.blender_camera``, settings as Python values, a model as
 bytes) and returns plain data (arrays, dicts, bytes) for the operator to
 write back into Blender.  The math is the core's (``qnet_addon``); this file
 only sequences calls and words the errors.  Every task takes

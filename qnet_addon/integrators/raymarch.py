@@ -1,6 +1,6 @@
 """The baselines a user would otherwise pick: fixed-step ray marching and coarser grids.
 
-Both approximate the exact trilinear optical depth of :func:`qnet_addon.dda.march`
+Both approximate the exact trilinear optical depth of :func:`qnet_addon.integrators.dda.march`
 and are what the speed-against-error report (:mod:`qnet_addon.report`) puts
 beside the Q-Net proxy.
 

@@ -1,9 +1,9 @@
 """Translate Blender scene state into plain dicts for the bpy-free core.
 
-This file must stay importable both as ``operators.scene_state`` and as a plain
-script sibling, so it imports nothing from ``qnet_addon`` (and only bpy,
-mathutils or the standard library if ever needed).  The dicts it returns are
-validated on the core side (e.g. ``qnet_addon.camera.CameraSpec.from_dict``).
+It reads attributes of Blender objects and never imports bpy, so the operators
+(inside Blender) and the ``.blend`` reader's child process (``blend_child.py``)
+share it.  The dicts it returns are validated by the core
+(``qnet_addon.io.camera.CameraSpec.from_dict``).
 """
 
 

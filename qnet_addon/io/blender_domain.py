@@ -1,8 +1,8 @@
 """Translate a Blender smoke domain into a plain dict for the bpy-free core.
 
-Like ``scene_state``, this file imports nothing from ``qnet_addon`` so that it
-can run as a plain script sibling (``blend_extract.py``) as well as inside the
-extension.  The dict is validated by ``qnet_addon.mantaflow.DomainSpec``.
+It reads attributes of Blender objects and never imports bpy, so the operators
+(inside Blender) and the ``.blend`` reader's child process (``blend_child.py``)
+share it.  The dict is validated by :class:`qnet_addon.io.mantaflow.DomainSpec`.
 """
 import os
 

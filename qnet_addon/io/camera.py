@@ -2,8 +2,8 @@
 
 This module is bpy-free (numpy only) so it runs in worker processes and on
 machines without Blender.  A :class:`CameraSpec` is a plain description of a
-Blender camera *object* plus the scene's render dimensions; ``operators/
-scene_state.py::camera_spec_dict`` builds its dict form inside Blender.
+Blender camera *object* plus the scene's render dimensions; ``io/blender_camera.py::
+camera_spec_dict`` builds its dict form from Blender objects.
 
 Blender semantics reproduced here (read from Blender's
 ``BKE_camera_params_compute_viewplane``, ``BKE_camera_sensor_size``,
