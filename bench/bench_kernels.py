@@ -47,13 +47,14 @@ from qnet_addon.proxy import closed_form, load_proxy  # noqa: E402
 DEFAULT_PROXY = os.path.join(HERE, "results", "plume_bricks_4x4x4x16.npz")
 
 
-def work_units(proxy, o, d, tn, tf):
-    """Sum over rays of (net segments crossed x units of that net), from the reference's slab tests."""
+def work_units(proxy, o, d, tn, tf, per_ray=False):
+    """Sum over rays of (net segments crossed x units of that net), from the reference's slab tests;
+    ``per_ray=True``: that count for each ray instead (int64, the rays' shape flattened)."""
     _, xo, xd, ok, s_min, s_max = closed_form._rays_to_index(proxy, o, d, tn, tf)
-    total = 0
+    counts = np.zeros(ok.shape, dtype=np.int64)
     for net, b0, b1 in closed_form._BrickPlanes(proxy.nets).intervals(xo, xd, s_min, s_max):
-        total += int(np.count_nonzero((b1 > b0) & ok)) * net.hidden
-    return total
+        counts += ((b1 > b0) & ok) * net.hidden
+    return counts.reshape(-1) if per_ray else int(counts.sum())
 
 
 def run_round_robin(cases, repeats):

@@ -432,7 +432,9 @@ def _short(p):
     if f == "qnet":
         return str(pr["neurons"])
     if f == "qnet_bricked":
-        return f"{pr['bricks'][0]}^3x{pr['neurons']}"
+        b = pr["bricks"]
+        grid = f"{b[0]}^3" if len(set(b)) == 1 else "x".join(str(v) for v in b)
+        return f"{grid}x{pr['neurons']}"
     if f.startswith("march"):
         return f"N{pr['n_samples']}"
     if f == "dda_down":
@@ -463,12 +465,19 @@ def front_staircase(points, key):
     return xs, ys, t_exact
 
 
-def plot_pareto(pareto, out_dir):
+PARETO_PLOTS = (("mre_0.1", "pareto.png", "MRE (slack 0.1)"),
+                ("T_err_p99", "pareto_T_p99.png", "transmittance error p99"))
+
+
+def plot_pareto(pareto, out_dir, plots=PARETO_PLOTS, title="time vs error"):
+    """Time-vs-error scatter of ``pareto["points"]`` (families of FAMILY_STYLE), one PNG per
+    (error key, file name, y label) of ``plots``, with the front staircase and the exact method as a
+    vertical line; ``title`` is followed by the resolution and the exact DDA's time.  Returns
+    {error key: file name}."""
     from qnet_addon.plot import scatter_chart
 
     paths = {}
-    for key, name, ylabel in (("mre_0.1", "pareto.png", "MRE (slack 0.1)"),
-                              ("T_err_p99", "pareto_T_p99.png", "transmittance error p99")):
+    for key, name, ylabel in plots:
         series = []
         for fam, (label, color, marker) in FAMILY_STYLE.items():
             pts = [p for p in pareto["points"] if p["family"] == fam and p["error"][key] > 0]
@@ -487,7 +496,7 @@ def plot_pareto(pareto, out_dir):
             series.append({"label": f"exact (error 0), {t_exact:.0f} ms", "x": [t_exact, t_exact],
                            "y": [min(errs), max(errs)], "style": "line", "color": "#d62728"})
         path = os.path.join(out_dir, name)
-        scatter_chart(series, title=f"time vs error, {w}x{h} (exact trilinear DDA: error 0, {ref['time_s'] * 1e3:.0f} ms)",
+        scatter_chart(series, title=f"{title}, {w}x{h} (exact trilinear DDA: error 0, {ref['time_s'] * 1e3:.0f} ms)",
                       xlabel="render time per frame [ms] (log)", ylabel=ylabel + " (log)", path=path,
                       size=(960, 600), pareto=False)
         paths[key] = name
