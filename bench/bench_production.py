@@ -248,22 +248,20 @@ def _loops():
 
     @numba.njit(fastmath={"contract"}, cache=False)
     def div_loop(x, out, reps):
-        # 4 dependent divisions per lane
+        # 4 independent divisions per lane (throughput, as the kernel's two per unit are independent;
+        # the 7 adds around them are charged to the divisions, so this errs high)
         for _ in range(reps):
             for i in range(x.size):
                 r = x[i]
-                q = 1.0 / (r + 1.5)
-                q = 1.0 / (q + 1.5)
-                q = 1.0 / (q + 1.5)
-                q = 1.0 / (q + 1.5)
-                out[i] = q
+                out[i] = (1.0 / (r + 1.5) + 1.0 / (r + 2.5)) + (1.0 / (r + 3.5) + 1.0 / (r + 4.5))
         return out
 
     from qnet_addon.proxy import kernel_numba as kn
 
     units_sum, consts = kn._units_sum, kn._consts
 
-    @numba.njit(cache=False)
+    # the kernel's own flags (kernel_numba: FMA contraction, numpy error model, so divisions do not branch)
+    @numba.njit(cache=False, fastmath=kn._FLAGS, error_model="numpy")
     def unit_loop(A, V, C, CI, reps):
         # the kernel's own SIMD batch loop over a ray's queued units (kernel_numba._units_sum)
         c, ci = consts(C, CI)
@@ -587,7 +585,9 @@ def write_summary(fig, out_dir):
               f"({k['unit_bound_with_gather_ns']:.2f} ns with the gather's ~{k['unit_ops']['gather']} more); "
               f"port model (2 FP pipes x {k['vector_lanes_float64']} float64 lanes at {k['clock_ghz']:.2f} GHz, "
               f"divisions as measured) {k['unit_bound_ports_ns']:.2f} ns ({k['unit_bound_ports_with_gather_ns']:.2f} "
-              "with the gather).", "",
+              "with the gather). The batch loop alone is the floor this formula reaches on this CPU; where "
+              "it is below the op-count figures, the count (which charges loads, stores, selects and bit "
+              "casts as full vector ops) is the overestimate.", "",
               "| Q-Net kernel | ray x units | ns per ray x unit (frame - rays) | incl. camera rays |", "|---|---|---|---|"]
     for q in k["qnet"]:
         lines.append(f"| {q['label']} | {q['units_total']} | {q['ns_per_ray_unit']:.2f} | {q['ns_per_ray_unit_incl_rays']:.2f} |")
