@@ -704,15 +704,13 @@ def main(argv=None):
                     help="recompute the costs, findings, plots and summary from --out's figures (no timing)")
     args = ap.parse_args(argv)
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
-    try:
+
+    def job():
         if args.resummarise:
             resummarise(args.out, args.report)
         else:
             run(mode, args.out, args.report, args.quiet)
-    except QNetError as exc:
-        print(str(exc), file=sys.stderr)
-        return 2
-    return 0
+    return report.exit_status(job)
 
 
 if __name__ == "__main__":

@@ -1132,7 +1132,8 @@ def write_docs_copy(out_dir, path):
 def main(argv=None):
     args = build_parser().parse_args(argv)
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
-    try:
+
+    def job():
         if args.resummarise:
             with open(os.path.join(args.out, "figures.json"), encoding="utf-8") as fh:
                 write_summary(json.load(fh), args.out)
@@ -1140,6 +1141,13 @@ def main(argv=None):
             run(mode, args.out, args.sample, args.frame, blender=not args.no_blender, quiet=args.quiet)
         if args.docs:
             write_docs_copy(args.out, args.docs)
+    return exit_status(job)
+
+
+def exit_status(job):
+    """Run a bench command's ``job()``: 0, or 2 with its one-sentence error on stderr."""
+    try:
+        job()
     except QNetError as exc:
         print(str(exc), file=sys.stderr)
         return 2
