@@ -97,8 +97,13 @@ def report(exc, what, memory_advice):
         return "QNetError", f"{what} ran out of memory; {memory_advice}."
     if not isinstance(exc, Exception):          # KeyboardInterrupt, SystemExit
         return "JobCancelled", f"{what} was interrupted ({type(exc).__name__}); nothing was returned."
+    return "QNetError", f"{what} failed ({describe(exc)}); please report this as a bug."
+
+
+def describe(exc) -> str:
+    """An unexpected exception in a few words: its type and the first line of its message."""
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    return "QNetError", f"{what} failed ({type(exc).__name__}{': ' + text if text else ''}); please report this as a bug."
+    return f"{type(exc).__name__}{': ' + text if text else ''}"
 
 
 def from_name(kind, message):

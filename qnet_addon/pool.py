@@ -64,7 +64,8 @@ import time
 import types
 from dataclasses import dataclass, field
 
-from .errors import QNetError, RenderCancelled, WorkerDied, cancel_test, from_name, report, worker_died
+from .errors import (QNetError, RenderCancelled, WorkerDied, cancel_test, describe, from_name, report,
+                     worker_died)
 from .procs import CORE_PARENT, python_executable
 
 __all__ = ["render", "RenderPool", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
@@ -780,9 +781,8 @@ def _run_worker_init(init):
             fn = getattr(importlib.import_module(mod), attr)
         fn(*args)
     except Exception as exc:  # noqa: BLE001 - reported as one sentence
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         return (f"The render pool's worker_init {_init_name(init[0])} failed in a worker "
-                f"({type(exc).__name__}{': ' + text if text else ''}); fix it or start the pool without it.")
+                f"({describe(exc)}); fix it or start the pool without it.")
     return None
 
 
