@@ -55,7 +55,6 @@ from __future__ import annotations
 import contextlib
 import importlib
 import io
-import math
 import numbers
 import os
 import secrets
@@ -324,10 +323,7 @@ class _Job:
         self.n_pix = self.width * self.height
         self.interpolation = integrators.get_field(interpolation).name   # None: the default field
         self.fields = {m: e.field(self.interpolation) for m, e in self.entries.items()}
-        if isinstance(density_multiplier, bool) or not isinstance(density_multiplier, numbers.Real) or \
-                not math.isfinite(float(density_multiplier)):
-            raise QNetError(f"The density multiplier is {density_multiplier!r}; give a finite number.")
-        self.density_multiplier = float(density_multiplier)
+        self.density_multiplier = integrators.density_multiplier_value(density_multiplier)
         if schedule not in SCHEDULES:
             raise QNetError(f"Unknown schedule {schedule!r}; use 'dynamic' or 'static'.")
         self.schedule = schedule

@@ -62,7 +62,8 @@ from ..linalg import as_rays
 from .fields import DEFAULT_FIELD, get_field
 
 __all__ = ["Integrator", "register", "unregister", "get", "entries", "methods", "backends", "method_items",
-           "field_items", "fields_of", "expand_methods", "resolve", "worker_modules", "PLUGINS", "COMPARE", "SOURCES"]
+           "field_items", "fields_of", "expand_methods", "resolve", "worker_modules", "density_multiplier_value",
+           "PLUGINS", "COMPARE", "SOURCES"]
 
 #: What an entry integrates from.
 SOURCES = ("volume", "proxy")
@@ -157,9 +158,7 @@ class Integrator:
                             f"use one of {', '.join(repr(b) for b in backends(self.method, available=True))}.")
         _check_source(self, source)
         fld = self.field(interpolation)
-        if isinstance(density_multiplier, bool) or not isinstance(density_multiplier, numbers.Real) or \
-                not math.isfinite(float(density_multiplier)):
-            raise QNetError(f"The density multiplier is {density_multiplier!r}; give a finite number.")
+        density_multiplier = density_multiplier_value(density_multiplier)
         if return_steps and not self.steps:
             raise QNetError(f"The {self.label} ({self.backend}) counts no cell steps; ask for return_steps only "
                             "from entries with steps=True.")
@@ -169,13 +168,20 @@ class Integrator:
         kw = {**self.options, **options}
         if return_steps:
             kw["return_steps"] = True
-        out = self.kernel(source, o, d, density_multiplier=float(density_multiplier), t_min=tn, t_max=tf,
+        out = self.kernel(source, o, d, density_multiplier=density_multiplier, t_min=tn, t_max=tf,
                           interpolation=fld, **kw)
         if return_steps:
             tau, steps = out
             return (np.asarray(tau, dtype=np.float64).reshape(shape),
                     np.asarray(steps, dtype=np.int64).reshape(shape))
         return np.asarray(out, dtype=np.float64).reshape(shape)
+
+
+def density_multiplier_value(value) -> float:
+    """``value`` as the float every integrator scales the density by; one sentence unless finite."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(float(value)):
+        raise QNetError(f"The density multiplier is {value!r}; give a finite number.")
+    return float(value)
 
 
 def _check_source(entry, source):
