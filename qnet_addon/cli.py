@@ -207,9 +207,7 @@ def _fit_frames(args, t0):
     proxies, rows, warm = {}, [], None
     for f in frames:
         vol = load_domain_volume(spec, f)
-        if not np.any(vol.density):
-            raise QNetError(f"Frame {f} of '{spec.name}' has no smoke (every voxel is 0); start --frames later.")
-        check_renderable(vol)
+        check_renderable(vol)          # an empty frame: one sentence naming it
         proxy, fit_seconds = _fit_volume(vol, args, _fit_progress(args, f" frame {f}"), warm=warm)
         proxy.meta.update({"source": os.path.abspath(args.input), "frame": f, "domain": spec.name,
                            "warm_started": warm is not None})

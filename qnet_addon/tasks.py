@@ -33,6 +33,7 @@ def method_label(method):
 
     return integrators.get(method).label
 
+
 #: Extra keyword arguments for ``pool.render`` (a seam for tests, e.g. ``start_method``, ``worker_init``).
 POOL_OPTIONS = {}
 
