@@ -31,26 +31,28 @@ sys.path.insert(0, os.path.dirname(HERE))
 from qnet_addon import metrics  # noqa: E402
 from qnet_addon.fitting.train import _import_torch, fit  # noqa: E402
 from qnet_addon.io.camera import CameraSpec  # noqa: E402
-from qnet_addon.proxy.closed_form import _rays_to_index, clip_rays_to_box  # noqa: E402
 from qnet_addon.render import camera_rays, render_dda, render_qnet  # noqa: E402
 
-
-def ray_units(proxy, origins, directions, t_min=None, t_max=None):
-    """Hidden units each ray evaluates: the sum of H over the nets whose box it crosses."""
-    _, xo, xd, ok, s_min, s_max = _rays_to_index(proxy, origins, directions, t_min, t_max)
-    units = np.zeros(xo.shape[0])
-    for net in proxy.nets:
-        t0, t1, hit = clip_rays_to_box(xo, xd, net.lo, net.hi, proxy.closed_hi(net))
-        live = ok & hit & (np.minimum(t1, s_max) > np.maximum(t0, s_min))
-        units[live] += net.hidden
-    return units
+sys.path.insert(0, HERE)
+from bench_kernels import run_round_robin, work_units  # noqa: E402  (units per ray; round-robin timing)
 
 
 def measure(proxy, vol, camera, resolution, fit_wall, fit_cpu):
     o, d, tn, tf = camera_rays(camera, resolution)
-    u = ray_units(proxy, o.reshape(-1, 3), np.broadcast_to(d, o.shape).reshape(-1, 3),
-                  np.reshape(tn, -1) if tn is not None else None, np.reshape(tf, -1) if tf is not None else None)
+    u = work_units(proxy, o.reshape(-1, 3), np.broadcast_to(d, o.shape).reshape(-1, 3),
+                   np.reshape(tn, -1), np.reshape(tf, -1), per_ray=True)
+    # Frame times side by side on one core (round robin, min of 5 after a warm-up): the exact
+    # trilinear DDA, the nearest DDA and the proxy's default (compiled) backend.
+    import numba
+    numba.set_num_threads(1)
+    cases = [{"name": name, "fn": fn} for name, fn in (
+        ("dda_trilinear", lambda: render_dda(vol, camera, "trilinear", resolution=resolution)),
+        ("dda_nearest", lambda: render_dda(vol, camera, "nearest", resolution=resolution)),
+        ("qnet", lambda: render_qnet(proxy, camera, resolution=resolution)))]
+    run_round_robin(cases, 5)
+    frame_s = {c["name"]: c["wall_min"] for c in cases}
     tau_ref, _ = render_dda(vol, camera, "trilinear", resolution=resolution)
+    tau_near, _ = render_dda(vol, camera, "nearest", resolution=resolution)
     tau_q, qinfo = render_qnet(proxy, camera, resolution=resolution)
     m = metrics.summary(tau_q, tau_ref)
     t = proxy.meta["training"]
@@ -61,7 +63,10 @@ def measure(proxy, vol, camera, resolution, fit_wall, fit_cpu):
                 render_cost_camera=float(u[u > 0].mean()) if (u > 0).any() else 0.0,
                 render_cost_axis=proxy.meta.get("render_cost"), fit_wall_s=fit_wall, fit_cpu_s=fit_cpu,
                 loadavg_1min=os.getloadavg()[0], mre_0_1=m["mre_0.1"], T_err_p99=m["T_err_p99"],
-                qnet_render_s=qinfo["qnet_s"], units_hist={str(k): int(v) for k, v in
+                qnet_render_s=qinfo["qnet_s"], qnet_backend=qinfo["backend"], frame_s_1core=frame_s,
+                speedup_vs_exact_dda=frame_s["dda_trilinear"] / frame_s["qnet"],
+                speedup_vs_nearest_dda=frame_s["dda_nearest"] / frame_s["qnet"],
+                nearest_mre_0_1=metrics.summary(tau_near, tau_ref)["mre_0.1"], units_hist={str(k): int(v) for k, v in
                                                            zip(*np.unique(proxy.hidden, return_counts=True))})
 
 
