@@ -129,7 +129,7 @@ def _frame_range(text):
     return list(range(parts[0], parts[1] + 1))
 
 
-def _fit_progress(args, tag=""):
+def _fit_progress(args):
     last = [0.0]
 
     def progress(p):
@@ -138,22 +138,27 @@ def _fit_progress(args, tag=""):
             last[0] = now
             rmse = p.get("rmse")
             shown = f"{rmse:.4g}" if isinstance(rmse, (int, float)) else "-"
+            tag = f" frame {p['frame']} ({p['frame_index']} of {p['frames']})" if "frames" in p else ""
             print(f"fit{tag}: {p.get('stage', '')} it {p.get('iteration', 0)} rmse {shown} "
                   f"elapsed {p.get('elapsed', 0):.1f}s eta {p.get('eta', 0) or 0:.1f}s", file=sys.stderr, flush=True)
     return progress
 
 
-def _fit_volume(vol, args, progress, warm=None):
-    """One fit with the CLI's settings (auto unless --neurons/--bricks say otherwise); (proxy, fit seconds)."""
-    from .fitting.train import fit
-
+def _fit_kwargs(args):
+    """``fitting.train.fit`` keyword arguments from the CLI's settings (auto unless --neurons/--bricks say otherwise)."""
     neurons, bricks = args.neurons, args.bricks
     if neurons is None and bricks is None:
         neurons = bricks = "auto"
+    return dict(neurons=neurons if neurons is not None else "auto", bricks=bricks, seconds=args.seconds,
+                target_rmse=args.target_rmse, device=args.device, seed=args.seed, max_floats=args.max_floats)
+
+
+def _fit_volume(vol, args, progress):
+    """One fit with the CLI's settings; (proxy, fit seconds)."""
+    from .fitting.train import fit
+
     t_fit = time.perf_counter()
-    proxy = fit(vol, neurons=neurons if neurons is not None else "auto", bricks=bricks, seconds=args.seconds,
-                target_rmse=args.target_rmse, device=args.device, seed=args.seed, progress=progress,
-                max_floats=args.max_floats, warm_start=warm)
+    proxy = fit(vol, progress=progress, **_fit_kwargs(args))
     return proxy, time.perf_counter() - t_fit
 
 
@@ -189,11 +194,11 @@ def cmd_fit(args):
 
 def _fit_frames(args, t0):
     """``fit --frames A-B``: every frame of a baked .blend, each warm-started from
-    the previous frame's proxy, saved as one proxy sequence."""
+    the previous frame's proxy (:func:`fitting.sequence.fit_frames`), saved as one
+    proxy sequence.  A frame that cannot be read is said on stderr and in the JSON."""
+    from .fitting.sequence import fit_frames
     from .io.blend import extract
-    from .io.mantaflow import DomainSpec, load_domain_volume
-    from .proxy import ProxySequence
-    from .render import check_renderable
+    from .io.mantaflow import DomainSpec
 
     frames = _frame_range(args.frames)
     if os.path.splitext(args.input)[1].lower() != ".blend":
@@ -204,24 +209,26 @@ def _fit_frames(args, t0):
         raise QNetError(f"The input {args.input!r} does not exist; check the path.")
     scene = extract(args.input, frame=frames[0], domain=args.domain)
     spec = DomainSpec.from_dict(scene["domain"])
-    proxies, rows, warm = {}, [], None
-    for f in frames:
-        vol = load_domain_volume(spec, f)
-        check_renderable(vol)          # an empty frame: one sentence naming it
-        proxy, fit_seconds = _fit_volume(vol, args, _fit_progress(args, f" frame {f}"), warm=warm)
-        proxy.meta.update({"source": os.path.abspath(args.input), "frame": f, "domain": spec.name,
-                           "warm_started": warm is not None})
+    rows = []
+
+    def on_frame(row, proxy, vol):
+        if proxy is None:
+            print(f"fit frame {row['frame']}: NOT FITTED: {row['error']}", file=sys.stderr, flush=True)
+            rows.append(row)
+            return
         closing = _fit_closing(proxy, vol)
         if not args.quiet or proxy.meta.get("target_met") is False:
-            print(f"fit frame {f}: {closing}", file=sys.stderr, flush=True)
-        proxies[f] = warm = proxy
-        rows.append({"frame": f, **_model_figures(proxy, vol, fit_seconds), "closing": closing})
-    seq = ProxySequence(proxies, meta={"source": os.path.abspath(args.input), "domain": spec.name,
-                                       "frames": frames, "seconds_per_frame": args.seconds,
-                                       "warm_start": "previous frame's hidden units"})
-    seq.save(args.output)
-    missed = [r["frame"] for r in rows if r["target_met"] is False]
+            print(f"fit frame {row['frame']}: {closing}", file=sys.stderr, flush=True)
+        rows.append({"frame": row["frame"], **_model_figures(proxy, vol, row["seconds"]),
+                     "warm_started": row["warm_started"], "closing": closing})
+
+    source = os.path.abspath(args.input)
+    result = fit_frames(spec, frames, _fit_kwargs(args), progress=_fit_progress(args), meta={"source": source},
+                        on_frame=on_frame)
+    result.sequence.save(args.output)
+    missed = [r["frame"] for r in rows if r.get("target_met") is False]
     return {"output": args.output, "frames": rows, "frames_missed_target": missed,
+            "frames_failed": [{"frame": r["frame"], "error": r["error"]} for r in result.failed],
             "seconds": time.perf_counter() - t0}
 
 

@@ -95,21 +95,40 @@ def model_from_text(text):
     return load_model(io.BytesIO(raw))
 
 
+#: How to fit a frame a stored proxy sequence lacks, in the panel's words.
+FIT_FRAME_ADVICE = ("fit a frame range that includes frame {frame} (Fit > Frames: Scene Range or Custom Range), "
+                    "or render one of those frames")
+
+
 def model_for_frame(model, frame):
     """The proxy to render ``frame`` with: a sequence's proxy of that frame (or
-    one sentence saying the frame was not fitted), a single proxy as it is."""
+    one sentence naming the fitted frames and how to fit this one in the
+    panel), a single proxy as it is (:func:`model_for_volume` checks its frame)."""
     from .proxy import ProxySequence
 
-    return model.proxy_for(frame) if isinstance(model, ProxySequence) else model
+    if isinstance(model, ProxySequence):
+        return model.proxy_for(frame, advice=FIT_FRAME_ADVICE.format(frame=int(frame)))
+    return model
 
 
 def model_summary(proxy):
-    """The figures the panel shows for a model (JSON-able); of a sequence, its
-    first frame's figures and the fitted frames."""
+    """The figures the panel shows for a model (JSON-able).  Of a sequence: its
+    first frame's figures, the fitted ``frames`` and ``frame_range`` (text), and
+    ``sequence``: the worst and mean density RMSE (of each frame's peak), the
+    frames that missed their target, mean floats and render cost, fit seconds."""
     from .proxy import ProxySequence
 
     if isinstance(proxy, ProxySequence):
-        return {**model_summary(proxy.proxy_for(proxy.frames[0])), "frames": proxy.frames}
+        per = [model_summary(proxy.proxies[f]) for f in proxy.frames]
+        rel = [(s["rmse_rel"], s["frame"]) for s in per if isinstance(s.get("rmse_rel"), (int, float))]
+        costs = [s["render_cost"] for s in per if isinstance(s.get("render_cost"), (int, float))]
+        seq = {"worst_rmse_rel": max(rel)[0] if rel else None, "worst_frame": max(rel)[1] if rel else None,
+               "mean_rmse_rel": sum(r for r, _ in rel) / len(rel) if rel else None,
+               "missed_target": [s["frame"] for s in per if s.get("target_met") is False],
+               "mean_floats": sum(s["floats"] for s in per) / len(per),
+               "mean_render_cost": sum(costs) / len(costs) if costs else None,
+               "seconds": sum(float(s.get("seconds") or 0.0) for s in per)}
+        return {**per[0], "frames": proxy.frames, "frame_range": proxy.frame_range_text(), "sequence": seq}
     m = proxy.meta
     tr = m.get("training", {}) or {}
     voxels = int(m.get("voxel_floats") or int(np.prod(proxy.shape)))
@@ -156,6 +175,61 @@ def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
     return {"model": model_to_text(proxy), "summary": model_summary(proxy), "source": info}
 
 
+def fit_frames_task(spec_dict, frames, fit_kwargs, progress, cancel):
+    """Fit a frame range (:func:`fitting.sequence.fit_frames`) in one worker process, which reads
+    each frame from the cache; returns the model text (a ProxySequence), its summary and the
+    per-frame rows (a frame that could not be read has ``error``, its sentence)."""
+    from . import procs
+    from .fitting import worker
+    from .proxy import load_model
+
+    frames = [int(f) for f in frames]
+    progress({"stage": "starting", "fraction": 0.0, "frame": frames[0], "frame_index": 1, "frames": len(frames),
+              "done": 0})
+    with procs.job_dir("qnet_fit_") as job:
+        request = {"job_dir": job, "spec": dict(spec_dict), "frames": frames, "kwargs": dict(fit_kwargs),
+                   "threads": _fit_threads()}
+        out = procs.run("qnet_addon.fitting.worker", request, worker.WHAT, worker.ADVICE, progress=progress,
+                        cancel=cancel, job=job)
+        seq = load_model(out["path"])
+    return {"model": model_to_text(seq), "summary": model_summary(seq), "rows": out["rows"]}
+
+
+def fit_frames_message(name, result):
+    """What the panel reports after a frame-range fit (:func:`fit_frames_task`'s result):
+    ``(level, text)``, level "WARNING" when a frame missed its target or could not be
+    fitted (never silent), else "INFO"."""
+    from .io.mantaflow import frames_text
+
+    rows, seq = result["rows"], result["summary"]["sequence"]
+    fitted = [r for r in rows if "error" not in r]
+    failed = [r for r in rows if "error" in r]
+    secs = sum(float(r.get("seconds") or 0.0) + float(r.get("load_seconds") or 0.0) for r in fitted)
+    n = len(fitted)
+    text = f"Fitted '{name}' frames {result['summary']['frame_range']} ({n} frame{'s' if n != 1 else ''}) in {secs:.1f} s"
+    if seq.get("worst_rmse_rel") is not None:
+        text += (f": density RMSE at most {100 * seq['worst_rmse_rel']:.2f} % of the frame's maximum "
+                 f"(frame {seq['worst_frame']}), mean {100 * seq['mean_rmse_rel']:.2f} %")
+    text += f", {seq['mean_floats']:.0f} floats a frame on average."
+    level = "INFO"
+    missed = [r["frame"] for r in fitted if r.get("target_met") is False]
+    if missed:
+        level = "WARNING"
+        text += (f" Frame{'s' if len(missed) > 1 else ''} {frames_text(missed)} did NOT meet the target error "
+                 "in the time budget; give the fit more time or a larger target error.")
+    if failed:
+        level = "WARNING"
+        which = frames_text([r["frame"] for r in failed])
+        first = failed[0]["error"].rstrip(".")
+        text += (f" Frame{'s' if len(failed) > 1 else ''} {which} could not be fitted"
+                 f"{' (the first: ' if len(failed) > 1 else ' ('}{first}).")
+    return level, text
+
+
+def _fit_threads():
+    return max(1, (os.cpu_count() or 2) - 1)     # leave Blender's UI a core
+
+
 def fit_in_process(vol, kwargs, progress, cancel):
     """``fitting.train.fit(vol, **kwargs)`` in a child process (``python -m qnet_addon.fitting.worker``,
     through :func:`procs.run`: cancel, reaping and "worker died" are the launcher's)."""
@@ -166,7 +240,7 @@ def fit_in_process(vol, kwargs, progress, cancel):
     with procs.job_dir("qnet_fit_") as job:
         np.savez(os.path.join(job, "volume.npz"), density=vol.density, index_to_world=vol.index_to_world)
         request = {"job_dir": job, "kwargs": kwargs, "meta": json.loads(json.dumps(vol.meta, default=str)),
-                   "threads": max(1, (os.cpu_count() or 2) - 1)}     # leave Blender's UI a core
+                   "threads": _fit_threads()}
         out = procs.run("qnet_addon.fitting.worker", request, worker.WHAT, worker.ADVICE, progress=progress,
                         cancel=cancel, job=job)
         return load_proxy(out)

@@ -197,10 +197,14 @@ def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
 
 def test_fit_frames_writes_one_sequence_and_render_picks_the_frame(tmp_path):
     seq = tmp_path / "seq.npz"
-    r = cli("fit", PLUME, "--frames", "39-40", "--seconds", 6, "-o", seq, "--json", "--quiet")
+    # 41 is not in the cache (36-40): said on stderr and in the JSON; the other frames are fitted
+    r = cli("fit", PLUME, "--frames", "39-41", "--seconds", 6, "-o", seq, "--json", "--quiet")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert [f["frame"] for f in out["frames"]] == [39, 40]
+    assert [f["frame"] for f in out["frames"]] == [39, 40, 41]
+    assert [f["frame"] for f in out["frames_failed"]] == [41]
+    assert "Frame 41 is not in the cache of 'Domain' (cached frames: 36-40)" in out["frames_failed"][0]["error"]
+    assert "fit frame 41: NOT FITTED: Frame 41 is not in the cache" in r.stderr
     from qnet_addon.proxy import ProxySequence, load_model
     model = load_model(seq)
     assert isinstance(model, ProxySequence) and model.frames == [39, 40]

@@ -145,7 +145,8 @@ def cached_frames(directory, prefix, ext):
     return sorted(frames)
 
 
-def _frames_text(frames):
+def frames_text(frames):
+    """Frames as runs for people: [1, 2, 3, 7] -> '1-3, 7'; [] -> 'none'."""
     if not frames:
         return "none"
     runs = []
@@ -183,7 +184,7 @@ def domain_files(spec: DomainSpec, frame: int):
         raise CacheError(f"The cache directory {root!r} has no baked {what} frames; bake the simulation first.")
     vdb_path = os.path.join(vdb_dir, f"{prefix}{frame:04d}.vdb")
     if not os.path.exists(vdb_path):
-        raise CacheError(f"Frame {frame} is not in the cache of {spec.name!r} (cached frames: {_frames_text(frames)}); bake it or pick a cached frame.")
+        raise CacheError(f"Frame {frame} is not in the cache of {spec.name!r} (cached frames: {frames_text(frames)}); bake it or pick a cached frame.")
     cfg_path = os.path.join(root, "config", f"config_{frame:04d}.uni")
     if not os.path.exists(cfg_path):
         raise CacheError(f"The cache of {spec.name!r} lacks config/config_{frame:04d}.uni for frame {frame}; bake the simulation again.")

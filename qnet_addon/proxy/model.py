@@ -449,15 +449,20 @@ class ProxySequence(_NpzWritable):
         return sorted(self.proxies)
 
     def frame_range_text(self):
-        f = self.frames
-        return f"{f[0]}-{f[-1]}" if len(f) > 1 and f == list(range(f[0], f[-1] + 1)) else ", ".join(map(str, f))
+        """The fitted frames as runs: '36-40', or '36-38, 40' where a frame is missing."""
+        from ..io.mantaflow import frames_text
 
-    def proxy_for(self, frame):
-        """The proxy fitted to ``frame``; ProxyError naming the fitted frames otherwise."""
+        return frames_text(self.frames)
+
+    def proxy_for(self, frame, advice=None):
+        """The proxy fitted to ``frame``; ProxyError naming the fitted frames otherwise, with
+        ``advice`` (how to fit the frame where the caller is; default: the CLI's words)."""
         p = self.proxies.get(int(frame))
         if p is None:
+            advice = advice or (f"fit a range that includes frame {int(frame)} (`fit --frames FIRST-LAST`), "
+                                "or render one of those frames")
             raise ProxyError(f"Frame {int(frame)} was not fitted; this proxy sequence holds frames "
-                             f"{self.frame_range_text()} (fit the frame with `fit --frames`).")
+                             f"{self.frame_range_text()} — {advice}.")
         return p
 
     def _arrays(self):
