@@ -159,7 +159,7 @@ def model_for_volume(model_text, vol, frame):
 # -------------------------------------------------------------------- fit
 def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
     """Read the frame and fit a proxy in a worker process; returns model text + summary + source info."""
-    progress({"stage": "reading", "fraction": 0.0})
+    progress({"stage": "reading"})      # no "fraction": the bar follows the fit's elapsed / eta
     vol = load_volume(spec_dict, frame)
     info = source_info(vol)
     if info["active_voxels"] == 0:
