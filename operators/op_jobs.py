@@ -42,13 +42,17 @@ class QNET_OT_read_source(NeedsDomain, Operator):
 class QNET_OT_fit(JobOperatorMixin, Operator):
     bl_idname = "qnet.fit"
     bl_label = "Fit Model"
-    bl_description = "Train a Q-Net model of the smoke domain's density at the current frame, in the background"
+    bl_description = ("Train a Q-Net model of the smoke domain's density at the current frame, or of every frame "
+                      "of a range, in the background")
     bl_options = {'REGISTER', 'UNDO'}
     job_kind = "fit"
 
     seconds: bpy.props.FloatProperty(
         name="Time Budget", default=0.0, min=0.0, options={'SKIP_SAVE'},
-        description="Seconds for the fit (0: the panel's setting)")
+        description="Seconds for the fit of each frame (0: the panel's setting)")
+    frames: EnumProperty(
+        name="Frames", default='SETTINGS', options={'SKIP_SAVE'},
+        items=[('SETTINGS', "Panel Setting", "Fit the frames chosen in the panel")] + state.FIT_RANGE_ITEMS)
 
     @classmethod
     def poll(cls, context):
@@ -60,12 +64,23 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
         if inputs is None:
             return None
         obj, spec, _ = inputs
+        try:
+            frames = state.fit_frame_list(context, None if self.frames == 'SETTINGS' else self.frames)
+        except ValueError as exc:
+            self.report({'ERROR'}, sentence(exc))
+            return None
         frame = state.current_frame(context)
         kwargs = state.fit_kwargs(state.settings(context))
         if self.seconds > 0:
             kwargs["seconds"] = float(self.seconds)
         self._target = obj.name
         self._budget = kwargs["seconds"]
+        self._frames = frames
+
+        if frames is not None:
+            def task(progress, cancel):
+                return work.fit_frames_task(spec, frames, kwargs, progress, cancel)
+            return task
 
         def task(progress, cancel):
             return work.fit_task(spec, frame, kwargs, progress, cancel)
@@ -73,11 +88,20 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
 
     def describe(self, job):
         p = job.progress
-        if p.get("stage") == "reading":
-            return f"Q-Net fit of '{self._target}': reading the cache (Esc to cancel)"
+        head = f"Q-Net fit of '{self._target}'"
+        if "frames" in p:
+            head += f", frame {p.get('frame')} ({p.get('frame_index')} of {p['frames']})"
+        stage = p.get("stage")
+        if stage == "starting":
+            return f"{head}: starting the fit worker (Esc to cancel)"
+        if stage == "reading":
+            return f"{head}: reading the cache (Esc to cancel)"
         rmse = p.get("rmse")
         err = f", RMSE {rmse:.4g}" if isinstance(rmse, (int, float)) else ""
-        return (f"Q-Net fit of '{self._target}': {_fmt_s(p.get('elapsed'))} of {self._budget:.0f} s, "
+        if "frames" in p:
+            return (f"{head}: {_fmt_s(p.get('frame_elapsed'))} of {self._budget:.0f} s, iteration "
+                    f"{p.get('iteration', 0)}{err}; about {_fmt_s(p.get('eta'))} left for the range (Esc to cancel)")
+        return (f"{head}: {_fmt_s(p.get('elapsed'))} of {self._budget:.0f} s, "
                 f"iteration {p.get('iteration', 0)}{err} (Esc to cancel)")
 
     def finish(self, context, result):
@@ -87,6 +111,11 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
             return {'CANCELLED'}
         obj.qnet.data = result["model"]
         obj.qnet.summary = json.dumps(result["summary"])
+        if self._frames is not None:            # a proxy sequence: the Source box keeps what was read
+            level, msg = work.fit_frames_message(obj.name, result)
+            self.report({level}, msg)
+            state.tag_redraw(context)
+            return {'FINISHED'}
         obj.qnet.source = json.dumps(result["source"])
         s = result["summary"]
         rel = s.get("rmse_rel")

@@ -8,7 +8,8 @@ Property groups
     the last render (hidden JSON).
 ``Object.qnet`` (:class:`QNET_PG_model`)
     the trained model of a smoke domain, stored with the object in the .blend:
-    base64 of ``Proxy.to_bytes()`` plus a JSON summary, and what was last read
+    base64 of ``Proxy.to_bytes()`` (or of a ``ProxySequence``, one proxy per fitted
+    frame, after a frame-range fit) plus a JSON summary, and what was last read
     from its cache.
 """
 
@@ -49,6 +50,16 @@ def methods_of(identifier):
 def needs_model(identifier):
     """Whether the Method enum value renders from a fitted proxy."""
     return any(integrators.get(m).source == "proxy" for m in methods_of(identifier))
+
+
+#: What a Fit covers: the Source frame (one proxy), or a frame range (a proxy sequence).
+FIT_RANGE_ITEMS = [
+    ('CURRENT', "Current Frame", "Fit the Source frame; the model is one proxy"),
+    ('SCENE', "Scene Range", "Fit every frame of the scene's frame range (with its step), each starting from "
+                             "the previous frame's fit; the model is a proxy sequence"),
+    ('CUSTOM', "Custom Range", "Fit every frame from First to Last, each starting from the previous frame's fit; "
+                               "the model is a proxy sequence"),
+]
 
 
 def _poll_domain(self, obj):
@@ -95,7 +106,10 @@ class QNET_PG_settings(PropertyGroup):
         items=[('TIME', "Time Budget", "Train for the time budget"),
                ('TARGET', "Target Error", "Stop as soon as the density error meets the target (time budget caps it)")])
     seconds: FloatProperty(name="Time Budget", default=30.0, min=0.5, max=36000.0, unit='TIME_ABSOLUTE',
-                           description="Wall-clock seconds for the whole fit")
+                           description="Wall-clock seconds for the whole fit of a frame (of each frame of a range)")
+    fit_range: EnumProperty(name="Frames", default='CURRENT', items=FIT_RANGE_ITEMS)
+    fit_frame_start: IntProperty(name="First", default=1, min=0, description="First frame of the fit's custom range")
+    fit_frame_end: IntProperty(name="Last", default=250, min=0, description="Last frame of the fit's custom range")
     target_error: FloatProperty(name="Target Error", default=3.0, min=0.001, max=100.0, subtype='PERCENTAGE',
                                 description="Target density RMSE, in percent of the maximum density")
     device: EnumProperty(
@@ -237,6 +251,25 @@ def torch_available(refresh=False):
 def current_frame(context):
     s = settings(context)
     return int(context.scene.frame_current if s.use_scene_frame else s.frame)
+
+
+def fit_frame_list(context, which=None):
+    """The frames a Fit covers (``which``: a FIT_RANGE_ITEMS identifier, default the panel's):
+    None for the Source frame alone, else the list.  ValueError (one sentence) for a range
+    that ends before it starts."""
+    s, scene = settings(context), context.scene
+    which = which or s.fit_range
+    if which == 'CURRENT':
+        return None
+    if which == 'SCENE':
+        first, last, step = int(scene.frame_start), int(scene.frame_end), max(1, int(scene.frame_step))
+        where = "The scene's frame range"
+    else:
+        first, last, step = int(s.fit_frame_start), int(s.fit_frame_end), 1
+        where = "The fit's custom frame range"
+    if last < first:
+        raise ValueError(f"{where} {first}-{last} ends before it starts; set its last frame to {first} or later.")
+    return list(range(first, last + 1, step))
 
 
 def domain_spec(obj):

@@ -594,7 +594,7 @@ def test_modal_flow_progress_finish_and_escape(ext, tmp_path, monkeypatch):
     monkeypatch.setattr(ext_mod("common"), "is_batch", lambda context: False)
     before = dom.qnet.data
     # Esc during a long fit: cancelled, warning, model untouched, timer removed, progress ended.
-    op, reports = _modal_operator("QNET_OT_fit", bpy, seconds=60.0)
+    op, reports = _modal_operator("QNET_OT_fit", bpy, seconds=60.0, frames='SETTINGS')
     ctx = _Context(bpy)
     assert op.invoke(ctx, _Event('LEFTMOUSE')) == {'RUNNING_MODAL'}
     names = [c[0] for c in ctx.window_manager.calls]
@@ -730,4 +730,118 @@ def test_render_with_a_proxy_sequence_picks_the_frame_or_says_it_was_not_fitted(
     with pytest.raises(QNetError, match=r"Frame 40 was not fitted; this proxy sequence holds frames 38"):
         work.render_task(spec, 40, cam, dom.qnet.data, settings, lambda p: None, threading.Event())
     assert work.model_summary(ProxySequence({38: proxy}))["frames"] == [38]
+    no_leaks()
+
+
+# ---------------------------------------------------------------- frame ranges
+def cloud_copy(bpy, tmp_path, first=38, last=40, seconds=1.0):
+    """Copy samples/cloud (the smallest sample with several cached frames, 36-40) to tmp, set a custom
+    fit range with a small per-frame budget and the 32x24 render size, save, and reopen it."""
+    dst = tmp_path / "cloud"
+    if not dst.exists():
+        shutil.copytree(os.path.join(SAMPLES, "cloud"), dst,
+                        ignore=shutil.ignore_patterns("*.npy", "*.npz", "*.json", "*.exr"))
+    path = str(dst / "cloud.blend")
+    bpy.ops.wm.open_mainfile(filepath=path)
+    sc = bpy.context.scene
+    sc.frame_set(first)
+    sc.qnet.seconds = seconds
+    sc.qnet.fit_range = 'CUSTOM'
+    sc.qnet.fit_frame_start, sc.qnet.fit_frame_end = first, last
+    sc.qnet.resolution_percentage = 20          # 160x120 camera -> 32x24
+    bpy.ops.wm.save_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    return path
+
+
+def _core(name):
+    """A core module of the installed extension (imported if nothing has yet)."""
+    return importlib.import_module(f"{PKG}.qnet_addon.{name}")
+
+
+def test_range_fit_stores_a_sequence_and_renders_each_frame_with_its_own_proxy(ext, tmp_path):
+    bpy = ext
+    cloud_copy(bpy, tmp_path)
+    sc, dom = bpy.context.scene, bpy.data.objects["Domain"]
+    state, work = ext_mod("state"), ext_mod("work")
+    assert bpy.ops.qnet.fit() == {'FINISHED'}
+    model = work.model_from_text(dom.qnet.data)
+    assert isinstance(model, _core("proxy").ProxySequence) and model.frames == [38, 39, 40]
+    for f in (38, 39, 40):
+        assert model.proxy_for(f).meta["frame"] == f and model.proxy_for(f).meta["warm_started"] is (f > 38)
+    summary = state.load_json(dom.qnet.summary)
+    assert summary["frames"] == [38, 39, 40] and summary["frame_range"] == "38-40"
+    labels, _ = _draw_all(bpy)
+    assert any("Model of 'Domain' frames 38-40 (3 frames)" in t for t in labels)
+    # A render at a fitted frame uses that frame's proxy: the image is the one that proxy renders.
+    cam = _core("io.camera").CameraSpec.from_dict(state.camera_spec(bpy.context))
+    render_method = _core("render").render_method
+
+    def direct(frame):
+        return render_method("qnet", model.proxy_for(frame), cam, None, 1.0, (W, H))[0]
+
+    sc.frame_set(39)
+    assert bpy.ops.qnet.render(method='QNET') == {'FINISHED'}
+    shown = pixels(bpy, "OD Q-Net")[::-1, :, 0]
+    np.testing.assert_allclose(shown, direct(39).astype(np.float32), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(shown, direct(38).astype(np.float32), rtol=1e-5, atol=1e-6)   # the frame matters
+    assert state.load_json(sc.qnet.last_render)["frame"] == 39
+    # A frame outside the range (but in the cache): refused with the fitted frames and how to fit it.
+    sc.frame_set(37)
+    snap, last = _images_snapshot(bpy), sc.qnet.last_render
+    msg = run_error(bpy.ops.qnet.render, method='QNET')
+    assert ("Frame 37 was not fitted; this proxy sequence holds frames 38-40 — fit a frame range that includes "
+            "frame 37 (Fit > Frames: Scene Range or Custom Range), or render one of those frames.") in msg
+    _assert_same(bpy, snap)
+    assert sc.qnet.last_render == last
+    labels, _ = _draw_all(bpy)
+    assert any("Frame 37 is not fitted" in t for t in labels)
+    # The turntable likewise: refused at frame 37, that frame's proxy at frame 40.
+    msg = run_error(bpy.ops.qnet.turntable, step=180.0, directory=str(tmp_path / "tt37"), width=W, height=H)
+    assert "Frame 37 was not fitted; this proxy sequence holds frames 38-40" in msg
+    assert not (tmp_path / "tt37").exists()
+    sc.frame_set(40)
+    assert bpy.ops.qnet.turntable(step=180.0, directory=str(tmp_path / "tt40"), width=W, height=H) == {'FINISHED'}
+    from qnet_addon.turntable import read_csv
+    assert len(read_csv(str(tmp_path / "tt40" / "turntable_Z.csv"))) == 2
+    # The scene's range, with its step; a range that ends before it starts: one sentence, the model kept.
+    sc.frame_start, sc.frame_end, sc.frame_step = 36, 40, 2
+    assert state.fit_frame_list(bpy.context, 'SCENE') == [36, 38, 40]
+    assert state.fit_frame_list(bpy.context, 'CURRENT') is None
+    text = dom.qnet.data
+    sc.qnet.fit_frame_start, sc.qnet.fit_frame_end = 40, 38
+    msg = run_error(bpy.ops.qnet.fit)
+    assert "The fit's custom frame range 40-38 ends before it starts; set its last frame to 40 or later." in msg
+    assert dom.qnet.data == text
+    no_leaks()
+
+
+def test_range_fit_in_the_background_shows_frame_k_of_n_and_escape_keeps_the_previous_model(ext, tmp_path,
+                                                                                            monkeypatch):
+    bpy = ext
+    cloud_copy(bpy, tmp_path, seconds=2.0)
+    sc, dom = bpy.context.scene, bpy.data.objects["Domain"]
+    sc.qnet.target_error = 0.001          # out of reach: each frame takes its whole 2 s, so Esc lands mid-range
+    dom.qnet.data, dom.qnet.summary = "PREVIOUS", '{"frame": 1}'
+    monkeypatch.setattr(ext_mod("common"), "is_batch", lambda context: False)
+    op, reports = _modal_operator("QNET_OT_fit", bpy, seconds=0.0, frames='SETTINGS')
+    ctx = _Context(bpy)
+    assert op.invoke(ctx, _Event('LEFTMOUSE')) == {'RUNNING_MODAL'}
+    end = time.monotonic() + 120          # only guards against a hang
+    while not (op._job.progress.get("done", 0) >= 1 and op._job.progress.get("frame_index") == 2):
+        assert op.modal(ctx, _Event('TIMER')) == {'PASS_THROUGH'} and time.monotonic() < end
+        time.sleep(0.05)
+    # frame 1 fitted, frame 2 under way: the status bar and the panel say so
+    assert op.modal(ctx, _Event('TIMER')) == {'PASS_THROUGH'}
+    status = [t for t in ctx.workspace.status if t]
+    assert any("Q-Net fit of 'Domain', frame 38 (1 of 3)" in t for t in status), status
+    assert "Q-Net fit of 'Domain', frame 39 (2 of 3)" in status[-1]
+    labels, _ = _draw_all(bpy)
+    assert any(t.startswith("Frame 39 (2 of 3), 1 done") for t in labels), labels
+    assert 1 / 3 <= op._job.fraction() < 1.0
+    assert op.modal(ctx, _Event('ESC', 'PRESS')) == {'RUNNING_MODAL'}
+    assert _drive(op, ctx) == {'CANCELLED'}
+    assert reports[-1][0] == {'WARNING'} and "cancelled" in reports[-1][1]
+    assert dom.qnet.data == "PREVIOUS" and dom.qnet.summary == '{"frame": 1}'
+    assert _children_running("qnet_addon.fitting.worker") == []
     no_leaks()

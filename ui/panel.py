@@ -5,6 +5,7 @@ from bpy.types import Panel
 
 from ..operators import jobs, state
 from ..qnet_addon.io.blender_domain import find_fluid_domain_modifier
+from ..qnet_addon.io.mantaflow import frames_text
 
 
 
@@ -56,6 +57,9 @@ class QNET_PT_main(_QNetPanel):
             row.label(text=text)
         row.operator("qnet.cancel", text="", icon='CANCEL')
         p = job.progress
+        if job.kind == "fit" and "frames" in p:
+            layout.label(text=f"Frame {p.get('frame')} ({p.get('frame_index')} of {p['frames']}), "
+                              f"{p.get('done', 0)} done")
         if job.kind == "fit" and "elapsed" in p:
             col = layout.column(align=True)
             col.label(text=f"Iteration {p.get('iteration', 0)}, elapsed {p.get('elapsed', 0):.1f} s, "
@@ -128,8 +132,17 @@ class QNET_PT_fit(_Sub):
         sub = row.row()
         sub.enabled = not s.bricks_auto
         sub.prop(s, "bricks", text="")
+        layout.prop(s, "fit_range")
+        if s.fit_range == 'CUSTOM':
+            row = layout.row(align=True)
+            row.prop(s, "fit_frame_start")
+            row.prop(s, "fit_frame_end")
+        elif s.fit_range == 'SCENE':
+            sc = context.scene
+            step = f", step {sc.frame_step}" if sc.frame_step > 1 else ""
+            layout.label(text=f"Scene frames {sc.frame_start}-{sc.frame_end}{step}", icon='RIGHTARROW_THIN')
         layout.prop(s, "stop")
-        layout.prop(s, "seconds")
+        layout.prop(s, "seconds", text="Time Budget" if s.fit_range == 'CURRENT' else "Time per Frame")
         row = layout.row()
         row.enabled = s.stop == 'TARGET' or s.neurons_auto or s.bricks_auto
         row.prop(s, "target_error")
@@ -186,7 +199,9 @@ class QNET_PT_results(_Sub):
         fit = state.load_json(obj.qnet.summary) if obj is not None else {}
         box = layout.box()
         col = box.column(align=True)
-        if fit:
+        if fit and "sequence" in fit:
+            _draw_sequence(context, col, fit)
+        elif fit:
             col.label(text=f"Model of '{fit.get('domain')}' frame {fit.get('frame')}", icon='NODE_MATERIAL')
             rmse, rel = fit.get("rmse"), fit.get("rmse_rel")
             if isinstance(rmse, (int, float)):
@@ -231,6 +246,25 @@ class QNET_PT_results(_Sub):
                     swatches.prop(legend, f"c{i}", text="")
                 last_stop = i == len(state.LEGEND_STOPS) - 1
                 ticks.label(text=f"{'>=' if last_stop else ''}{vmax * x:.3g}")
+
+
+def _draw_sequence(context, col, fit):
+    """The figures of a proxy sequence: its fitted frames, worst and mean error, size, misses."""
+    seq, frames = fit["sequence"], fit.get("frames", [])
+    col.label(text=f"Model of '{fit.get('domain')}' frames {fit.get('frame_range')} ({len(frames)} frames)",
+              icon='NODE_MATERIAL')
+    if isinstance(seq.get("worst_rmse_rel"), (int, float)):
+        col.label(text=f"Fit error: density RMSE at most {100 * seq['worst_rmse_rel']:.2f} % of max "
+                       f"(frame {seq.get('worst_frame')}), mean {100 * seq['mean_rmse_rel']:.2f} %")
+    cost = seq.get("mean_render_cost")
+    cost_txt = f", {cost:.0f} units per ray" if isinstance(cost, (int, float)) else ""
+    col.label(text=f"{seq.get('mean_floats', 0):.0f} floats a frame on average{cost_txt}")
+    col.label(text=f"{seq.get('seconds') or 0:.1f} s of fitting, each frame from the one before")
+    if seq.get("missed_target"):
+        col.label(text=f"Target missed at frames {frames_text(seq['missed_target'])}", icon='ERROR')
+    frame = state.current_frame(context)
+    if frames and frame not in frames:
+        col.label(text=f"Frame {frame} is not fitted; renders need a fitted frame", icon='INFO')
 
 
 class QNET_PT_turntable(_Sub):
