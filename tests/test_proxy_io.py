@@ -64,12 +64,27 @@ def test_bricked_density_picks_the_brick_containing_the_point():
         assert g == pytest.approx(owners[0].raw(owners[0].to_unit(xi[None]))[0], rel=1e-14, abs=1e-14)
 
 
-def test_n_floats_counts_weights_box_and_scales():
+def test_n_floats_counts_what_the_file_stores():
     rng = np.random.default_rng(3)
     p = _bricked(rng)
-    assert p.n_floats() == sum(5 * n.hidden + 1 + 6 + 2 for n in p.nets)
+    # a lattice (2 x 2 x 2 cells, 3 planes an axis) with shared scales: weights,
+    # one cell index per net, the 9 planes and the 2 scales
+    assert p.lattice() is not None
+    assert p.n_floats() == sum(5 * n.hidden + 1 + 1 for n in p.nets) + 9 + 2
     single = Proxy(np.eye(4), (4, 4, 4), [_net(rng, 128, [-0.5] * 3, [3.5] * 3)])
-    assert single.n_floats() == 5 * 128 + 9
+    assert single.n_floats() == 5 * 128 + 1 + 1 + 6 + 2
+    # boxes that are not one lattice cell each (or scales that differ) store a box and scales per net
+    loose = Proxy(np.eye(4), (8, 8, 8), [_net(rng, 3, [-0.5] * 3, [3.5] * 3), _net(rng, 4, [3.5, -0.5, -0.5], [7.5, 1.5, 7.5])])
+    assert loose.lattice() is None and loose.n_floats() == (15 + 1 + 8) + (20 + 1 + 8)
+    scaled = Proxy(np.eye(4), (8, 8, 8), [_net(rng, 3, [-0.5] * 3, [3.5] * 3, scale=1.0),
+                                          _net(rng, 3, [3.5, -0.5, -0.5], [7.5, 3.5, 3.5], scale=2.0)])
+    assert scaled.lattice() is None and scaled.n_floats() == 2 * (15 + 1 + 8)
+    # files store exactly that many numbers for the nets
+    for q in (p, single, loose, scaled):
+        a = q._arrays()
+        keys = [k for k in ("W1", "b1", "w2", "b2", "lo", "hi", "y_scale", "y_shift", "edges_x", "edges_y", "edges_z", "cell")
+                if k in a]
+        assert sum(int(np.asarray(a[k]).size) for k in keys) == q.n_floats()
 
 
 def test_save_load_round_trips_exactly(tmp_path):
@@ -93,8 +108,55 @@ def test_save_load_round_trips_exactly(tmp_path):
     # and the file has no pickled objects
     with np.load(path, allow_pickle=False) as z:
         assert str(z["qnet_format"]) == "qnet-proxy"
-        assert int(z["qnet_format_version"]) == 1
+        assert int(z["qnet_format_version"]) == 2 and str(z["layout"]) == "lattice"
         assert str(z["library_version"]) == qnet_addon.__version__
+        assert "lo" not in z.files and "hi" not in z.files
+
+
+def _v1_arrays(p):
+    """The arrays a version 1 file held for proxy ``p`` (per-net boxes and scales)."""
+    a = {k: v for k, v in p._arrays().items()
+         if k not in ("layout", "edges_x", "edges_y", "edges_z", "cell", "y_scale", "y_shift")}
+    a.update(qnet_format_version=np.array(1), lo=np.array([n.lo for n in p.nets]), hi=np.array([n.hi for n in p.nets]),
+             y_scale=np.array([n.y_scale for n in p.nets]), y_shift=np.array([n.y_shift for n in p.nets]))
+    return a
+
+
+def test_version_1_files_and_the_boxes_layout_still_load(tmp_path):
+    from qnet_addon.proxy import ProxySequence, load_model
+    rng = np.random.default_rng(41)
+    p = _bricked(rng)
+    np.savez(tmp_path / "v1.npz", **_v1_arrays(p))
+    q = load_proxy(tmp_path / "v1.npz")
+    x = rng.uniform(-1, 8, size=(300, 3))
+    assert np.array_equal(p.density_index(x), q.density_index(x)) and q.meta == p.meta
+    # a version 1 sequence: its frames in the version 1 layout
+    seq = {"qnet_format": np.array("qnet-proxy-sequence"), "qnet_format_version": np.array(1),
+           "frames": np.array([7]), "meta_json": np.array("{}")}
+    seq.update({f"frame7/{k}": v for k, v in _v1_arrays(p).items() if not k.startswith("qnet_format")})
+    np.savez(tmp_path / "seq1.npz", **seq)
+    s = load_model(tmp_path / "seq1.npz")
+    assert isinstance(s, ProxySequence) and np.array_equal(s.proxy_for(7).density_index(x), p.density_index(x))
+    # a proxy whose boxes are no lattice round-trips in the boxes layout
+    loose = Proxy(np.eye(4), (8, 8, 8), [_net(rng, 3, [-0.5] * 3, [3.5] * 3), _net(rng, 4, [3.5, -0.5, -0.5], [7.5, 1.5, 7.5])])
+    loose.save(tmp_path / "loose.npz")
+    with np.load(tmp_path / "loose.npz") as z:
+        assert str(z["layout"]) == "boxes"
+    back = load_proxy(tmp_path / "loose.npz")
+    assert np.array_equal(back.density_index(x), loose.density_index(x))
+
+
+def test_a_damaged_lattice_is_refused(tmp_path):
+    rng = np.random.default_rng(42)
+    a = _bricked(rng)._arrays()
+    for name, bad in {"cell out of range": dict(a, cell=a["cell"] + 100),
+                      "unsorted planes": dict(a, edges_x=a["edges_x"][::-1]),
+                      "layout": dict(a, layout=np.array("spiral")),
+                      "no cells": {k: v for k, v in a.items() if k != "cell"}}.items():
+        np.savez(tmp_path / "bad.npz", **bad)
+        with pytest.raises(ProxyError, match="damaged Q-Net proxy file") as e:
+            load_proxy(tmp_path / "bad.npz")
+        assert "\n" not in str(e.value), name
 
 
 def test_single_net_round_trip_keeps_brick_grid_none(tmp_path):

@@ -11,10 +11,21 @@ box ``[lo, hi]`` in INDEX coordinates::
 Optical depth along world rays is computed in closed form (see :mod:`.qnet`).
 
 File format (one ``.npz``, no pickle): ``qnet_format`` = "qnet-proxy",
-``qnet_format_version`` = 1, ``index_to_world`` (4,4), ``shape`` (3,),
+``qnet_format_version`` = 2, ``index_to_world`` (4,4), ``shape`` (3,),
 ``brick_grid`` (3,) or (0,), per-net packed arrays ``hidden`` (n,),
-``W1`` (sum H, 3), ``b1`` / ``w2`` (sum H,), ``b2`` / ``y_scale`` / ``y_shift``
-(n,), ``lo`` / ``hi`` (n, 3), and ``meta_json`` (a JSON string).
+``W1`` (sum H, 3), ``b1`` / ``w2`` (sum H,), ``b2`` (n,), ``meta_json`` (a JSON
+string), and the nets' boxes in one of two layouts (``layout``):
+
+* ``"lattice"``, when every net fills one cell of a rectilinear lattice and
+  all nets share their scales (what the fitter writes): ``edges_x``,
+  ``edges_y``, ``edges_z`` (the lattice planes, index coordinates), ``cell``
+  (n,) (each net's cell, C order), ``y_scale`` / ``y_shift`` (1,);
+* ``"boxes"``, any other proxy: ``lo`` / ``hi`` (n, 3), ``y_scale`` /
+  ``y_shift`` (n,).
+
+Version 1 files (always per-net ``lo``/``hi``/``y_scale``/``y_shift``, no
+``layout``) still load.  :meth:`Proxy.n_floats` counts what the file stores
+(a cell index counts as one number).
 """
 from __future__ import annotations
 
@@ -32,9 +43,14 @@ from ..io.volume import atomic_write
 from .closed_form import sigmoid
 
 FORMAT_MARKER = "qnet-proxy"
-FORMAT_VERSION = 1
-_ARRAY_KEYS = ("index_to_world", "shape", "brick_grid", "hidden", "W1", "b1", "w2",
-               "b2", "lo", "hi", "y_scale", "y_shift", "meta_json")
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)
+_ARRAY_KEYS_V1 = ("index_to_world", "shape", "brick_grid", "hidden", "W1", "b1", "w2",
+                  "b2", "lo", "hi", "y_scale", "y_shift", "meta_json")
+_ARRAY_KEYS_COMMON = ("index_to_world", "shape", "brick_grid", "hidden", "W1", "b1", "w2", "b2",
+                      "y_scale", "y_shift", "meta_json", "layout")
+_ARRAY_KEYS_LAYOUT = {"lattice": ("edges_x", "edges_y", "edges_z", "cell"), "boxes": ("lo", "hi")}
+_ARRAY_KEYS = tuple(dict.fromkeys(_ARRAY_KEYS_V1 + _ARRAY_KEYS_COMMON + sum(_ARRAY_KEYS_LAYOUT.values(), ())))
 
 # Rays x hidden units processed at once (bounds temporaries to ~ a few MB each).
 _CHUNK_ELEMENTS = 1 << 20
@@ -93,7 +109,9 @@ class Net:
         return int(self.W1.shape[0])
 
     def n_floats(self) -> int:
-        # W1 (3H) + b1 (H) + w2 (H) + b2 (1) + box (6) + y_scale, y_shift (2)
+        """Numbers a net stores on its own (the "boxes" layout): W1 (3H) + b1 (H)
+        + w2 (H) + b2 (1) + box (6) + y_scale, y_shift (2).  In a proxy whose
+        nets fill a lattice the box and scales are shared: see Proxy.n_floats."""
         return 5 * self.hidden + 1 + 6 + 2
 
     def to_unit(self, points_index):
@@ -191,9 +209,39 @@ class Proxy(_NpzWritable):
         proxy's outer boundary; faces shared with a neighbouring brick are open."""
         return np.asarray(net.hi >= self.bounds_index()[1])
 
+    def lattice(self):
+        """The rectilinear lattice the nets fill one cell each, with one shared
+        y_scale / y_shift: ``(edges (3 arrays), cell (n,) C-order indices)``,
+        or None where the nets are not laid out that way (see the file format)."""
+        nets = self.nets
+        if any(n.y_scale != nets[0].y_scale or n.y_shift != nets[0].y_shift for n in nets):
+            return None
+        lo = np.array([n.lo for n in nets])
+        hi = np.array([n.hi for n in nets])
+        edges, idx = [], []
+        for a in range(3):
+            e = np.unique(np.concatenate([lo[:, a], hi[:, a]]))
+            i = np.searchsorted(e, lo[:, a])
+            if not (np.array_equal(e[i], lo[:, a]) and np.all(i + 1 < len(e))
+                    and np.array_equal(e[np.minimum(i + 1, len(e) - 1)], hi[:, a])):
+                return None               # a box spans more than one lattice cell
+            edges.append(e)
+            idx.append(i)
+        cell = np.ravel_multi_index(idx, tuple(len(e) - 1 for e in edges))
+        if len(np.unique(cell)) != len(nets):
+            return None                   # two nets in one cell
+        return edges, cell.astype(np.int64)
+
     def n_floats(self) -> int:
-        """Floats stored: sum over nets of 5H + 1 (weights) + 6 (box) + 2 (scales)."""
-        return int(sum(n.n_floats() for n in self.nets))
+        """Numbers the file stores for the nets: per net 5H + 1 weights, and
+        the boxes: in the lattice layout one cell index per net plus the
+        lattice planes and the two shared scales; otherwise 6 box bounds and
+        2 scales per net."""
+        weights = int(sum(5 * n.hidden + 1 for n in self.nets))
+        lat = self.lattice()
+        if lat is None:
+            return weights + 8 * len(self.nets)
+        return weights + len(self.nets) + int(sum(len(e) for e in lat[0])) + 2
 
     def check_matches(self, volume, frame=None):
         """Raise :class:`ProxyError` unless this proxy stands for ``volume`` (of ``frame``).
@@ -300,7 +348,7 @@ class Proxy(_NpzWritable):
     def _arrays(self):
         nets = self.nets
         meta_json = json.dumps(self.meta, sort_keys=True, default=_json_default)
-        return {
+        out = {
             "qnet_format": np.array(FORMAT_MARKER),
             "qnet_format_version": np.array(FORMAT_VERSION, dtype=np.int64),
             "library_version": np.array(__version__),
@@ -312,12 +360,20 @@ class Proxy(_NpzWritable):
             "b1": np.concatenate([n.b1 for n in nets]),
             "w2": np.concatenate([n.w2 for n in nets]),
             "b2": np.array([n.b2 for n in nets], dtype=np.float64),
-            "lo": np.array([n.lo for n in nets], dtype=np.float64).reshape(-1, 3),
-            "hi": np.array([n.hi for n in nets], dtype=np.float64).reshape(-1, 3),
-            "y_scale": np.array([n.y_scale for n in nets], dtype=np.float64),
-            "y_shift": np.array([n.y_shift for n in nets], dtype=np.float64),
             "meta_json": np.array(meta_json),
         }
+        lat = self.lattice()
+        if lat is not None:
+            edges, cell = lat
+            out.update(layout=np.array("lattice"), edges_x=edges[0], edges_y=edges[1], edges_z=edges[2], cell=cell,
+                       y_scale=np.array([nets[0].y_scale]), y_shift=np.array([nets[0].y_shift]))
+        else:
+            out.update(layout=np.array("boxes"),
+                       lo=np.array([n.lo for n in nets], dtype=np.float64).reshape(-1, 3),
+                       hi=np.array([n.hi for n in nets], dtype=np.float64).reshape(-1, 3),
+                       y_scale=np.array([n.y_scale for n in nets], dtype=np.float64),
+                       y_shift=np.array([n.y_shift for n in nets], dtype=np.float64))
+        return out
 
 
 def _json_default(obj):
@@ -369,21 +425,23 @@ def load_model(path):
             marker = str(z["qnet_format"][()])
             if marker not in (FORMAT_MARKER, SEQUENCE_MARKER):
                 raise ProxyError(f"{name!r} is not a Q-Net proxy file (qnet_format is {marker!r}); {_FIT_HINT}")
-            want = FORMAT_VERSION if marker == FORMAT_MARKER else SEQUENCE_VERSION
+            want = READ_VERSIONS if marker == FORMAT_MARKER else SEQUENCE_READ_VERSIONS
             version = int(z["qnet_format_version"][()]) if "qnet_format_version" in files else -1
-            if version != want:
+            if version not in want:
                 kind = "Q-Net proxy" if marker == FORMAT_MARKER else "Q-Net proxy sequence"
+                vtext = " and ".join(str(v) for v in want)
                 raise ProxyError(f"{name!r} is a {kind} of format version {version}, but this library "
-                                 f"({__version__}) reads version {want}; refit it with `python -m qnet_addon fit`.")
+                                 f"({__version__}) reads versions {vtext}; refit it with `python -m qnet_addon fit`.")
+            # a sequence of version v holds proxies in the layout of proxy version v
             if marker == FORMAT_MARKER:
-                return _proxy_from_arrays({k: z[k] for k in _ARRAY_KEYS if k in files}, name)
+                return _proxy_from_arrays({k: z[k] for k in _ARRAY_KEYS if k in files}, name, version)
             if "frames" not in files or "meta_json" not in files:
                 raise ProxyError(f"{name!r} is a damaged Q-Net proxy sequence (missing frames or meta_json); {_FIT_HINT}")
             frames = [int(v) for v in z["frames"].reshape(-1)]
             out = {}
             for fr in frames:
                 pre = f"frame{fr}/"
-                out[fr] = _proxy_from_arrays({k: z[pre + k] for k in _ARRAY_KEYS if pre + k in files}, name)
+                out[fr] = _proxy_from_arrays({k: z[pre + k] for k in _ARRAY_KEYS if pre + k in files}, name, version)
             meta = json.loads(str(z["meta_json"][()]))
         return ProxySequence(out, meta=meta)
     except ProxyError:
@@ -392,18 +450,41 @@ def load_model(path):
         raise ProxyError(f"{name!r} is not a readable Q-Net proxy file ({type(exc).__name__}: {exc}); {_FIT_HINT}") from None
 
 
-def _proxy_from_arrays(a, name) -> Proxy:
-    """One proxy from its arrays (the keys of Proxy._arrays), checked."""
-    missing = [k for k in _ARRAY_KEYS if k not in a]
+def _proxy_from_arrays(a, name, version=FORMAT_VERSION) -> Proxy:
+    """One proxy from its arrays (the keys of Proxy._arrays, or of a version 1 file), checked."""
+    layout = "boxes"
+    if version >= 2:
+        layout = str(a["layout"][()]) if "layout" in a else "?"
+        if layout not in _ARRAY_KEYS_LAYOUT:
+            raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (unknown box layout {layout!r}); {_FIT_HINT}")
+        want = _ARRAY_KEYS_COMMON + _ARRAY_KEYS_LAYOUT[layout]
+    else:
+        want = _ARRAY_KEYS_V1
+    missing = [k for k in want if k not in a]
     if missing:
         raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (missing {', '.join(missing)}); {_FIT_HINT}")
     hidden = a["hidden"].astype(np.int64).reshape(-1)
     n = hidden.size
     total = int(hidden.sum())
     ok = (n > 0 and np.all(hidden > 0) and a["W1"].shape == (total, 3) and a["b1"].shape == (total,)
-          and a["w2"].shape == (total,) and a["b2"].shape == (n,) and a["lo"].shape == (n, 3)
-          and a["hi"].shape == (n, 3) and a["y_scale"].shape == (n,) and a["y_shift"].shape == (n,)
+          and a["w2"].shape == (total,) and a["b2"].shape == (n,)
           and a["shape"].shape == (3,) and a["brick_grid"].shape in ((0,), (3,)))
+    if ok and layout == "boxes":
+        ok = (a["lo"].shape == (n, 3) and a["hi"].shape == (n, 3) and a["y_scale"].shape == (n,)
+              and a["y_shift"].shape == (n,))
+    elif ok:
+        edges = [np.asarray(a[k], dtype=np.float64).reshape(-1) for k in ("edges_x", "edges_y", "edges_z")]
+        cells = tuple(len(e) - 1 for e in edges)
+        cell = a["cell"]
+        ok = (a["y_scale"].shape == (1,) and a["y_shift"].shape == (1,) and min(cells) >= 1
+              and cell.shape == (n,) and np.issubdtype(cell.dtype, np.integer)
+              and bool(np.all((cell >= 0) & (cell < int(np.prod(cells)))))
+              and all(bool(np.all(np.diff(e) > 0)) for e in edges))
+        if ok:
+            ijk = np.unravel_index(cell.astype(np.int64), cells)
+            a = dict(a, lo=np.stack([e[i] for e, i in zip(edges, ijk)], axis=1),
+                     hi=np.stack([e[i + 1] for e, i in zip(edges, ijk)], axis=1),
+                     y_scale=np.repeat(a["y_scale"], n), y_shift=np.repeat(a["y_shift"], n))
     if not ok:
         raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (inconsistent array shapes); {_FIT_HINT}")
     meta = json.loads(str(a["meta_json"][()]))
@@ -422,7 +503,8 @@ def _proxy_from_arrays(a, name) -> Proxy:
 
 # ------------------------------------------------------------ sequences
 SEQUENCE_MARKER = "qnet-proxy-sequence"
-SEQUENCE_VERSION = 1
+SEQUENCE_VERSION = 2
+SEQUENCE_READ_VERSIONS = (1, 2)
 
 
 class ProxySequence(_NpzWritable):
@@ -430,10 +512,11 @@ class ProxySequence(_NpzWritable):
 
     Each frame keeps its own proxy (bounds, matrix, bricks, metadata).  File
     format (one ``.npz``, no pickle): ``qnet_format`` = "qnet-proxy-sequence",
-    ``qnet_format_version`` = 1, ``frames`` (n,) int64, ``meta_json`` (the
+    ``qnet_format_version`` = 2, ``frames`` (n,) int64, ``meta_json`` (the
     sequence's JSON metadata), and for each frame F every array of the
-    single-proxy format under the key ``frame{F}/<key>``.  Single-proxy files
-    (``qnet-proxy`` v1) are unchanged and still load (:func:`load_model`)."""
+    single-proxy format of the same version under the key ``frame{F}/<key>``.
+    Version 1 sequences (their frames in the proxy format version 1) and
+    single-proxy files still load (:func:`load_model`)."""
 
     def __init__(self, proxies, meta=None):
         try:
