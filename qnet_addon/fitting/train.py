@@ -78,16 +78,18 @@ STALL_REL = 1e-4
 # Auto search (see _auto_fit).
 AUTO_UNITS = (2, 4, 8, 16, 32, 64, 128, 256, 512)   # the per-brick unit ladder
 AUTO_START_UNITS = 8
-AUTO_BRICK_EDGE = 8           # voxels per brick side of the auto grid (8 beat 10 and 14: bench notes)
+AUTO_BRICK_EDGE = 4           # voxels per brick side of the auto grid (coarsened to fit the float cap; see _auto_fit)
 AUTO_FLOAT_RATIO = 10         # never more floats than grid voxels / this, unless asked
 AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
-AUTO_MAX_SAMPLES = 262144
+AUTO_MAX_SAMPLES = 4_000_000  # every voxel of the bricks up to this: a subsample lets 4-64-unit nets overfit
 AUTO_FIRST_ROUND = 0.4        # share of the budget left for the first round
 AUTO_LATER_ROUND = 0.35       # ... and for each later one
 AUTO_MIN_ROUND_S = 0.3
 AUTO_MIN_GROUP_S = 0.5
 AUTO_MIN_GAIN = 1e-3          # a round that moves no brick must lower the error by this much
+AUTO_DROP_FRACTION = 0.05     # the faintest bricks, together this share of the error budget, get no net
+AUTO_TRADE = 0.7              # at the float cap, steps down may cost at most this share of the step up's gain
 AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
 WARM_MARGIN = 2.0             # sigmoid(+-2) = 0.12 / 0.88: still a live unit inside the brick
 # The budget promise: fit() returns within 1.1 x seconds + SETUP_S, counted
@@ -870,7 +872,10 @@ def _build_proxy(volume, prob, params, info, extra_meta):
     from .._version import __version__
     from ..proxy import Net, Proxy
     nets = []
-    for b, (W1, b1, w2, b2) in zip(prob.bricks, params):
+    for b, p in zip(prob.bricks, params):
+        if p is None:
+            continue                      # auto mode found this brick's density worth less than a net
+        W1, b1, w2, b2 = p
         nets.append(Net(W1=np.ascontiguousarray(W1), b1=np.ascontiguousarray(b1),
                         w2=np.ascontiguousarray(w2), b2=float(b2),
                         lo=np.asarray(b["lo"], dtype=np.float64), hi=np.asarray(b["hi"], dtype=np.float64),
@@ -883,19 +888,27 @@ def _build_proxy(volume, prob, params, info, extra_meta):
     meta.update(dict(
         training=dict(mse=info["mse"], rmse=info["rmse"], max_abs=info["max_abs"], rmse_rel=info["rmse_rel"],
                       max_density=prob.y_scale, evaluated_on="every voxel centre of the tight bounds"),
-        neurons=info["neurons"], bricks=list(prob.grid), bricks_nonempty=len(prob.bricks),
-        bricks_empty=int(prob.empty), method=info["method"], iterations=info["iterations"],
+        neurons=info["neurons"], bricks=list(prob.grid), bricks_nonempty=len(nets),
+        bricks_empty=int(prob.empty + len(prob.bricks) - len(nets)), method=info["method"], iterations=info["iterations"],
         tight_shape=list(prob.shape), tight_offset=[int(v) for v in prob.offset],
         bounds_index=[lo.tolist(), hi.tolist()], voxel_floats=int(prob.n_total),
         library_version=__version__))
     args = dict(index_to_world=np.array(volume.index_to_world, dtype=np.float64),
                 shape=tuple(int(v) for v in prob.source_shape), nets=nets, meta=meta)
-    return Proxy(brick_grid=grid, **args)
+    proxy = Proxy(brick_grid=grid, **args)
+    proxy.meta["floats"] = proxy.n_floats()
+    return proxy
 
 
 def _net_floats(neurons):
-    # W1 (3H) + b1 (H) + w2 (H) + b2 + lo/hi (6) + y_scale/y_shift (2) per net
-    return 5 * int(neurons) + 1 + 8
+    # W1 (3H) + b1 (H) + w2 (H) + b2 + its lattice cell: what Proxy.n_floats counts
+    # per net of a fitted proxy (the lattice layout; see _lattice_floats for the rest)
+    return 5 * int(neurons) + 1 + 1
+
+
+def _lattice_floats(grid):
+    # the lattice planes (n + 1 per axis) and the shared y_scale / y_shift
+    return int(sum(int(n) + 1 for n in grid)) + 2
 
 
 def render_cost(grid_shape, edges, units):
@@ -1008,10 +1021,10 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
         prob, params, info, search = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples,
                                               dev, seed, dt, clock, method, max_floats, warm_start)
         target_rmse = search["target_rmse"]
-    units = [len(p[1]) for p in params]
+    units = [0 if p is None else len(p[1]) for p in params]    # None: a brick auto mode left without a net
     extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
                  seconds=clock.elapsed(), seconds_budget=float(seconds), target_rmse=target_rmse,
-                 target_met=info["target_met"], floats=int(sum(_net_floats(h) for h in units)),
+                 target_met=info["target_met"],
                  units_per_brick=units, render_cost=_prob_render_cost(prob, units),
                  train_samples=int(sum(len(b["y"]) for b in prob.bricks)))
     if search is not None:
@@ -1040,24 +1053,35 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
 
     The grid: ``bricks`` when given, else bricks of about AUTO_BRICK_EDGE
     voxels a side over the tight bounds (coarsened while even the smallest nets
-    would not fit the float cap).  Empty bricks get nothing.  Every non-empty
-    brick starts at AUTO_START_UNITS units (or the given ``neurons``); then
-    rounds, each training the bricks that changed (batched per unit count,
-    warm-started from their previous hidden layer):
+    would not fit the float cap).  Empty bricks get nothing.  With
+    ``neurons="auto"`` the unit ladder starts at 0 (no net): a brick whose
+    whole density is worth less than its net is dropped, its error known
+    exactly (the sum of its squared voxels), so before any training the
+    faintest bricks, together at most AUTO_DROP_FRACTION of the error budget,
+    get no net.  Every other brick starts at AUTO_START_UNITS units (or the
+    given ``neurons``); then rounds, each training the bricks that changed
+    (batched per unit count, warm-started from their previous hidden layer):
 
-    * while the full-grid RMSE misses the target, the bricks with the largest
-      error (those above the target per voxel, worst first, until they carry
-      the excess) move one step up AUTO_UNITS, within the float cap
-      (``max_floats``, default grid voxels / AUTO_FLOAT_RATIO);
+    * while the full-grid RMSE misses the target, floats go where they buy
+      the most error: the bricks above the target per voxel move one step up
+      AUTO_UNITS, best gain per float first (a step's gain is measured when
+      the brick has been at that level before, else estimated as half its
+      error).  Within the float cap (``max_floats``, default grid voxels /
+      AUTO_FLOAT_RATIO) a step is free; at the cap it is paid for by steps
+      down where the error per freed float is least (measured, exact for a
+      drop, else estimated as doubling), and only when the loss is under
+      AUTO_TRADE x the gain;
     * once it is met, the smoothest bricks (error per voxel under
       AUTO_SMOOTH x target^2) try one step down, keeping the step where the
       total stays within the target;
     * bricks that did not move keep training where they stopped.
 
     A brick keeps whichever of its candidates had the lower error (upward) or
-    the fewer units within the error budget (downward).  It stops when the
-    target is met and nothing is left to shrink, or the budget runs out; the
-    result says the reached RMSE and the target either way.
+    the fewer units within the error budget (downward); a step down that pays
+    for a step up is kept whatever it costs (it was planned to).  It stops
+    when the target is met and nothing is left to shrink, or the budget runs
+    out, or a round changes nothing; the result says the reached RMSE and the
+    target either way.
     """
     rng = np.random.default_rng(seed)
     d = np.asarray(volume.density)
@@ -1066,26 +1090,37 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         target_rmse = AUTO_TARGET_FRACTION * peak
     voxels = int(d.size)
     cap = int(max_floats) if max_floats is not None else max(1, voxels // AUTO_FLOAT_RATIO)
-    ladder = AUTO_UNITS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),)
+    ladder = (0,) + AUTO_UNITS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),)
     start = ladder.index(AUTO_START_UNITS) if neurons == "auto" else 0
+    lowest = 1 if ladder[0] == 0 else 0        # the smallest real net
+    fl = [0 if h == 0 else _net_floats(h) for h in ladder]
     if bricks == "auto":
         probe = _Problem(volume, (1, 1, 1), 1, rng)
         edge = AUTO_BRICK_EDGE
         while True:
             grid = _auto_grid(probe.shape, edge)
             prob = _Problem(volume, grid, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed))
-            if len(prob.bricks) * _net_floats(ladder[0]) <= cap or grid == (1, 1, 1):
+            if len(prob.bricks) * fl[lowest] <= cap or grid == (1, 1, 1):
                 break
             edge *= 1.5
     else:
         prob = _Problem(volume, bricks, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed))
+    cap_total = cap
+    cap = max(1, cap - _lattice_floats(prob.grid))     # what the nets may take
     B = len(prob.bricks)
     n_b = np.array([len(b["y_full"]) for b in prob.bricks], dtype=np.float64)
+    ys = prob.y_scale
+    zero_sse = np.array([float(np.dot(b["y_full"], b["y_full"])) for b in prob.bricks]) * ys * ys
+    zero_mx = np.array([float(np.abs(b["y_full"]).max()) for b in prob.bricks]) * ys
     T2 = target_rmse ** 2
     budget_sse = T2 * prob.n_total
     level = np.full(B, start)
-    while level.max() > 0 and sum(_net_floats(ladder[v]) for v in level) > cap:
-        level = np.maximum(level - 1, 0)
+
+    def floats_of(lv):
+        return int(sum(fl[v] for v in lv))
+
+    while level.max() > lowest and floats_of(level) > cap:
+        level = np.maximum(level - 1, lowest)
     params = [None] * B
     warm_init = [None] * B
     if warm is not None:
@@ -1093,14 +1128,30 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         for k, u in enumerate(_warm_units(prob, warm, volume.index_to_world)):
             if u is not None:
                 warm_init[k] = u[:2]
-                level[k] = int(np.argmin([abs(h - u[2].hidden) for h in ladder]))
-        while level.max() > 0 and sum(_net_floats(ladder[v]) for v in level) > cap:
-            level = np.maximum(level - 1, 0)
+                level[k] = lowest + int(np.argmin([abs(h - u[2].hidden) for h in ladder[lowest:]]))
+        while level.max() > lowest and floats_of(level) > cap:
+            level = np.maximum(level - 1, lowest)
     sse = np.full(B, np.inf)
     mx = np.zeros(B)
+    seen = [dict() for _ in range(B)]   # per brick: level -> (sse, max_abs, params), the best met there
+    dropped = 0
+    if lowest:
+        # the faintest bricks get no net: exact, no training needed
+        acc = 0.0
+        for k in np.argsort(zero_sse, kind="stable"):
+            if acc + zero_sse[k] > AUTO_DROP_FRACTION * budget_sse:
+                break
+            acc += zero_sse[k]
+            level[k] = 0
+            dropped += 1
+        for k in range(B):
+            seen[k][0] = (float(zero_sse[k]), float(zero_mx[k]), None)
+            if level[k] == 0:
+                sse[k], mx[k] = zero_sse[k], zero_mx[k]
     trial = level.copy()           # the unit level each brick trains at next
-    floor = np.zeros(B, dtype=int)  # the lowest level a brick may still try
-    todo = np.ones(B, dtype=bool)  # bricks trained in the next round
+    floor = np.zeros(B, dtype=int)  # the lowest level a brick may still try when shrinking
+    forced = np.zeros(B, dtype=bool)  # a planned step down that pays for a step up: kept whatever it costs
+    todo = level > 0               # bricks trained in the next round
     rounds = []
     iterations = 0
     history = []
@@ -1125,7 +1176,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
             # every group gets at least AUTO_MIN_GROUP_S (a small group's share
             # would be too short for one LM step), within what is left
             secs = max(0.0, min(clock.left(), max(share * work[lv] / total_work, AUTO_MIN_GROUP_S)))
-            if secs <= 0.05 and all(params[i] is not None for i in members):
+            if secs <= 0.05 and all(params[i] is not None and not forced[i] for i in members):
                 continue
             init = None
             if any(params[i] is not None or warm_init[i] is not None for i in members):
@@ -1144,11 +1195,16 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         # accept: upward / same level if the error dropped; downward within the budget
         down = []
         for k, lv, s_k, m_k, p_k in moved:
-            if params[k] is None or lv >= level[k]:
-                if params[k] is None or s_k < sse[k]:
+            if lv not in seen[k] or s_k < seen[k][lv][0]:
+                seen[k][lv] = (float(s_k), float(m_k), p_k)
+            if forced[k] and lv < level[k]:
+                params[k], sse[k], mx[k], level[k] = p_k, s_k, m_k, lv
+            elif lv >= level[k]:
+                if s_k < sse[k]:      # (inf before a brick's first net; a dropped brick's exact error)
                     params[k], sse[k], mx[k], level[k] = p_k, s_k, m_k, lv
             else:
                 down.append((s_k - sse[k], k, lv, s_k, m_k, p_k))
+        forced[:] = False
         slack = budget_sse - float(sse.sum())
         for inc, k, lv, s_k, m_k, p_k in sorted(down, key=lambda t: t[0]):
             if inc <= slack:
@@ -1158,12 +1214,13 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
                 floor[k] = level[k]       # this brick does not try fewer units again
         before = total_prev
         total = total_prev = float(sse.sum())
-        floats = sum(_net_floats(ladder[v]) for v in level)
+        floats = floats_of(level)
         units = [ladder[v] for v in level]
         changed = any(lv != level_prev[k] for k, lv in enumerate(level))
         level_prev = level.copy()
         rounds.append(dict(round=rnd, rmse=math.sqrt(total / prob.n_total), floats=int(floats),
                            render_cost=_prob_render_cost(prob, units), trained=int(len(moved)),
+                           dropped=int(np.count_nonzero(level == 0)) if lowest else 0,
                            seconds=round(seconds0 - clock.left(), 3)))
         if not moved or (not changed and total > before * (1.0 - AUTO_MIN_GAIN)):
             break                  # nothing trained, or no brick moved and the error stood still
@@ -1171,25 +1228,20 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         trial = level.copy()
         todo = np.zeros(B, dtype=bool)
         if total > budget_sse:
-            per = sse / n_b
-            order = np.argsort(-sse)
-            excess = total - budget_sse
-            gained = 0.0
-            for k in order:
-                if per[k] <= T2 or gained >= excess:
-                    break
-                if level[k] + 1 < len(ladder):
-                    extra = _net_floats(ladder[level[k] + 1]) - _net_floats(ladder[level[k]])
-                    if floats + extra <= cap:
-                        trial[k] = level[k] + 1
-                        floats += extra
-                        todo[k] = True
-                        gained += sse[k] * 0.5          # a step up roughly halves a brick's error
+            _plan_steps(level, trial, todo, forced, sse, n_b, seen, fl, ladder, lowest, cap - floats,
+                        total - budget_sse, T2)
+            for k in np.flatnonzero(trial != level):
+                rec = seen[k].get(int(trial[k]))
+                if trial[k] < level[k] and rec is not None:
+                    # back to a level this brick has been at (or a drop): known exactly, no training
+                    params[k] = rec[2]
+                    sse[k], mx[k], level[k] = rec[0], rec[1], trial[k]
+                    todo[k] = forced[k] = False
             # the rest keep training where they are
-            todo |= sse / n_b > 0.25 * T2
+            todo |= (sse / n_b > 0.25 * T2) & (level > 0)
         else:
             per = sse / n_b
-            for k in np.flatnonzero((per < AUTO_SMOOTH * T2) & (level > floor)):
+            for k in np.flatnonzero((per < AUTO_SMOOTH * T2) & (level > np.maximum(floor, lowest))):
                 trial[k] = level[k] - 1
                 todo[k] = True
             if not todo.any():
@@ -1201,11 +1253,66 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     info = dict(method=_pick_method(method, max(units)), neurons=int(max(units)), iterations=int(iterations),
                 mse=total / prob.n_total, rmse=rmse, max_abs=float(mx.max()), rmse_rel=rmse / prob.y_scale,
                 target_met=met, history=history)
-    search = dict(target_rmse=float(target_rmse), reached_rmse=rmse, target_met=met, max_floats=int(cap),
-                  rounds=rounds, units_ladder=list(ladder),
-                  rule="per-brick units: up where the error misses, down where smooth; least render cost "
-                       "meeting the target within the float cap")
+    search = dict(target_rmse=float(target_rmse), reached_rmse=rmse, target_met=met, max_floats=int(cap_total),
+                  rounds=rounds, units_ladder=list(ladder), dropped_at_start=int(dropped),
+                  rule="per-brick units: up where the error misses (paid for at the float cap by steps down "
+                       "where they cost least), down where smooth, none where the density is worth less "
+                       "than a net; least render cost meeting the target within the float cap")
     return prob, params, info, search
+
+
+def _plan_steps(level, trial, todo, forced, sse, n_b, seen, fl, ladder, lowest, room, excess, T2):
+    """The next round's steps while the target is missed (see _auto_fit): up
+    steps best gain per float first, free within ``room`` floats, else paid
+    for by the cheapest steps down.  Writes trial / todo / forced in place."""
+    per = sse / n_b
+    ups = []
+    for k in np.flatnonzero((per > T2) & (level + 1 < len(ladder))):
+        nxt = int(level[k]) + 1
+        rec = seen[k].get(nxt)
+        gain = sse[k] - rec[0] if rec is not None else 0.5 * sse[k]
+        if gain > 0:
+            ups.append((gain / (fl[nxt] - fl[level[k]]), int(k), gain))
+    ups.sort(key=lambda t: -t[0])
+    downs = []
+    for k in np.flatnonzero(level > 0):
+        low = int(level[k]) - 1
+        if low < lowest and low != 0:
+            continue
+        rec = seen[k].get(low)
+        loss = max(rec[0] - sse[k], 0.0) if rec is not None else sse[k]
+        downs.append((loss / (fl[level[k]] - fl[low]), int(k), loss, fl[level[k]] - fl[low]))
+    downs.sort(key=lambda t: t[0])
+    taken = set()
+    gained = 0.0
+    di = 0
+    for _, k, gain in ups:
+        if gained >= excess:
+            break
+        need = fl[level[k] + 1] - fl[level[k]]
+        picks, loss_acc, freed = [], 0.0, 0
+        j = di
+        while room + freed < need and j < len(downs):
+            _, kd, loss, f = downs[j]
+            j += 1
+            if kd == k or kd in taken:
+                continue
+            picks.append(kd)
+            loss_acc += loss
+            freed += f
+        if room + freed < need or loss_acc >= AUTO_TRADE * gain:
+            break                  # the cheapest remaining steps down cost more than this step up gains
+        di = j
+        room += freed - need
+        gained += gain - loss_acc
+        taken.add(k)
+        trial[k] = level[k] + 1
+        todo[k] = True
+        for kd in picks:
+            taken.add(kd)
+            trial[kd] = level[kd] - 1
+            todo[kd] = trial[kd] > 0
+            forced[kd] = True
 
 
 def _shrink(p, H):
