@@ -312,10 +312,11 @@ def test_auto_mode_is_adaptive_per_brick_and_within_the_float_cap():
     units = p.meta["units_per_brick"]
     assert units == p.hidden and len(set(units)) > 1      # the unit count differs per brick
     assert p.meta["bricks_empty"] > 0                       # the empty middle gets no net
-    # the sharp corner carries more units than any brick of the ramp
+    # the sharp corner carries more units than any brick inside the ramp (away
+    # from the ramp's own edges, where it drops to zero: detail too)
     centre = [0.5 * (n.lo + n.hi) for n in p.nets]
     sharp = [n.hidden for n, c in zip(p.nets, centre) if c.min() > 16]
-    ramp = [n.hidden for n, c in zip(p.nets, centre) if c[0] < 16 and c[2] < 8]
+    ramp = [n.hidden for n, c in zip(p.nets, centre) if c[0] < 12 and c[2] < 4 and 4 < c[1] < 20]
     assert sharp and ramp and min(sharp) > max(ramp)
     assert p.meta["render_cost"] > 0
 

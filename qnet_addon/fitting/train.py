@@ -82,6 +82,7 @@ AUTO_BRICK_EDGE = 4           # voxels per brick side of the auto grid (coarsene
 AUTO_FLOAT_RATIO = 10         # never more floats than grid voxels / this, unless asked
 AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
+CORNER_WEIGHT = 0.3           # weight of a cell-corner sample against a voxel centre's (see _Problem)
 AUTO_MAX_SAMPLES = 4_000_000  # every voxel of the bricks up to this: a subsample lets 4-64-unit nets overfit
 AUTO_FIRST_ROUND = 0.4        # share of the budget left for the first round
 AUTO_LATER_ROUND = 0.35       # ... and for each later one
@@ -89,6 +90,7 @@ AUTO_MIN_ROUND_S = 0.3
 AUTO_MIN_GROUP_S = 0.5
 AUTO_MIN_GAIN = 1e-3          # a round that moves no brick must lower the error by this much
 AUTO_DROP_FRACTION = 0.05     # the faintest bricks, together this share of the error budget, get no net
+AUTO_DROP_MASS = 1e-3         # ... and at most this share of the mass (tau sees the missing mass)
 AUTO_TRADE = 0.7              # at the float cap, steps down may cost at most this share of the step up's gain
 AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
 WARM_MARGIN = 2.0             # sigmoid(+-2) = 0.12 / 0.88: still a live unit inside the brick
@@ -249,7 +251,16 @@ def _dilate(mask, r):
 class _Problem:
     """Tight-bounds data, brick partition and (weighted) training samples."""
 
-    def __init__(self, volume, bricks, max_samples, rng):
+    def __init__(self, volume, bricks, max_samples, rng, corners=False):
+        """``corners``: where a brick is sampled in full, also train on the
+        corners of its voxel cells (the points halfway between voxel centres,
+        its box's faces included), each with the trilinear value there and
+        weight CORNER_WEIGHT.  The renderer integrates the net everywhere in
+        the box, not only at voxel centres, and the reference (the trilinear
+        DDA) is that interpolant: without them a net with nearly as many
+        weights as its brick has voxels fits the centres and swings between
+        them, and neighbouring bricks disagree on their shared faces (seams in
+        tau).  Errors are still reported over the voxel centres only."""
         d = np.asarray(volume.density)
         if d.size == 0:
             raise FitError("The volume is empty (a zero-size grid); bake or load a frame with smoke before fitting.")
@@ -299,6 +310,11 @@ class _Problem:
         if max_samples is None:
             max_samples = DEFAULT_MAX_SAMPLES["single" if self.grid == (1, 1, 1) else "bricked"]
         budget = max(int(max_samples), 64 * len(self.bricks))
+        if corners:
+            # the trilinear interpolant at every cell corner: the mean of the 8 voxels around it
+            tp = np.pad(t / self.y_scale, 1)
+            corner_vals = sum(tp[i:i + self.shape[0] + 1, j:j + self.shape[1] + 1, k:k + self.shape[2] + 1]
+                              for i in (0, 1) for j in (0, 1) for k in (0, 1)) * 0.125
         for b, n_b in zip(self.bricks, sizes):
             sl = b["sl"]
             vals = t[sl] / self.y_scale
@@ -309,6 +325,14 @@ class _Problem:
             cap = n_b if total_nonempty <= budget else max(64, int(budget * n_b / total_nonempty))
             if cap >= n_b:
                 b["u"], b["y"], b["w"] = u, y, np.ones(n_b)
+                if corners:
+                    cs = tuple(slice(q.start, q.stop + 1) for q in sl)
+                    cv = corner_vals[cs]
+                    ci = np.indices(cv.shape).reshape(3, -1).T.astype(np.float64)
+                    cu = 2.0 * ci / np.array(vals.shape, dtype=np.float64) - 1.0
+                    b["u"] = np.concatenate([u, cu])
+                    b["y"] = np.concatenate([y, cv.reshape(-1)])
+                    b["w"] = np.concatenate([b["w"], np.full(cv.size, CORNER_WEIGHT)])
             else:
                 nm = near[sl].reshape(-1)
                 i_near = np.flatnonzero(nm)
@@ -1025,7 +1049,8 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
                  seconds=clock.elapsed(), seconds_budget=float(seconds), target_rmse=target_rmse,
                  target_met=info["target_met"],
-                 units_per_brick=units, render_cost=_prob_render_cost(prob, units),
+                 units_per_brick=[h for h in units if h], bricks_dropped=units.count(0),
+                 render_cost=_prob_render_cost(prob, units),
                  train_samples=int(sum(len(b["y"]) for b in prob.bricks)))
     if search is not None:
         extra["auto_search"] = search
@@ -1099,12 +1124,13 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         edge = AUTO_BRICK_EDGE
         while True:
             grid = _auto_grid(probe.shape, edge)
-            prob = _Problem(volume, grid, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed))
+            prob = _Problem(volume, grid, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed),
+                            corners=True)
             if len(prob.bricks) * fl[lowest] <= cap or grid == (1, 1, 1):
                 break
             edge *= 1.5
     else:
-        prob = _Problem(volume, bricks, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed))
+        prob = _Problem(volume, bricks, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed), corners=True)
     cap_total = cap
     cap = max(1, cap - _lattice_floats(prob.grid))     # what the nets may take
     B = len(prob.bricks)
@@ -1136,15 +1162,23 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     seen = [dict() for _ in range(B)]   # per brick: level -> (sse, max_abs, params), the best met there
     dropped = 0
     if lowest:
-        # the faintest bricks get no net: exact, no training needed
+        # Bricks that may go without a net: the faintest by mass, together at
+        # most AUTO_DROP_MASS of the mass (a dropped brick's density is missing
+        # from every ray through it, always the same sign, so tau feels its
+        # mass, not its squared error); the faintest of them, together at most
+        # AUTO_DROP_FRACTION of the error budget, go at once: exact, no training.
+        mass = np.array([float(np.abs(b["y_full"]).sum()) for b in prob.bricks])
+        by_mass = np.argsort(mass, kind="stable")
+        may_drop = np.zeros(B, dtype=bool)
+        may_drop[by_mass[np.cumsum(mass[by_mass]) <= AUTO_DROP_MASS * mass.sum()]] = True
         acc = 0.0
-        for k in np.argsort(zero_sse, kind="stable"):
+        for k in by_mass[may_drop[by_mass]]:
             if acc + zero_sse[k] > AUTO_DROP_FRACTION * budget_sse:
                 break
             acc += zero_sse[k]
             level[k] = 0
             dropped += 1
-        for k in range(B):
+        for k in np.flatnonzero(may_drop):
             seen[k][0] = (float(zero_sse[k]), float(zero_mx[k]), None)
             if level[k] == 0:
                 sse[k], mx[k] = zero_sse[k], zero_mx[k]
@@ -1277,8 +1311,8 @@ def _plan_steps(level, trial, todo, forced, sse, n_b, seen, fl, ladder, lowest, 
     downs = []
     for k in np.flatnonzero(level > 0):
         low = int(level[k]) - 1
-        if low < lowest and low != 0:
-            continue
+        if low < lowest and (low != 0 or 0 not in seen[k]):
+            continue                   # no smaller net; and no drop unless its mass may go (see _auto_fit)
         rec = seen[k].get(low)
         loss = max(rec[0] - sse[k], 0.0) if rec is not None else sse[k]
         downs.append((loss / (fl[level[k]] - fl[low]), int(k), loss, fl[level[k]] - fl[low]))
@@ -1289,6 +1323,8 @@ def _plan_steps(level, trial, todo, forced, sse, n_b, seen, fl, ladder, lowest, 
     for _, k, gain in ups:
         if gained >= excess:
             break
+        if k in taken:
+            continue                   # already paying for another brick's step up
         need = fl[level[k] + 1] - fl[level[k]]
         picks, loss_acc, freed = [], 0.0, 0
         j = di
