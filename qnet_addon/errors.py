@@ -34,6 +34,11 @@ class FitError(QNetError):
     """A volume or a setting that cannot be fitted."""
 
 
+class OutputError(QNetError):
+    """An output path that cannot be written (a directory, a read-only folder, a clash with another
+    output or an input); nothing was written."""
+
+
 class Cancelled(QNetError):
     """The caller asked to stop; nothing half-finished was returned or written."""
 

@@ -917,6 +917,62 @@ def render_cost(grid_shape, edges, units):
     return float(np.mean(vals)) if vals else 0.0
 
 
+#: Explicit neurons and bricks may ask for a model of up to this many floats per voxel of the grid.
+MAX_FLOATS_PER_VOXEL = 4
+
+
+def _check_fit_size(volume, neurons, bricks, max_samples, max_floats):
+    """Refuse, before anything is allocated, a network or a brick grid that cannot be fitted here:
+    more memory than this machine has, or (explicit bricks) more floats than the grid is worth --
+    for auto units the float cap, else MAX_FLOATS_PER_VOXEL per voxel."""
+    from ..limits import available_memory, check_memory
+
+    d = np.asarray(volume.density)
+    voxels = int(d.size)
+    if voxels == 0 or not np.any(d):
+        return                                   # _Problem says it in words
+    mask = d != 0
+    tight = []
+    for axis in range(3):
+        nz = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
+        tight.append(slice(int(nz[0]), int(nz[-1]) + 1))
+    mask = mask[tuple(tight)]
+    grid = (1, 1, 1) if bricks in (None, "auto") else _normalise_bricks(bricks, mask.shape)
+    auto_n = neurons == "auto"
+    units = AUTO_UNITS[0] if auto_n else int(neurons or (DEFAULT_NEURONS_SINGLE if grid == (1, 1, 1)
+                                                          else DEFAULT_NEURONS_BRICK))
+    if grid != (1, 1, 1):
+        # non-empty bricks, counted without building them (each axis split as _Problem splits it)
+        occ = mask
+        for axis, b in enumerate(grid):
+            occ = np.logical_or.reduceat(occ, _edges(mask.shape[axis], b)[:-1], axis=axis)
+        nets = int(np.count_nonzero(occ))
+        floats = nets * _net_floats(units)
+        if auto_n:
+            cap = int(max_floats) if max_floats is not None else max(1, voxels // AUTO_FLOAT_RATIO)
+            why = f"the float cap of {cap} (max_floats; default voxels / {AUTO_FLOAT_RATIO})"
+        else:
+            cap = MAX_FLOATS_PER_VOXEL * voxels
+            why = f"{MAX_FLOATS_PER_VOXEL} floats for each of the grid's {voxels} voxels"
+        if floats > cap:
+            per_axis = max(1, int((cap / _net_floats(units)) ** (1 / 3)))
+            raise FitError(f"bricks={bricks!r} splits the smoke into {nets} non-empty bricks whose nets of "
+                           f"{units} units would store {floats} floats, more than {why}; use at most about "
+                           f"{per_axis} bricks per axis, fewer units, or bricks='auto'.")
+    else:
+        nets = 1
+    # Memory: the training samples x units (activations, gradients, Jacobian) and each net's units^2 solve.
+    samples = min(int(max_samples) if max_samples is not None else AUTO_MAX_SAMPLES, voxels)
+    h = units if not auto_n else AUTO_UNITS[-1]
+    need = 8 * (6 * samples * h + 3 * nets * h * h)
+    avail = available_memory()
+    if not auto_n and avail is not None and need > 0.8 * avail:
+        room = 0.8 * avail / 8
+        most = max(1, int((-6 * samples + math.sqrt(36 * samples ** 2 + 12 * nets * room)) / (6 * nets)))
+        check_memory(need, f"A fit with neurons={neurons!r}{'' if nets == 1 else f' on {nets} bricks'}",
+                     f"use at most about {most} neurons here", error=FitError, available=avail)
+
+
 def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, device="cpu", seed=0,
         dtype=None, progress=None, cancel=None, method=None, max_samples=None, max_iter=None, max_floats=None,
         warm_start=None):
@@ -981,18 +1037,23 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     dev = _resolve_device(torch, device)
     if not hasattr(volume, "density") or not hasattr(volume, "index_to_world"):
         raise FitError("fit() needs a qnet_addon Volume (density array + index_to_world matrix).")
-    if not (isinstance(seconds, (int, float)) and seconds > 0):
-        raise FitError(f"seconds must be a positive number, got {seconds!r}.")
+    if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+        raise FitError(f"seconds must be a positive finite number, got {seconds!r}.")
     auto_n = isinstance(neurons, str)
     auto_b = isinstance(bricks, str)
     if auto_n and neurons != "auto" or auto_b and bricks != "auto":
         raise FitError("neurons and bricks take a number or the string 'auto'.")
-    if not auto_n and neurons is not None and (int(neurons) != neurons or neurons < 1):
+    if not auto_n and neurons is not None and (isinstance(neurons, bool) or not isinstance(neurons, (int, np.integer))
+                                               or neurons < 1):
         raise FitError(f"neurons must be a positive int or 'auto', got {neurons!r}.")
-    if target_rmse is not None and not (target_rmse > 0):
-        raise FitError(f"target_rmse must be positive, got {target_rmse!r}.")
-    if max_floats is not None and not (max_floats >= 1):
+    if target_rmse is not None and not (isinstance(target_rmse, (int, float)) and target_rmse > 0
+                                        and math.isfinite(target_rmse)):
+        raise FitError(f"target_rmse must be a positive finite number, got {target_rmse!r}.")
+    if max_floats is not None and not (isinstance(max_floats, (int, float)) and max_floats >= 1):
         raise FitError(f"max_floats must be a positive number, got {max_floats!r}.")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise FitError(f"seed must be a whole number of 0 or more, got {seed!r}.")
+    _check_fit_size(volume, neurons, bricks, max_samples, max_floats)
     threads = torch.get_num_threads()
     rng = np.random.default_rng(seed)
     clock.stage = "sampling"

@@ -38,7 +38,7 @@ import numpy as np
 
 from .. import slab
 from ..errors import QNetError, VolumeError
-from ..linalg import as_rays as _as_rays, transform_points, transform_vectors
+from ..linalg import as_rays as _as_rays, clip_range, density_multiplier_value, transform_points, transform_vectors
 from .fields import DEFAULT_FIELD
 
 INTERPOLATIONS = ("nearest", "trilinear")
@@ -506,6 +506,9 @@ def march(volume, origins, directions, interpolation=None, density_multiplier=1.
         bad = int(np.count_nonzero(~np.isfinite(grid)))
         raise VolumeError(f"The density grid has {bad} NaN or infinite voxels; re-bake the simulation or clean the grid before rendering.")
     o_w, d_w, shape = _as_rays(origins, directions)
+    density_multiplier = density_multiplier_value(density_multiplier)
+    t_min = clip_range(t_min, shape, "t_min")
+    t_max = clip_range(t_max, shape, "t_max")
     tau = np.zeros(o_w.shape[0])
     steps = np.zeros(o_w.shape[0], dtype=np.int64)
     if grid.size == 0 or o_w.shape[0] == 0:

@@ -40,6 +40,7 @@ import numpy as np
 from .dda import _as_rays, _lengths, clip_to_box
 from ..errors import QNetError
 from ..io.volume import Volume
+from ..linalg import clip_range, density_multiplier_value
 
 __all__ = ["march_fixed", "downsample", "upsample", "METHODS", "sample_trilinear"]
 
@@ -78,6 +79,8 @@ def sample_trilinear(gp, p):
 
 def _intervals(volume, origins, directions, t_min, t_max):
     o_w, d_w, shape = _as_rays(origins, directions)
+    t_min = clip_range(t_min, shape, "t_min")
+    t_max = clip_range(t_max, shape, "t_max")
     w2i = np.linalg.inv(volume.index_to_world)
     o = o_w @ w2i[:3, :3].T + w2i[:3, 3]
     d = d_w @ w2i[:3, :3].T
@@ -108,6 +111,7 @@ def march_fixed(volume, origins, directions, n_samples, method="midpoint", seed=
     Returns tau (...) float64 in world units.
     """
     n_samples = _check(n_samples, method)
+    density_multiplier = density_multiplier_value(density_multiplier)
     if backend == "torch":
         return _march_fixed_torch(volume, origins, directions, n_samples, method, seed, density_multiplier,
                                   t_min, t_max, device)

@@ -58,7 +58,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ..errors import QNetError
-from ..linalg import as_rays
+from ..linalg import as_rays, clip_range, density_multiplier_value
 from .fields import DEFAULT_FIELD, get_field
 
 __all__ = ["Integrator", "register", "unregister", "get", "entries", "methods", "backends", "method_items",
@@ -163,8 +163,8 @@ class Integrator:
             raise QNetError(f"The {self.label} ({self.backend}) counts no cell steps; ask for return_steps only "
                             "from entries with steps=True.")
         o, d, shape = as_rays(origins, directions)
-        tn = _clip_range(t_min, shape, "t_min")
-        tf = _clip_range(t_max, shape, "t_max")
+        tn = clip_range(t_min, shape, "t_min")
+        tf = clip_range(t_max, shape, "t_max")
         kw = {**self.options, **options}
         if return_steps:
             kw["return_steps"] = True
@@ -177,13 +177,6 @@ class Integrator:
         return np.asarray(out, dtype=np.float64).reshape(shape)
 
 
-def density_multiplier_value(value) -> float:
-    """``value`` as the float every integrator scales the density by; one sentence unless finite."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(float(value)):
-        raise QNetError(f"The density multiplier is {value!r}; give a finite number.")
-    return float(value)
-
-
 def _check_source(entry, source):
     if entry.source == "volume":
         ok = isinstance(getattr(source, "density", None), np.ndarray) and hasattr(source, "index_to_world")
@@ -193,19 +186,6 @@ def _check_source(entry, source):
         what = "a fitted proxy"
     if not ok:
         raise QNetError(f"The {entry.label} integrates {what}, got a {type(source).__name__}; pass {what}.")
-
-
-def _clip_range(t, shape, name):
-    if t is None:
-        return None
-    try:
-        a = np.broadcast_to(np.asarray(t, dtype=np.float64), shape).reshape(-1)
-    except ValueError:
-        raise QNetError(f"{name} has shape {np.shape(t)}, which does not fit the rays' shape {shape}; "
-                        "give one value or one per ray.") from None
-    if np.isnan(a).any():
-        raise QNetError(f"Some {name} values are NaN; give numbers (inf is allowed).")
-    return a
 
 
 # --------------------------------------------------------------------------

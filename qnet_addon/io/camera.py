@@ -46,6 +46,7 @@ import copy
 import json
 import math
 import numbers
+import os
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -61,6 +62,8 @@ CAMERA_VERSION = 1
 _TYPES = ("PERSP", "ORTHO")
 _FITS = ("AUTO", "HORIZONTAL", "VERTICAL")
 _MARKER_KEYS = ("kind", "version")
+#: A camera JSON is about 1 kB; anything past this is not one (and is not read whole).
+_MAX_JSON_BYTES = 1 << 20
 
 
 
@@ -266,13 +269,39 @@ class CameraSpec:
 
     @classmethod
     def from_json(cls, path) -> "CameraSpec":
+        """Read a spec written by :meth:`to_json` (or ``export-camera``); one sentence naming the
+        file for a missing, unreadable, binary or malformed one."""
+        if not isinstance(path, (str, os.PathLike)):
+            raise CameraError(f"The camera file is {path!r:.60} (a {type(path).__name__}); give the path of a "
+                              "camera JSON file.")
+        name = os.fspath(path)
+        hint = "export one with `python -m qnet_addon export-camera FILE.blend -o camera.json`"
+        if not os.path.exists(name):
+            raise CameraError(f"The camera file {name!r} does not exist; check the path, or {hint}.")
+        if os.path.isdir(name):
+            raise CameraError(f"The camera file {name!r} is a directory; give the camera JSON file in it.")
         try:
-            with open(path, "r", encoding="utf-8") as fh:
-                d = json.load(fh)
+            with open(name, "rb") as fh:
+                raw = fh.read(_MAX_JSON_BYTES + 1)
+        except OSError as exc:
+            raise CameraError(f"The camera file {name!r} cannot be read ({exc.strerror}); check its "
+                              "permissions.") from None
+        if len(raw) > _MAX_JSON_BYTES:
+            raise CameraError(f"The camera file {name!r} is larger than {_MAX_JSON_BYTES // 1024} kB, so it is "
+                              f"not a camera JSON file; {hint}.")
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise CameraError(f"The camera file {name!r} is not a text file (not UTF-8); {hint}.") from None
+        try:
+            d = json.loads(text)
         except json.JSONDecodeError as exc:
             raise CameraError(
-                f"Camera file {path} is not valid JSON ({exc.msg} at line {exc.lineno}); "
+                f"Camera file {name} is not valid JSON ({exc.msg} at line {exc.lineno}); "
                 "re-export the camera.") from None
+        except RecursionError:
+            raise CameraError(f"Camera file {name} is nested too deeply to be a camera; re-export the camera.") \
+                from None
         return cls.from_dict(d)
 
     def __eq__(self, other):

@@ -21,6 +21,7 @@ else happens here.  Placement follows Blender's fluid modifier:
 from __future__ import annotations
 
 import gzip
+import numbers
 import os
 import re
 import struct
@@ -110,6 +111,38 @@ class DomainSpec:
     cache_frame_start: int = 1
     cache_frame_end: int = 250
 
+    def __post_init__(self):
+        for name in ("name", "domain_type", "cache_directory", "blend_dir", "cache_data_format"):
+            v = getattr(self, name)
+            if not isinstance(v, str):
+                raise VolumeError(f"The domain setting {name} is {v!r} (a {type(v).__name__}); give a string"
+                                  f"{' (a folder path, or //folder beside the .blend)' if name == 'cache_directory' else ''}.")
+        for name in ("use_noise", "use_adaptive_domain"):
+            v = getattr(self, name)
+            if not isinstance(v, (bool, np.bool_)):
+                raise VolumeError(f"The domain setting {name} is {v!r}; give True or False.")
+        for name in ("noise_scale", "cache_frame_start", "cache_frame_end"):
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Integral):
+                raise VolumeError(f"The domain setting {name} is {v!r}; give a whole number.")
+        if self.noise_scale < 1:
+            raise VolumeError(f"The domain setting noise_scale is {self.noise_scale}; give 1 or more.")
+        try:
+            m = np.asarray(self.matrix_world, dtype=np.float64)
+        except (TypeError, ValueError):
+            m = None
+        if m is None or m.shape != (4, 4) or not np.all(np.isfinite(m)):
+            raise VolumeError(f"The domain setting matrix_world is {self.matrix_world!r:.80}; give the object's "
+                              "finite 4x4 world matrix.")
+        if self.mesh_bounds is not None:
+            try:
+                b = np.asarray(self.mesh_bounds, dtype=np.float64)
+            except (TypeError, ValueError):
+                b = None
+            if b is None or b.shape != (2, 3) or not np.all(np.isfinite(b)):
+                raise VolumeError(f"The domain setting mesh_bounds is {self.mesh_bounds!r:.80}; give None or "
+                                  "[[minx, miny, minz], [maxx, maxy, maxz]].")
+
     def to_dict(self):
         d = asdict(self)
         d["matrix_world"] = np.asarray(self.matrix_world, dtype=float).tolist()
@@ -118,6 +151,8 @@ class DomainSpec:
     @classmethod
     def from_dict(cls, d):
         known = set(cls.__dataclass_fields__)
+        if not isinstance(d, dict):
+            raise VolumeError(f"The domain settings are a {type(d).__name__}; give a dict (DomainSpec.to_dict).")
         unknown = set(d) - known
         if unknown:
             raise VolumeError(f"Unknown domain settings {sorted(unknown)}; expected some of {sorted(known)}.")
@@ -162,6 +197,11 @@ def _frames_text(frames):
 
 def domain_files(spec: DomainSpec, frame: int):
     """Paths of the cache files Blender reads for ``frame``, checked to exist."""
+    if not isinstance(spec, DomainSpec):
+        raise VolumeError(f"The domain is a {type(spec).__name__}; give a DomainSpec (DomainSpec.from_dict).")
+    if isinstance(frame, (bool, np.bool_)) or not isinstance(frame, numbers.Integral):
+        raise VolumeError(f"The frame is {frame!r} (a {type(frame).__name__}); give a whole number, e.g. 40.")
+    frame = int(frame)
     if spec.domain_type != "GAS":
         raise CacheError(f"Object {spec.name!r} is a {spec.domain_type.lower()} domain, not a gas (smoke) domain; pick a smoke domain.")
     if spec.cache_data_format != "OPENVDB":

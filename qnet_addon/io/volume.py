@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import VolumeError
+from ..errors import OutputError, VolumeError
 from ..integrators.fields import field_pad
 
 NPZ_KEYS = ("density", "index_to_world")
@@ -16,10 +16,18 @@ NPZ_KEYS = ("density", "index_to_world")
 def atomic_write(path, write):
     """Call ``write(file_object)`` on a temp file beside ``path`` and rename it
     into place, so a failure never leaves a half-written file."""
+    if not isinstance(path, (str, os.PathLike)) or not os.fspath(path):
+        raise OutputError(f"The output path is {path!r}; give a file name.")
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise OutputError(f"{path!r} is a directory; give a file name to write.")
     directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=directory)
+    try:
+        os.makedirs(directory, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=directory)
+    except OSError as exc:
+        raise OutputError(f"{path!r} cannot be written ({exc.strerror or type(exc).__name__}); give a path in a "
+                          "folder you can write to.") from None
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -28,11 +36,14 @@ def atomic_write(path, write):
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError):
+            raise OutputError(f"Writing {path!r} failed ({exc.strerror or type(exc).__name__}); the file was not "
+                              "changed.") from None
         raise
 
 
@@ -54,6 +65,11 @@ class Volume:
         d = np.asarray(self.density)
         if d.ndim != 3:
             raise VolumeError(f"A volume's density must be a 3-D array, got shape {d.shape}; pass an (nx, ny, nz) array.")
+        if np.iscomplexobj(d):
+            raise VolumeError(f"A volume's density is complex ({d.dtype}); give real densities (e.g. the "
+                              "array's .real or abs()), not a complex array.")
+        if not (np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer) or d.dtype == bool):
+            raise VolumeError(f"A volume's density has dtype {d.dtype}; give an array of numbers (float32).")
         if not np.issubdtype(d.dtype, np.floating):
             d = d.astype(np.float32)
         self.density = np.ascontiguousarray(d)
@@ -125,11 +141,13 @@ class Volume:
         return Volume(np.ascontiguousarray(sub), self.index_to_world @ shift, meta)
 
     # ------------------------------------------------------------------ I/O
+    def write_to(self, f):
+        """Write the ``.npz`` (keys ``density`` and ``index_to_world``) to the binary file ``f``."""
+        np.savez_compressed(f, density=self.density, index_to_world=self.index_to_world)
+
     def save(self, path):
         """Write ``.npz`` with keys ``density`` and ``index_to_world`` (atomic)."""
-        def write(f):
-            np.savez_compressed(f, density=self.density, index_to_world=self.index_to_world)
-        atomic_write(path, write)
+        atomic_write(path, self.write_to)
 
     @classmethod
     def load(cls, path):

@@ -267,6 +267,12 @@ class Proxy(_NpzWritable):
         compiled kernel (:mod:`.kernel_numba`, one pass per ray over the bricks
         it crosses); ``None`` picks it when numba is available, else NumPy.
         """
+        # The checks of every integrator (as march makes them): a NaN ray or setting is an error, not a 0.
+        from ..linalg import as_rays, clip_range, density_multiplier_value
+        _, _, shape = as_rays(origins, directions)
+        density_multiplier = density_multiplier_value(density_multiplier)
+        clip_range(t_min, shape, "t_min")
+        clip_range(t_max, shape, "t_max")
         if backend is None:
             from .kernel_numba import available
             backend = "numba" if available() else "numpy"
@@ -342,10 +348,27 @@ def load_proxy(path) -> Proxy:
     foreign files, and for a proxy sequence (use :func:`load_model`)."""
     model = load_model(path)
     if isinstance(model, ProxySequence):
-        name = os.fspath(path) if not isinstance(path, (io.IOBase,)) else "<stream>"
+        name = _model_name(path)
         raise ProxyError(f"{name!r} is a proxy sequence of frames {model.frame_range_text()}; "
                          "pick a frame with ProxySequence.proxy_for(frame) (load it with load_model).")
     return model
+
+
+def _model_name(path):
+    """How messages name ``path`` (a file path or "<stream>"); one sentence for anything else, which never
+    quotes the object itself (the bytes of a file would fill the message)."""
+    if isinstance(path, io.IOBase):
+        return "<stream>"
+    if isinstance(path, (bytes, bytearray, memoryview)):
+        raw = bytes(path[:4096 + 1])
+        if len(raw) <= 4096 and b"\0" not in raw and not raw.startswith(b"PK"):
+            return os.fsdecode(raw)
+        raise ProxyError(f"The proxy was given as {len(path)} bytes of data, not a file name; pass a path, or "
+                         "io.BytesIO(data) for a file's contents.")
+    if isinstance(path, (str, os.PathLike)):
+        return os.fspath(path)
+    raise ProxyError(f"The proxy file is {type(path).__name__ if path is not None else 'None'}; pass the path of "
+                     f"a model .npz (or a binary file object); {_FIT_HINT}")
 
 
 def load_model(path):
@@ -353,8 +376,8 @@ def load_model(path):
     FORMAT_VERSION) or a :class:`ProxySequence` (``qnet-proxy-sequence``,
     SEQUENCE_VERSION).  Raises :class:`ProxyError` (one sentence) for missing,
     corrupt, truncated or foreign files."""
-    name = os.fspath(path) if not isinstance(path, (io.IOBase,)) else "<stream>"
-    if isinstance(path, (str, os.PathLike)) and not os.path.exists(name):
+    name = _model_name(path)
+    if not isinstance(path, io.IOBase) and not os.path.exists(name):
         raise ProxyError(f"Proxy file {name!r} does not exist; {_FIT_HINT}")
     try:
         with contextlib.ExitStack() as stack:
