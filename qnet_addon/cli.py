@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -23,7 +24,22 @@ import numpy as np
 
 from . import integrators
 from ._version import __version__
-from .errors import QNetError
+from .errors import QNetError, describe
+
+#: Bytes the in-process render makes per pixel (rays, clip ranges, tau, steps, the image bytes)
+#: for one method, and for --method both (two images, the error maps and the previews).
+RENDER_BYTES_PER_PIXEL = {"one": 200, "both": 480}
+
+
+class _UsageError(QNetError):
+    """A command line argparse cannot read."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its usage errors as one sentence (``error: ...``, exit status 2) like every other."""
+
+    def error(self, message):
+        raise _UsageError(f"{message} (see `{self.prog} --help`).")
 
 
 def _resolution(text):
@@ -32,6 +48,24 @@ def _resolution(text):
         return int(w), int(h)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--resolution must look like 320x240, got {text!r}") from None
+
+
+def _number(option, positive=True, finite=True, whole=False):
+    """An argparse type: a number, refused (with the option's name) when NaN, infinite or not positive."""
+    def parse(text):
+        try:
+            v = int(text) if whole else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{option} takes {'a whole number' if whole else 'a number'}, "
+                                             f"got {text!r}") from None
+        if finite and not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{option} must be a finite{' positive' if positive else ''} "
+                                             f"number, got {text!r}")
+        if positive and not v > 0:
+            raise argparse.ArgumentTypeError(f"{option} must be a positive number, got {text!r}")
+        return v
+    parse.__name__ = option
+    return parse
 
 
 def load_input(path, frame=None, domain=None, grid="density", camera=None):
@@ -69,25 +103,33 @@ def volume_summary(vol):
     }
 
 
-def _write_image(path, tau):
-    from .io.imageio import write_exr
-    from .io.volume import atomic_write
+def _image_writer(path, tau):
+    """What :meth:`Outputs.stage` writes for a tau image at ``path`` (.exr channel Y, or .npy float32)."""
+    from .io.imageio import exr_bytes
 
-    ext = os.path.splitext(path)[1].lower()
-    if ext == ".exr":
-        write_exr(path, {"Y": tau.astype(np.float32)})
-    elif ext == ".npy":
-        atomic_write(path, lambda f: np.save(f, tau.astype(np.float32)))
-    else:
-        raise QNetError(f"Output {path!r} must end in .exr or .npy.")
+    if os.path.splitext(path)[1].lower() == ".exr":
+        return exr_bytes({"Y": tau.astype(np.float32)})
+    return lambda f: np.save(f, tau.astype(np.float32))
+
+
+def _outputs(args, *inputs):
+    """The command's :class:`Outputs`, knowing every input path it reads (none may be overwritten)."""
+    from .io.outputs import Outputs
+
+    named = {"input": getattr(args, "input", None)}
+    for opt in inputs:
+        named[opt] = getattr(args, opt.lstrip("-").replace("-", "_"), None)
+    return Outputs(named)
 
 
 def cmd_export_volume(args):
     t0 = time.perf_counter()
+    out = _outputs(args)
+    out.plan(args.output, "output", (".npz",))
     vol, _, info = load_input(args.input, args.frame, args.domain, args.grid)
-    if not args.output.lower().endswith(".npz"):
-        raise QNetError(f"Output {args.output!r} must end in .npz.")
-    vol.save(args.output)
+    with out:
+        out.stage(args.output, vol.write_to)
+        out.commit()
     return {"output": args.output, "volume": volume_summary(vol), **info, "seconds": time.perf_counter() - t0}
 
 
@@ -95,25 +137,40 @@ def cmd_export_camera(args):
     from .io.blend import extract
     from .io.camera import CameraSpec
 
+    out = _outputs(args)
+    out.plan(args.output, "output", (".json",))
+    if os.path.splitext(args.input)[1].lower() != ".blend":
+        raise QNetError(f"export-camera reads a .blend's camera, not {args.input!r}; give a .blend file.")
     scene = extract(args.input, frame=args.frame, camera=args.camera)
     cam = CameraSpec.from_dict(scene["camera"])
-    cam.to_json(args.output)
+    with out:
+        out.stage(args.output, (json.dumps(cam.to_dict(), indent=1) + "\n").encode("utf-8"))
+        out.commit()
     return {"output": args.output, "camera": cam.to_dict()}
 
 
 def _bricks(text):
     if text is None or text == "auto":
         return text
-    parts = [int(v) for v in text.lower().split("x")]
-    if len(parts) == 1:
-        return parts[0]
-    if len(parts) == 3:
-        return tuple(parts)
-    raise argparse.ArgumentTypeError(f"--bricks must be N, NxNxN or auto, got {text!r}")
+    try:
+        parts = [int(v) for v in text.lower().split("x")]
+    except ValueError:
+        parts = []
+    if len(parts) in (1, 3) and min(parts) >= 1:
+        return parts[0] if len(parts) == 1 else tuple(parts)
+    raise argparse.ArgumentTypeError(f"--bricks must be N, NxNxN (whole numbers of 1 or more) or auto, got {text!r}")
 
 
 def _neurons(text):
-    return text if text == "auto" else int(text)
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--neurons must be a whole number of 1 or more, or auto, got {text!r}")
+    return n
 
 
 def _frame_range(text):
@@ -165,20 +222,46 @@ def _model_figures(proxy, vol, fit_seconds):
             "target_rmse": proxy.meta.get("target_rmse"), "target_met": proxy.meta.get("target_met")}
 
 
+def _save_model(model, path, out):
+    """Write the fitted ``model`` to ``path`` (planned in ``out``); if that fails at the end, the fit is
+    not lost: it is written beside the target (or in the temp folder) and the sentence says where."""
+    from .io.outputs import save_elsewhere
+
+    data = model.to_bytes()
+    try:
+        with out:
+            out.stage(path, data)
+            out.commit()
+    except QNetError as exc:
+        saved = save_elsewhere(data, path)
+        if saved is None:
+            raise QNetError(f"{str(exc).rstrip('.')}, and no other folder could take the fitted model either; "
+                            "free some disk space and fit again.") from None
+        raise QNetError(f"{str(exc).rstrip('.')}; the fitted model was saved to {saved!r} instead — move it "
+                        f"to {path!r} (or render with --model {saved}).") from None
+
+
+def _plan_fit(args):
+    """The fit's output, checked before any work; an input may not be overwritten."""
+    out = _outputs(args)
+    out.plan(args.output, "output", (".npz",))
+    return out
+
+
 def cmd_fit(args):
     t0 = time.perf_counter()
-    if not args.output.lower().endswith(".npz"):
-        raise QNetError(f"Output {args.output!r} must end in .npz.")
+    out = _plan_fit(args)
     if args.frames:
-        return _fit_frames(args, t0)
+        return _fit_frames(args, t0, out)
     vol, _, info = load_input(args.input, args.frame, args.domain, args.grid)
+    from .proxy.model import density_fingerprint
     from .render import check_renderable
     check_renderable(vol)
     vol.meta.setdefault("source", os.path.abspath(args.input))
     proxy, fit_seconds = _fit_volume(vol, args, _fit_progress(args))
     proxy.meta.update({"source": os.path.abspath(args.input), "frame": info.get("frame", vol.meta.get("frame")),
-                       "grid": vol.meta.get("grid", args.grid)})
-    proxy.save(args.output)
+                       "grid": vol.meta.get("grid", args.grid), "density_fingerprint": density_fingerprint(vol.density)})
+    _save_model(proxy, args.output, out)
     closing = _fit_closing(proxy, vol)
     if not args.quiet or proxy.meta.get("target_met") is False:
         print(f"fit: {closing}", file=sys.stderr, flush=True)
@@ -187,12 +270,13 @@ def cmd_fit(args):
             "seconds": time.perf_counter() - t0}
 
 
-def _fit_frames(args, t0):
+def _fit_frames(args, t0, out):
     """``fit --frames A-B``: every frame of a baked .blend, each warm-started from
     the previous frame's proxy, saved as one proxy sequence."""
     from .io.blend import extract
     from .io.mantaflow import DomainSpec, load_domain_volume
     from .proxy import ProxySequence
+    from .proxy.model import density_fingerprint
     from .render import check_renderable
 
     frames = _frame_range(args.frames)
@@ -210,7 +294,7 @@ def _fit_frames(args, t0):
         check_renderable(vol)          # an empty frame: one sentence naming it
         proxy, fit_seconds = _fit_volume(vol, args, _fit_progress(args, f" frame {f}"), warm=warm)
         proxy.meta.update({"source": os.path.abspath(args.input), "frame": f, "domain": spec.name,
-                           "warm_started": warm is not None})
+                           "warm_started": warm is not None, "density_fingerprint": density_fingerprint(vol.density)})
         closing = _fit_closing(proxy, vol)
         if not args.quiet or proxy.meta.get("target_met") is False:
             print(f"fit frame {f}: {closing}", file=sys.stderr, flush=True)
@@ -219,7 +303,7 @@ def _fit_frames(args, t0):
     seq = ProxySequence(proxies, meta={"source": os.path.abspath(args.input), "domain": spec.name,
                                        "frames": frames, "seconds_per_frame": args.seconds,
                                        "warm_start": "previous frame's hidden units"})
-    seq.save(args.output)
+    _save_model(seq, args.output, out)
     missed = [r["frame"] for r in rows if r["target_met"] is False]
     return {"output": args.output, "frames": rows, "frames_missed_target": missed,
             "seconds": time.perf_counter() - t0}
@@ -261,46 +345,88 @@ def _backend(values):
     return dict(v.split("=", 1) for v in values)
 
 
-def cmd_render(args):
-    from .io.camera import CameraSpec
-    from .io.imageio import transmittance_preview, write_png
-    from .render import check_renderable, render_both, render_method
-
-    t0 = time.perf_counter()
-    vol, cam_dict, info = load_input(args.input, args.frame, args.domain, args.grid, args.camera)
-    if args.camera_json:
-        camera = CameraSpec.from_json(args.camera_json)
-    elif cam_dict is not None:
-        camera = CameraSpec.from_dict(cam_dict)
+def _render_outputs(args, both):
+    """Every file the render writes, checked before the work: {tau path: key}, preview paths, Outputs."""
+    out = _outputs(args, "--camera-json", "--model")
+    exts = (".exr", ".npy")
+    if both:
+        taus = {_suffixed(args.output, tag): tag for tag in ("qnet", "dda", "relerr", "Terr")}
+        if os.path.splitext(args.output)[1].lower() not in exts:
+            out.plan(args.output, "output", exts)        # the sentence about the extension
     else:
-        raise QNetError("No camera: give --camera-json CAMERA.json (see `export-camera`) or render a .blend that has an active camera.")
+        taus = {args.output: "tau"}
+    for path in taus:
+        out.plan(path, "output" if path == args.output else f"output {os.path.basename(path)} (of --method both)",
+                 exts)
+    previews = []
+    if args.preview:
+        previews.append(out.plan(args.preview, "--preview", (".png",)))
+        if both:
+            previews.append(out.plan(_suffixed(args.preview, "error"), "--preview's error map", (".png",)))
+    return taus, previews, out
+
+
+def _render_size(args, camera, both):
+    """The image size (W, H) to render (None: the camera's own), checked against the memory it needs."""
+    from .limits import check_image_size
+
     resolution = args.resolution
     if resolution is None and args.percentage is not None:
         w, h = camera.image_size()
-        resolution = (max(1, round(w * args.percentage / 100)), max(1, round(h * args.percentage / 100)))
+        resolution = (round(w * args.percentage / 100), round(h * args.percentage / 100))
+        if min(resolution) < 1:
+            raise QNetError(f"--percentage {args.percentage:g} of the camera's {w}x{h} pixels gives a "
+                            f"{resolution[0]}x{resolution[1]} image; use a larger percentage.")
+    w, h = resolution if resolution is not None else camera.image_size()
+    check_image_size(w, h, RENDER_BYTES_PER_PIXEL["both" if both else "one"],
+                     "render at a lower --resolution or --percentage")
+    return resolution
+
+
+def cmd_render(args):
+    from .io.camera import CameraSpec
+    from .io.imageio import png_bytes, transmittance_preview
+    from .limits import check_image_size
+    from .render import check_renderable, render_both, render_method
+
+    t0 = time.perf_counter()
     both = args.method in integrators.ALIASES
+    taus_out, previews, out = _render_outputs(args, both)
+    integrators.density_multiplier_value(args.density_multiplier)
+    if args.resolution is not None:
+        check_image_size(*args.resolution, RENDER_BYTES_PER_PIXEL["both" if both else "one"],
+                         "render at a lower --resolution")
     chosen = integrators.resolve(integrators.expand_methods(args.method), _backend(args.backend))
+    needs_model = any(e.source == "proxy" for e in chosen.values())
+    if needs_model and not args.model:
+        raise QNetError(f"--method {args.method} needs --model MODEL.npz; fit one with `python -m qnet_addon fit`.")
+    if args.model and not needs_model:
+        raise QNetError(f"--model is only used with a method that renders a fitted model, not --method {args.method}.")
+    camera = CameraSpec.from_json(args.camera_json) if args.camera_json else None
+    vol, cam_dict, info = load_input(args.input, args.frame, args.domain, args.grid, args.camera)
+    if camera is None:
+        if cam_dict is None:
+            raise QNetError("No camera: give --camera-json CAMERA.json (see `export-camera`) or render a .blend "
+                            "that has an active camera.")
+        camera = CameraSpec.from_dict(cam_dict)
+    resolution = _render_size(args, camera, both)
     proxy = None
-    if any(e.source == "proxy" for e in chosen.values()):
-        if not args.model:
-            raise QNetError(f"--method {args.method} needs --model MODEL.npz; fit one with `python -m qnet_addon fit`.")
+    frame = info.get("frame", args.frame)
+    if needs_model:
         from .proxy import ProxySequence, load_model
         proxy = load_model(args.model)
         if isinstance(proxy, ProxySequence):
-            frame = info.get("frame", args.frame)
             if frame is None:
                 raise QNetError(f"{args.model!r} is a proxy sequence of frames {proxy.frame_range_text()}; "
                                 "give --frame to pick one.")
             proxy = proxy.proxy_for(frame)
-    elif args.model:
-        raise QNetError(f"--model is only used with a method that renders a fitted model, not --method {args.method}.")
+        proxy.check_matches(vol, frame)
     t1 = time.perf_counter()
     images = {}
     if not both:
         (entry,) = chosen.values()
         if entry.source == "proxy":
             check_renderable(vol, args.allow_inside, camera, entry.field())
-            proxy.check_matches(vol)
         tau, rinfo = render_method(entry.method, vol if entry.source == "volume" else proxy, camera,
                                    args.interpolation, args.density_multiplier, resolution,
                                    allow_inside=args.allow_inside, backend=entry.backend)
@@ -310,32 +436,31 @@ def cmd_render(args):
         taus, maps, rinfo = render_both(vol, proxy, camera, args.interpolation, args.density_multiplier, resolution,
                                         allow_inside=args.allow_inside, slack=args.slack,
                                         backend={m: e.backend for m, e in chosen.items()})
-        images[_suffixed(args.output, "qnet")] = taus["qnet"]
-        images[_suffixed(args.output, "dda")] = taus["dda"]
-        images[_suffixed(args.output, "relerr")] = maps["relative_error"]
-        images[_suffixed(args.output, "Terr")] = maps["T_error"]
+        pick = {"qnet": taus["qnet"], "dda": taus["dda"], "relerr": maps["relative_error"], "Terr": maps["T_error"]}
+        for path, tag in taus_out.items():
+            images[path] = pick[tag]
         shown = taus["qnet"]
     t2 = time.perf_counter()
-    for path, img in images.items():
-        _write_image(path, img)
-    outputs = list(images)
-    if args.preview:
-        write_png(args.preview, transmittance_preview(shown))
-        outputs.append(args.preview)
-        if both:
+    with out:
+        for path, img in images.items():
+            out.stage(path, _image_writer(path, img))
+        if previews:
+            out.stage(previews[0], png_bytes(transmittance_preview(shown)))
+        if len(previews) > 1:
             from .metrics import colormap, overlay
             rel = maps["relative_error"]
             heat = overlay(transmittance_preview(taus["dda"]), colormap(rel, 0.0, max(float(rel.max()), 1e-6), "magma"),
                            alpha=np.clip(rel / max(float(rel.max()), 1e-6), 0.0, 1.0) * 0.8)
-            write_png(_suffixed(args.preview, "error"), heat)
-            outputs.append(_suffixed(args.preview, "error"))
+            out.stage(previews[1], png_bytes(heat))
+        out.commit()
+    outputs = [*images, *previews]
     t3 = time.perf_counter()
     return {"input": args.input, **info, "volume": volume_summary(vol), "render": rinfo, "outputs": outputs,
             "timings": {"load_s": t1 - t0, "render_s": t2 - t1, "write_s": t3 - t2, "total_s": t3 - t0}}
 
 
 def build_parser():
-    p = argparse.ArgumentParser(prog="python -m qnet_addon", description="Q-Net Optical Depth core: exact and neural optical depth through smoke.")
+    p = _Parser(prog="python -m qnet_addon", description="Q-Net Optical Depth core: exact and neural optical depth through smoke.")
     p.add_argument("--version", action="version", version=f"qnet_addon {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -372,12 +497,14 @@ def build_parser():
     sp.add_argument("--interpolation", default=None, choices=integrators.fields_of("volume"),
                     help=f"voxel interpretation (default {integrators.DEFAULT_FIELD}: what Blender renders)")
     sp.add_argument("--resolution", type=_resolution, help="override the image size, e.g. 320x240")
-    sp.add_argument("--percentage", type=float, help="scale the camera's own resolution by this percentage")
-    sp.add_argument("--density-multiplier", type=float, default=1.0)
+    sp.add_argument("--percentage", type=_number("--percentage"),
+                    help="scale the camera's own resolution by this percentage")
+    sp.add_argument("--density-multiplier", type=_number("--density-multiplier", positive=False, finite=False),
+                    default=1.0)
     sp.add_argument("--preview", help="also write a PNG preview of the transmittance exp(-tau)")
     sp.add_argument("--allow-inside", action="store_true", help="allow a camera inside the volume's bounds")
     sp.add_argument("--model", help="Q-Net proxy .npz (from `fit`) for --method qnet|both")
-    sp.add_argument("--slack", type=float, default=0.1, help="slack of the relative-error map (default 0.1)")
+    sp.add_argument("--slack", type=_number("--slack"), default=0.1, help="slack of the relative-error map (default 0.1)")
     sp.set_defaults(func=cmd_render)
 
     sp = sub.add_parser("fit", help="fit a Q-Net density proxy to a volume and save it as .npz")
@@ -387,18 +514,23 @@ def build_parser():
                     help="hidden units per net, or auto (default auto; per brick in auto mode)")
     sp.add_argument("--bricks", type=_bricks, default=None,
                     help="N, NxNxN or auto (default auto; 1 = one net)")
-    sp.add_argument("--seconds", type=float, default=60.0, help="time budget, kept within 10 %% (default 60)")
-    sp.add_argument("--target-rmse", type=float, default=None,
+    sp.add_argument("--seconds", type=_number("--seconds"), default=60.0, help="time budget, kept within 10 %% (default 60)")
+    sp.add_argument("--target-rmse", type=_number("--target-rmse"), default=None,
                     help="density RMSE to reach (default in auto mode: 3 %% of the peak density)")
     sp.add_argument("--frames", help="FIRST-LAST: fit every frame of a .blend (each warm-started from the one "
                                      "before) into one proxy sequence file")
-    sp.add_argument("--max-floats", type=int, default=None,
+    sp.add_argument("--max-floats", type=_number("--max-floats", whole=True), default=None,
                     help="auto mode: most floats the model may store (default voxels / 10)")
     sp.add_argument("--device", default="cpu", help="cpu or cuda")
-    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--seed", type=_number("--seed", positive=False, whole=True), default=0)
     sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     sp.set_defaults(func=cmd_fit)
     return p
+
+
+def _one_line(exc):
+    """The error's sentence on one line (a message never spans lines on stderr)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def main(argv=None):
@@ -408,19 +540,30 @@ def main(argv=None):
               "samples/); run `python bench/report.py --help` from a source checkout.", file=sys.stderr)
         return 2
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
         result = args.func(args)
     except QNetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted; nothing was written.", file=sys.stderr)
         return 130
+    except MemoryError:
+        print("error: this machine ran out of memory; nothing was written — use a smaller input, resolution "
+              "or model.", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"error: {exc.strerror or describe(exc)}{where}; nothing was written.", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(result, indent=2))
     else:
+        # a .blend's domain and frame are named: the one read when --domain was not given
+        read = f" (frame {result['frame']} of {result['domain']!r})" if result.get("domain") and "frame" in result \
+            else ""
         for out in result.get("outputs", [result.get("output")]):
             if out:
-                print(f"wrote {out}")
+                print(f"wrote {out}{read}")
     return 0

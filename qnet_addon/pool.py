@@ -304,6 +304,21 @@ def _cancelled():
     return RenderCancelled("The render was cancelled; no image was produced.")
 
 
+def _check_size(width, height, n_methods, volume):
+    """One sentence, before any segment is made, unless the image fits: at most MAX_IMAGE_SIDE a side,
+    its shared segment (8 bytes per pixel and method, plus the volume) within /dev/shm's free space,
+    and the parent's copy of it within the available memory."""
+    from .limits import check_image_size, check_memory, shared_memory_free
+
+    check_image_size(width, height, 2 * 8 * n_methods, "render at a lower resolution")
+    grid = getattr(volume, "density", None)
+    need = 8 * n_methods * width * height + (int(grid.nbytes) if isinstance(grid, np.ndarray) else 0)
+    free = shared_memory_free()
+    if free is not None:
+        check_memory(need, f"The {width}x{height} render's shared image", "render at a lower resolution",
+                     available=free, where="shared memory (/dev/shm)")
+
+
 class _Job:
     """The checked arguments of one render."""
 
@@ -321,6 +336,7 @@ class _Job:
         self.camera = _as_camera(camera, resolution)
         self.width, self.height = self.camera.image_size()
         self.n_pix = self.width * self.height
+        _check_size(self.width, self.height, len(self.methods), volume)
         self.interpolation = integrators.get_field(interpolation).name   # None: the default field
         self.fields = {m: e.field(self.interpolation) for m, e in self.entries.items()}
         self.density_multiplier = integrators.density_multiplier_value(density_multiplier)

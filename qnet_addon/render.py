@@ -32,13 +32,22 @@ def check_renderable(volume, allow_inside=False, camera=None, interpolation=None
                             "(or pass allow_inside / --allow-inside to integrate from the camera onwards).")
 
 
+#: Bytes per pixel of the rays and results of an in-process render (origins, directions, clip ranges,
+#: pixel indices, tau and steps).
+RAY_BYTES_PER_PIXEL = 160
+
+
 def camera_rays(camera: CameraSpec, resolution=None):
-    """Rays of ``camera`` at its own size or at ``resolution = (W, H)``."""
+    """Rays of ``camera`` at its own size or at ``resolution = (W, H)``, the size checked first
+    (:func:`.limits.check_image_size`)."""
+    from .limits import check_image_size
+
     if resolution is not None:
         w, h = (int(v) for v in resolution)
-        if w < 1 or h < 1:
-            raise QNetError(f"The render resolution is {w}x{h}; use at least 1x1 pixels.")
+        check_image_size(w, h, RAY_BYTES_PER_PIXEL)
         camera = camera.with_resolution(w, h)
+    else:
+        check_image_size(*camera.image_size(), RAY_BYTES_PER_PIXEL)
     return camera.rays()
 
 

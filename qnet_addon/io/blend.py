@@ -16,7 +16,8 @@ from ..errors import QNetError
 #: The child's entry point (a module of the core, run with ``-m``).
 EXTRACTOR = "qnet_addon.io.blend_child"
 WHAT = "The .blend reader"
-ADVICE = "check that the file opens in Blender and that `pip install bpy==5.0.1` is done"
+ADVICE = ("check that the file opens in Blender, that its smoke domain's cache directory is where the domain "
+          "points, and that `pip install bpy==5.0.1` is done")
 
 
 def extract(blend, frame=None, domain=None, camera=None, timeout=300):

@@ -16,6 +16,7 @@ from types import SimpleNamespace
 
 from ..errors import QNetError
 from . import blender_camera, blender_domain
+from .mantaflow import DomainSpec, check_cache_directory
 from .blend import ADVICE, WHAT
 
 
@@ -33,21 +34,20 @@ def _extract(args):
             if mod.type == 'FLUID':
                 mod.show_viewport = False
                 mod.show_render = False
-    if args.frame is not None:
-        scene.frame_set(args.frame)
-    frame = scene.frame_current
-
+    name = os.path.basename(args.blend)
     if args.domain:
         obj = bpy.data.objects.get(args.domain)
         if obj is None:
-            raise ValueError(f"There is no object named {args.domain!r} in {os.path.basename(args.blend)}; "
+            raise ValueError(f"There is no object named {args.domain!r} in {name}; "
                              f"smoke domains here: {[o.name for o in blender_domain.find_smoke_domains(scene)]}.")
     else:
-        domains = blender_domain.find_smoke_domains(scene)
-        if not domains:
-            raise ValueError(f"{os.path.basename(args.blend)} has no fluid domain object; add a smoke domain and bake it.")
-        active = bpy.context.view_layer.objects.active
-        obj = active if active in domains else domains[0]
+        obj = pick_domain(blender_domain.find_smoke_domains(scene), bpy.context.view_layer.objects.active, name)
+    # The cache is checked before the frame is set: Mantaflow aborts the process (SIGABRT, in
+    # fluidsolver.cpp) on a frame change when a baked domain's cache directory is gone.
+    check_cache_directory(DomainSpec.from_dict(blender_domain.domain_spec_dict(obj, bpy.data.filepath)))
+    if args.frame is not None:
+        scene.frame_set(args.frame)
+    frame = scene.frame_current
     # The modifier was switched off above; its settings are still readable.
     domain = blender_domain.domain_spec_dict(obj, bpy.data.filepath)
 
@@ -62,6 +62,21 @@ def _extract(args):
     camera = blender_camera.camera_spec_dict(cam, scene)
     return {"blend": os.path.abspath(args.blend), "scene": scene.name, "frame": int(frame),
             "blender_version": bpy.app.version_string, "domain": domain, "camera": camera}
+
+
+def pick_domain(domains, active, name):
+    """The smoke domain to read when none is named: the rule of the operators (``state.resolve_domain``)
+    -- the active object if it is a domain, else the only domain; several and none active is an error
+    naming them."""
+    if active in domains:
+        return active
+    if len(domains) == 1:
+        return domains[0]
+    if not domains:
+        raise ValueError(f"{name} has no fluid domain object; add a smoke domain and bake it.")
+    names = ", ".join(repr(o.name) for o in domains)
+    raise ValueError(f"{name} has {len(domains)} smoke domains ({names}) and none is the active object; "
+                     f"pick one with --domain NAME.")
 
 
 def read_scene(request, progress, cancel):

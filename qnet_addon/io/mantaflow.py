@@ -195,6 +195,14 @@ def _frames_text(frames):
     return ", ".join(runs)
 
 
+def check_cache_directory(spec: DomainSpec):
+    """The domain's cache directory (absolute), or CacheError when it does not exist."""
+    root = spec.resolved_cache_dir()
+    if not os.path.isdir(root):
+        raise CacheError(f"The cache directory {root!r} of {spec.name!r} does not exist; bake the simulation or point the domain's cache directory at an existing bake.")
+    return root
+
+
 def domain_files(spec: DomainSpec, frame: int):
     """Paths of the cache files Blender reads for ``frame``, checked to exist."""
     if not isinstance(spec, DomainSpec):
@@ -208,9 +216,7 @@ def domain_files(spec: DomainSpec, frame: int):
         raise CacheError(
             f"The cache of {spec.name!r} is in {spec.cache_data_format} format; set the domain's Cache > Format Volumes "
             f"to OpenVDB and bake again.")
-    root = spec.resolved_cache_dir()
-    if not os.path.isdir(root):
-        raise CacheError(f"The cache directory {root!r} of {spec.name!r} does not exist; bake the simulation or point the domain's cache directory at an existing bake.")
+    root = check_cache_directory(spec)
     sub, prefix, grid = ("noise", "fluid_noise_", "density_noise") if spec.use_noise else ("data", "fluid_data_", "density")
     vdb_dir = os.path.join(root, sub)
     frames = cached_frames(vdb_dir, prefix, ".vdb")

@@ -90,11 +90,6 @@ class Outputs:
         if not isinstance(path, (str, os.PathLike)) or not os.fspath(path):
             raise OutputError(f"The {role} path is {path!r}; give a file name.")
         path = os.fspath(path)
-        if extensions:
-            ext = os.path.splitext(path)[1].lower()
-            if ext not in extensions:
-                raise OutputError(f"The {role} {path!r} must end in {' or '.join(extensions)}, which is the "
-                                  f"format it is written in.")
         key = _key(path)
         if key in self._planned:
             other, other_path = self._planned[key]
@@ -104,6 +99,11 @@ class Outputs:
             other, other_path = self._inputs[key]
             raise OutputError(f"The {role} {path!r} is the {other} {other_path!r}; writing it would destroy the "
                               "input, so give another file name.")
+        if extensions:
+            ext = os.path.splitext(path)[1].lower()
+            if ext not in extensions:
+                raise OutputError(f"The {role} {path!r} must end in {' or '.join(extensions)}, which is the "
+                                  f"format it is written in.")
         check_writable(path, role)
         self._planned[key] = (role, path)
         return path

@@ -19,6 +19,7 @@ File format (one ``.npz``, no pickle): ``qnet_format`` = "qnet-proxy",
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import os
@@ -42,6 +43,15 @@ _CHUNK_ELEMENTS = 1 << 20
 #: How far (in voxels of the model) a volume's index-to-world placement may differ from the model's and
 #: still be the volume the model was fitted to (see :meth:`Proxy.check_matches`).
 PLACEMENT_TOLERANCE = 1e-9
+
+
+def density_fingerprint(density) -> str:
+    """A short hash of a density grid (shape and float32 values): the model's record of what it was
+    fitted to, for :meth:`Proxy.check_matches`."""
+    a = np.ascontiguousarray(np.asarray(density, dtype=np.float32))
+    h = hashlib.sha1(repr(a.shape).encode())
+    h.update(a.tobytes())
+    return h.hexdigest()[:16]
 
 
 def _grid(shape):
@@ -202,7 +212,9 @@ class Proxy(_NpzWritable):
         the same index-to-world placement (every voxel of the volume on the
         model's voxel to within ``PLACEMENT_TOLERANCE`` of a voxel), and the
         same frame wherever both the model's meta and the caller know one
-        (``frame``, else ``volume.meta["frame"]``).  The domain's *name* is not
+        (``frame``, else ``volume.meta["frame"]``), and the same densities where the
+        model recorded them (``meta["density_fingerprint"]``, set by the CLI's and the
+        operators' fits, since a volume ``.npz`` carries no frame).  The domain's *name* is not
         compared: a renamed or duplicated domain keeps its model; the message
         names both so the user sees which is which.
         """
@@ -220,6 +232,11 @@ class Proxy(_NpzWritable):
         if not np.allclose(in_model_voxels, np.eye(4), rtol=0.0, atol=PLACEMENT_TOLERANCE):
             raise ProxyError(f"The model was fitted to {theirs} placed elsewhere; {here} has been moved, rotated "
                              "or scaled since — fit again for this volume, or put the domain back.")
+        known = self.meta.get("density_fingerprint")
+        if known and known != density_fingerprint(volume.density):
+            raise ProxyError(f"The model was fitted to {theirs}, but {here} holds other densities (another frame "
+                             "or bake of the same grid) — fit again for this volume, or render the one it was "
+                             "fitted to.")
 
     @property
     def hidden(self):
