@@ -308,6 +308,8 @@ def _check_size(width, height, n_methods, volume):
     """One sentence, before any segment is made, unless the image fits: at most MAX_IMAGE_SIDE a side,
     its shared segment (8 bytes per pixel and method, plus the volume) within /dev/shm's free space,
     and the parent's copy of it within the available memory."""
+    import numpy as np
+
     from .limits import check_image_size, check_memory, shared_memory_free
 
     check_image_size(width, height, 2 * 8 * n_methods, "render at a lower resolution")

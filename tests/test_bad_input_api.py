@@ -180,3 +180,47 @@ def test_fit_refuses_a_non_finite_budget(vol):
     for s in (float("nan"), float("inf"), -1):
         with pytest.raises(FitError, match="seconds"):
             fit(vol, neurons=4, seconds=s)
+
+
+# --------------------------------------------------------------------- image sizes
+
+def _camera():
+    return CameraSpec(matrix_world=[[1, 0, 0, 3], [0, 1, 0, 3], [0, 0, 1, 30], [0, 0, 0, 1]],
+                      resolution_x=16, resolution_y=12)
+
+
+def test_pool_render_refuses_a_huge_image_before_making_shared_memory(vol, monkeypatch):
+    # the issue: a 149 GiB sparse segment on a 24 GiB /dev/shm, then workers filling it
+    from qnet_addon import pool
+    from multiprocessing import shared_memory
+
+    made = []
+    monkeypatch.setattr(shared_memory, "SharedMemory", lambda *a, **k: made.append(a) or 1 / 0)
+    with pytest.raises(QNetError) as e:
+        pool.render(_camera(), "dda", volume=vol, resolution=(100000, 100000), workers=1)
+    assert "100000x100000" in one_line(e) and "16384" in one_line(e) and not made
+
+
+def test_pool_render_checks_the_free_shared_memory(vol, monkeypatch):
+    from qnet_addon import limits, pool
+    monkeypatch.setattr(limits, "shared_memory_free", lambda path="/dev/shm": 1 << 20)
+    with pytest.raises(QNetError) as e:
+        pool.render(_camera(), "both", volume=vol, resolution=(4000, 3000), workers=1)
+    assert "4000x3000" in one_line(e) and "/dev/shm" in one_line(e)
+
+
+def test_render_method_checks_the_camera_size_before_making_rays(vol):
+    from qnet_addon.render import render_method
+    cam = CameraSpec.from_dict({**_camera().to_dict(), "resolution_x": 10 ** 12})
+    with pytest.raises(QNetError, match="larger than 16384 pixels a side"):
+        render_method("dda", vol, cam)
+
+
+def test_a_model_fitted_to_an_npz_says_what_it_was_fitted_to(vol):
+    # was "fitted to '?' (frame None ...)"
+    p = two_brick_proxy(vol)
+    p.meta.update({"source": "/data/v38.npz"})
+    other = Volume(vol.density[:5], vol.index_to_world)
+    with pytest.raises(ProxyError) as e:
+        p.check_matches(other)
+    assert "'v38.npz'" in one_line(e) and "None" not in one_line(e) and "?" not in one_line(e)
