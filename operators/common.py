@@ -8,6 +8,7 @@ from bpy.props import IntProperty
 
 from ..qnet_addon import jobs
 from ..qnet_addon.errors import is_cancel
+from ..qnet_addon.limits import MAX_IMAGE_SIDE
 from . import state
 from .state import tag_redraw
 
@@ -33,10 +34,13 @@ def is_batch(context):
 class ImageSizeProps:
     """Operator properties for an image size override, shared by render and turntable."""
 
-    width: IntProperty(name="Width", default=0, min=0, options={'SKIP_SAVE'},
-                       description="Image width in pixels (0: scene size x the panel's percentage)")
-    height: IntProperty(name="Height", default=0, min=0, options={'SKIP_SAVE'},
-                        description="Image height in pixels (0: scene size x the panel's percentage)")
+    # No hard min/max: Blender would clamp a typed -5 or 100000 silently; the core refuses them in words.
+    width: IntProperty(name="Width", default=0, soft_min=0, soft_max=MAX_IMAGE_SIDE, options={'SKIP_SAVE'},
+                       description="Image width in pixels (0: scene size x the panel's percentage, or the "
+                                   "height's aspect)")
+    height: IntProperty(name="Height", default=0, soft_min=0, soft_max=MAX_IMAGE_SIDE, options={'SKIP_SAVE'},
+                        description="Image height in pixels (0: scene size x the panel's percentage, or the "
+                                    "width's aspect)")
 
 
 def poll_ok(cls, *problems):
@@ -125,13 +129,27 @@ class JobOperatorMixin:
         """Called after success, error and cancel alike (restore state)."""
 
     # -- synchronous
+    def _prepare(self, context):
+        """``prepare``, with a bad setting it raises as one report (None)."""
+        try:
+            return self.prepare(context)
+        except ValueError as exc:           # QNetError included: a setting the core refused
+            self.report({'ERROR'}, sentence(exc))
+            return None
+
     def execute(self, context):
-        task = self.prepare(context)
+        task = self._prepare(context)
         if task is None:
             self.cleanup(context)
             return {'CANCELLED'}
         try:
             result = task(lambda info: None, threading.Event())
+        except KeyboardInterrupt:
+            # Ctrl-C in a script or batch run: a cancel (the worker is gone; procs.run reaped it)
+            self.cleanup(context)
+            self.report({'WARNING'}, f"The {self.job_kind} was interrupted (Ctrl-C); previous results are "
+                                     "unchanged.")
+            return {'CANCELLED'}
         except Exception as exc:  # noqa: BLE001 -- every failure becomes one report
             self.cleanup(context)
             if is_cancel(exc):
@@ -155,7 +173,7 @@ class JobOperatorMixin:
     def invoke(self, context, event):
         if is_batch(context):
             return self.execute(context)
-        task = self.prepare(context)
+        task = self._prepare(context)
         if task is None:
             self.cleanup(context)
             return {'CANCELLED'}

@@ -1,6 +1,7 @@
 """Fit, render, read and cancel: the operators that run core jobs."""
 
 import json
+import math
 import os
 
 import bpy
@@ -46,8 +47,9 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
     bl_options = {'REGISTER', 'UNDO'}
     job_kind = "fit"
 
+    # soft_min, not min: Blender would turn a typed -1 into 0 (the panel's setting) without a word.
     seconds: bpy.props.FloatProperty(
-        name="Time Budget", default=0.0, min=0.0, options={'SKIP_SAVE'},
+        name="Time Budget", default=0.0, soft_min=0.0, options={'SKIP_SAVE'},
         description="Seconds for the fit (0: the panel's setting)")
 
     @classmethod
@@ -62,6 +64,10 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
         obj, spec, _ = inputs
         frame = state.current_frame(context)
         kwargs = state.fit_kwargs(state.settings(context))
+        if not (self.seconds >= 0 and math.isfinite(self.seconds)):
+            self.report({'ERROR'}, f"The time budget is {self.seconds:g} s; give a positive number of seconds "
+                                   "(0: the panel's setting).")
+            return None
         if self.seconds > 0:
             kwargs["seconds"] = float(self.seconds)
         self._target = obj.name
@@ -143,6 +149,15 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
         obj, spec, cam = inputs
         frame = state.current_frame(context)
         settings = state.render_settings(context, methods, self.width, self.height)
+        if self.filepath:
+            # checked now, not after the render: an EXR is what is written, and where must be writable
+            path = work.expand_frame_path(self.filepath, frame, state.blend_dir())
+            if os.path.splitext(path)[1].lower() != ".exr":
+                self.report({'ERROR'}, f"The file path {self.filepath!r} must end in .exr: the results are saved "
+                                       "as OpenEXR.")
+                return None
+            from ..qnet_addon.io.outputs import check_writable
+            check_writable(path, "file path")
         model = obj.qnet.data
         self._target = obj.name
         self._transmittance = s.output == 'TRANSMITTANCE'

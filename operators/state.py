@@ -248,14 +248,15 @@ def camera_spec(context):
 
 
 def render_size(context, width=0, height=0):
-    """Scene's final render size x the panel's percentage (or an explicit size)."""
+    """Scene's final render size x the panel's percentage, or an explicit size (one side given: the
+    other follows the scene's aspect ratio); a negative or oversized side is a ValueError sentence."""
+    from ..qnet_addon.limits import override_size
+
     r = context.scene.render
-    if width > 0 and height > 0:
-        return int(width), int(height)
     w = r.resolution_x * r.resolution_percentage // 100
     h = r.resolution_y * r.resolution_percentage // 100
     p = settings(context).resolution_percentage
-    return max(1, w * p // 100), max(1, h * p // 100)
+    return override_size((max(1, w * p // 100), max(1, h * p // 100)), width, height)
 
 
 def fit_kwargs(s):

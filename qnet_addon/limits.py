@@ -76,3 +76,24 @@ def check_image_size(width, height, bytes_per_pixel, advice="render at a lower r
         raise error(f"The render resolution {w}x{h} is larger than {MAX_IMAGE_SIDE} pixels a side, the most "
                     f"this renders; {advice}.")
     check_memory(w * h * bytes_per_pixel, f"The {w}x{h} image", advice, error, available)
+
+
+def override_size(scene_size, width=0, height=0, error=QNetError):
+    """The image size of a render asked for ``width`` x ``height`` pixels (0: not given) of a scene whose
+    own size is ``scene_size``: both 0, the scene's; one given, the other follows the scene's aspect
+    ratio; a negative or oversized side is one sentence (never clamped)."""
+    sw, sh = (max(1, int(v)) for v in scene_size)
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or v < 0:
+            raise error(f"The image {name} is {v!r}; give a whole number of pixels (0: the scene's size).")
+    w, h = int(width), int(height)
+    if w == 0 and h == 0:
+        w, h = sw, sh
+    elif h == 0:
+        h = max(1, round(sh * w / sw))
+    elif w == 0:
+        w = max(1, round(sw * h / sh))
+    if max(w, h) > MAX_IMAGE_SIDE:
+        raise error(f"The image size {w}x{h} is larger than {MAX_IMAGE_SIDE} pixels a side, the most this "
+                    "renders; give a smaller width and height.")
+    return w, h

@@ -1,0 +1,63 @@
+"""Bad settings and Ctrl-C at the operators (issue 11), on the bpy module: one report, nothing changed.
+
+Blender clamps a typed value to a property's hard min/max without a word, so the operators' sizes
+and budgets have soft limits only and the core refuses what is out of range in a sentence."""
+import glob
+import os
+import signal
+import tempfile
+import threading
+
+import pytest
+
+from tests.test_operators import ext, ext_mod, no_leaks, plume_copy, run_error, with_model  # noqa: F401
+
+
+def test_settings_blender_would_clamp_are_refused_in_words(ext, tmp_path):
+    bpy = ext
+    plume_copy(bpy, tmp_path)
+    sc = bpy.context.scene
+    last = sc.qnet.last_render
+    assert "time budget is -1 s" in run_error(bpy.ops.qnet.fit, seconds=-1)
+    assert "image width is -5" in run_error(bpy.ops.qnet.render, method='DDA', width=-5, height=10)
+    assert "larger than 16384 pixels a side" in run_error(bpy.ops.qnet.render, method='DDA', width=100000,
+                                                          height=100000)
+    msg = run_error(bpy.ops.qnet.render, method='DDA', filepath="//od_####.png")
+    assert "must end in .exr" in msg
+    assert glob.glob(str(tmp_path / "plume" / "od_*")) == []
+    (tmp_path / "afile").write_text("x")
+    assert "is a file, not a folder" in run_error(bpy.ops.qnet.render, method='DDA',
+                                                  filepath=str(tmp_path / "afile" / "od.exr"))
+    assert sc.qnet.last_render == last
+    no_leaks()
+    # one side given: the other follows the scene's aspect ratio (the height was ignored before)
+    assert bpy.ops.qnet.render(method='DDA', width=16) == {'FINISHED'}
+    size = ext_mod("state").load_json(sc.qnet.last_render)["size"]
+    assert size == [16, 12]
+
+
+def test_ctrl_c_during_a_synchronous_fit_is_a_cancel(ext, tmp_path):
+    # was: RuntimeError: Error: Python: Traceback ... KeyboardInterrupt
+    bpy = ext
+    dom = with_model(bpy, tmp_path)
+    model = dom.qnet.data
+    pattern = os.path.join(tempfile.gettempdir(), f"qnet_fit_{os.getpid()}_*")
+    stop = threading.Event()
+
+    def interrupt_once_the_worker_runs():
+        while not stop.is_set():
+            if glob.glob(pattern):
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            stop.wait(0.02)
+
+    t = threading.Thread(target=interrupt_once_the_worker_runs)
+    t.start()
+    try:
+        assert bpy.ops.qnet.fit(seconds=30) == {'CANCELLED'}
+    finally:
+        stop.set()
+        t.join()
+    assert bpy.data.objects["Domain"].qnet.data == model
+    assert glob.glob(pattern) == []
+    no_leaks()
