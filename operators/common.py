@@ -15,8 +15,10 @@ from .state import tag_redraw
 
 def sentence(exc):
     """One sentence for the user from an exception."""
-    from ..qnet_addon.errors import QNetError
+    from ..qnet_addon.errors import CameraInside, QNetError
 
+    if isinstance(exc, CameraInside):      # the core's sentence names allow_inside, which no operator has
+        return "The camera is inside the smoke domain's bounds; move the camera outside the domain and render again."
     if isinstance(exc, (QNetError, ValueError)) and str(exc):
         text = str(exc)
     else:

@@ -26,6 +26,11 @@ class CameraError(QNetError):
     """A camera description that cannot be used; the message says what to fix."""
 
 
+class CameraInside(CameraError):
+    """The camera sits inside the smoke volume's bounds (the message names the CLI's and the API's way
+    round it; the operators, which have none, say their own sentence)."""
+
+
 class ProxyError(QNetError):
     """A proxy file or proxy object that cannot be used."""
 

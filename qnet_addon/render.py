@@ -7,7 +7,7 @@ import numpy as np
 
 from . import integrators
 from .io.camera import CameraSpec
-from .errors import QNetError, VolumeError
+from .errors import CameraInside, QNetError, VolumeError
 
 
 def check_renderable(volume, allow_inside=False, camera=None, interpolation=None):
@@ -28,8 +28,8 @@ def check_renderable(volume, allow_inside=False, camera=None, interpolation=None
         idx = np.linalg.inv(volume.index_to_world) @ np.append(pos, 1.0)
         lo, hi = volume.bounds_index(integrators.DEFAULT_FIELD if interpolation is None else interpolation)
         if np.all(idx[:3] > lo) and np.all(idx[:3] < hi):
-            raise QNetError("The camera is inside the smoke volume's bounds; move it outside the volume "
-                            "(or pass allow_inside / --allow-inside to integrate from the camera onwards).")
+            raise CameraInside("The camera is inside the smoke volume's bounds; move it outside the volume "
+                               "(or pass allow_inside / --allow-inside to integrate from the camera onwards).")
 
 
 #: Bytes per pixel of the rays and results of an in-process render (origins, directions, clip ranges,

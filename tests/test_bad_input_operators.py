@@ -61,3 +61,16 @@ def test_ctrl_c_during_a_synchronous_fit_is_a_cancel(ext, tmp_path):
     assert bpy.data.objects["Domain"].qnet.data == model
     assert glob.glob(pattern) == []
     no_leaks()
+
+
+def test_camera_inside_the_domain_says_what_an_operator_user_can_do(ext, tmp_path):
+    # the core's sentence suggests allow_inside, which no operator has
+    bpy = ext
+    plume_copy(bpy, tmp_path)
+    sc = bpy.context.scene
+    dom = bpy.data.objects["Domain"]
+    corners = [dom.matrix_world @ __import__("mathutils").Vector(c) for c in dom.bound_box]
+    sc.camera.location = sum(corners, __import__("mathutils").Vector()) / 8
+    msg = run_error(bpy.ops.qnet.render, method='DDA')
+    assert "inside the smoke domain's bounds; move the camera outside" in msg and "allow_inside" not in msg
+    no_leaks()
