@@ -356,8 +356,7 @@ def _render_outputs(args, both):
     else:
         taus = {args.output: "tau"}
     for path in taus:
-        out.plan(path, "output" if path == args.output else f"output {os.path.basename(path)} (of --method both)",
-                 exts)
+        out.plan(path, "output" if path == args.output else "--method both output", exts)
     previews = []
     if args.preview:
         previews.append(out.plan(args.preview, "--preview", (".png",)))

@@ -23,6 +23,8 @@ MEMORY_SHARE = 0.8
 def gib(n) -> str:
     """``n`` bytes in words: "3.2 GiB", "512 MiB"."""
     n = float(n)
+    if n >= 1 << 40:
+        return f"{n / (1 << 40):,.0f} TiB"
     if n >= 1 << 30:
         return f"{n / (1 << 30):.1f} GiB"
     return f"{max(n, 0) / (1 << 20):.0f} MiB"

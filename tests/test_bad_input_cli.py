@@ -366,3 +366,9 @@ def test_a_missing_cache_is_blamed_not_the_bpy_install(capsys, tmp_path):
     assert_refused(run(capsys, "render", tmp_path / "plume.blend", "--frame", 39, "-o", tmp_path / "t.npy"),
                    r"The cache directory .*plume_cache' of 'Domain' does not exist")
     assert sorted(os.listdir(tmp_path)) == ["plume.blend"]
+
+
+def test_a_refused_fit_prints_no_progress_line_first(capsys, scene):
+    # fit() checks its arguments before it imports torch or reports progress
+    for args in (["--bricks", "1000"], ["--neurons", "100000000"]):
+        assert_refused(run(capsys, "fit", scene / "v.npz", "-o", scene / "m.npz", *args), r"bricks=1000|neurons=")

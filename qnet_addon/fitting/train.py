@@ -1025,16 +1025,7 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     # torch._dynamo with the first optimiser: up to several seconds on a loaded
     # machine), so that the promise holds for a fresh process too.
     called = time.perf_counter()
-    auto = isinstance(neurons, str) or isinstance(bricks, str)
-    may_optim = (method in ("vp-lbfgs", "lbfgs", "adam") or auto
-                 or (method is None and isinstance(neurons, (int, np.integer)) and neurons > LM_MAX_NEURONS)
-                 or (method is None and neurons is None and bricks in (None, 1, (1, 1, 1))
-                     and DEFAULT_NEURONS_SINGLE > LM_MAX_NEURONS))
-    torch = _import_torch(warm=may_optim)
-    clock = _Clock(seconds, progress, cancel, start=called)
-    clock.tick(force=True)
-    dt = _resolve_dtype(torch, dtype)
-    dev = _resolve_device(torch, device)
+    # Arguments first: a refusal costs no torch import and prints no progress.
     if not hasattr(volume, "density") or not hasattr(volume, "index_to_world"):
         raise FitError("fit() needs a qnet_addon Volume (density array + index_to_world matrix).")
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
@@ -1054,6 +1045,16 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise FitError(f"seed must be a whole number of 0 or more, got {seed!r}.")
     _check_fit_size(volume, neurons, bricks, max_samples, max_floats)
+    auto = isinstance(neurons, str) or isinstance(bricks, str)
+    may_optim = (method in ("vp-lbfgs", "lbfgs", "adam") or auto
+                 or (method is None and isinstance(neurons, (int, np.integer)) and neurons > LM_MAX_NEURONS)
+                 or (method is None and neurons is None and bricks in (None, 1, (1, 1, 1))
+                     and DEFAULT_NEURONS_SINGLE > LM_MAX_NEURONS))
+    torch = _import_torch(warm=may_optim)
+    clock = _Clock(seconds, progress, cancel, start=called)
+    clock.tick(force=True)
+    dt = _resolve_dtype(torch, dtype)
+    dev = _resolve_device(torch, device)
     threads = torch.get_num_threads()
     rng = np.random.default_rng(seed)
     clock.stage = "sampling"
