@@ -98,7 +98,7 @@ def test_proxy_optical_depth_of_a_nan_ray_raises_like_march(vol):
 
 
 @pytest.mark.parametrize("kw", [{"density_multiplier": np.nan}, {"density_multiplier": np.inf},
-                                {"t_min": np.nan}, {"t_max": np.nan}, {"density_multiplier": "2"}])
+                                {"density_multiplier": "2"}])
 def test_proxy_optical_depth_refuses_nan_settings(vol, kw):
     p = two_brick_proxy(vol)
     with pytest.raises(QNetError) as e:

@@ -284,12 +284,11 @@ class Proxy(_NpzWritable):
         compiled kernel (:mod:`.kernel_numba`, one pass per ray over the bricks
         it crosses); ``None`` picks it when numba is available, else NumPy.
         """
-        # The checks of every integrator (as march makes them): a NaN ray or setting is an error, not a 0.
-        from ..linalg import as_rays, clip_range, density_multiplier_value
-        _, _, shape = as_rays(origins, directions)
+        # As march: a NaN or infinite ray, or multiplier, is an error, not a tau of 0.  (A NaN clip value is
+        # the kernels' own documented case, tests/test_qnet_kernel.py; the registry's integrate refuses it.)
+        from ..linalg import as_rays, density_multiplier_value
+        as_rays(origins, directions)
         density_multiplier = density_multiplier_value(density_multiplier)
-        clip_range(t_min, shape, "t_min")
-        clip_range(t_max, shape, "t_max")
         if backend is None:
             from .kernel_numba import available
             backend = "numba" if available() else "numpy"
