@@ -26,12 +26,22 @@ class CameraError(QNetError):
     """A camera description that cannot be used; the message says what to fix."""
 
 
+class CameraInside(CameraError):
+    """The camera sits inside the smoke volume's bounds (the message names the CLI's and the API's way
+    round it; the operators, which have none, say their own sentence)."""
+
+
 class ProxyError(QNetError):
     """A proxy file or proxy object that cannot be used."""
 
 
 class FitError(QNetError):
     """A volume or a setting that cannot be fitted."""
+
+
+class OutputError(QNetError):
+    """An output path that cannot be written (a directory, a read-only folder, a clash with another
+    output or an input); nothing was written."""
 
 
 class Cancelled(QNetError):

@@ -30,6 +30,7 @@ Version 1 files (always per-net ``lo``/``hi``/``y_scale``/``y_shift``, no
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import os
@@ -58,6 +59,15 @@ _CHUNK_ELEMENTS = 1 << 20
 #: How far (in voxels of the model) a volume's index-to-world placement may differ from the model's and
 #: still be the volume the model was fitted to (see :meth:`Proxy.check_matches`).
 PLACEMENT_TOLERANCE = 1e-9
+
+
+def density_fingerprint(density) -> str:
+    """A short hash of a density grid (shape and float32 values): the model's record of what it was
+    fitted to, for :meth:`Proxy.check_matches`."""
+    a = np.ascontiguousarray(np.asarray(density, dtype=np.float32))
+    h = hashlib.sha1(repr(a.shape).encode())
+    h.update(a.tobytes())
+    return h.hexdigest()[:16]
 
 
 def _grid(shape):
@@ -250,7 +260,9 @@ class Proxy(_NpzWritable):
         the same index-to-world placement (every voxel of the volume on the
         model's voxel to within ``PLACEMENT_TOLERANCE`` of a voxel), and the
         same frame wherever both the model's meta and the caller know one
-        (``frame``, else ``volume.meta["frame"]``).  The domain's *name* is not
+        (``frame``, else ``volume.meta["frame"]``), and the same densities where the
+        model recorded them (``meta["density_fingerprint"]``, set by the CLI's and the
+        operators' fits, since a volume ``.npz`` carries no frame).  The domain's *name* is not
         compared: a renamed or duplicated domain keeps its model; the message
         names both so the user sees which is which.
         """
@@ -268,6 +280,11 @@ class Proxy(_NpzWritable):
         if not np.allclose(in_model_voxels, np.eye(4), rtol=0.0, atol=PLACEMENT_TOLERANCE):
             raise ProxyError(f"The model was fitted to {theirs} placed elsewhere; {here} has been moved, rotated "
                              "or scaled since — fit again for this volume, or put the domain back.")
+        known = self.meta.get("density_fingerprint")
+        if known and known != density_fingerprint(volume.density):
+            raise ProxyError(f"The model was fitted to {theirs}, but {here} holds other densities (another frame "
+                             "or bake of the same grid) — fit again for this volume, or render the one it was "
+                             "fitted to.")
 
     @property
     def hidden(self):
@@ -315,6 +332,11 @@ class Proxy(_NpzWritable):
         compiled kernel (:mod:`.kernel_numba`, one pass per ray over the bricks
         it crosses); ``None`` picks it when numba is available, else NumPy.
         """
+        # As march: a NaN or infinite ray, or multiplier, is an error, not a tau of 0.  (A NaN clip value is
+        # the kernels' own documented case, tests/test_qnet_kernel.py; the registry's integrate refuses it.)
+        from ..linalg import as_rays, density_multiplier_value
+        as_rays(origins, directions)
+        density_multiplier = density_multiplier_value(density_multiplier)
         if backend is None:
             from .kernel_numba import available
             backend = "numba" if available() else "numpy"
@@ -398,10 +420,27 @@ def load_proxy(path) -> Proxy:
     foreign files, and for a proxy sequence (use :func:`load_model`)."""
     model = load_model(path)
     if isinstance(model, ProxySequence):
-        name = os.fspath(path) if not isinstance(path, (io.IOBase,)) else "<stream>"
+        name = _model_name(path)
         raise ProxyError(f"{name!r} is a proxy sequence of frames {model.frame_range_text()}; "
                          "pick a frame with ProxySequence.proxy_for(frame) (load it with load_model).")
     return model
+
+
+def _model_name(path):
+    """How messages name ``path`` (a file path or "<stream>"); one sentence for anything else, which never
+    quotes the object itself (the bytes of a file would fill the message)."""
+    if isinstance(path, io.IOBase):
+        return "<stream>"
+    if isinstance(path, (bytes, bytearray, memoryview)):
+        raw = bytes(path[:4096 + 1])
+        if len(raw) <= 4096 and b"\0" not in raw and not raw.startswith(b"PK"):
+            return os.fsdecode(raw)
+        raise ProxyError(f"The proxy was given as {len(path)} bytes of data, not a file name; pass a path, or "
+                         "io.BytesIO(data) for a file's contents.")
+    if isinstance(path, (str, os.PathLike)):
+        return os.fspath(path)
+    raise ProxyError(f"The proxy file is {type(path).__name__ if path is not None else 'None'}; pass the path of "
+                     f"a model .npz (or a binary file object); {_FIT_HINT}")
 
 
 def load_model(path):
@@ -409,8 +448,8 @@ def load_model(path):
     FORMAT_VERSION) or a :class:`ProxySequence` (``qnet-proxy-sequence``,
     SEQUENCE_VERSION).  Raises :class:`ProxyError` (one sentence) for missing,
     corrupt, truncated or foreign files."""
-    name = os.fspath(path) if not isinstance(path, (io.IOBase,)) else "<stream>"
-    if isinstance(path, (str, os.PathLike)) and not os.path.exists(name):
+    name = _model_name(path)
+    if not isinstance(path, io.IOBase) and not os.path.exists(name):
         raise ProxyError(f"Proxy file {name!r} does not exist; {_FIT_HINT}")
     try:
         with contextlib.ExitStack() as stack:
