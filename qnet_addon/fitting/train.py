@@ -82,6 +82,8 @@ AUTO_BRICK_EDGE = 4           # voxels per brick side of the auto grid (coarsene
 AUTO_FLOAT_RATIO = 10         # never more floats than grid voxels / this, unless asked
 AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
+AUTO_RESTART = True
+AUTO_RESTART_EVERY = 2
 CORNER_WEIGHT = 0.3           # weight of a cell-corner sample against a voxel centre's (see _Problem)
 AUTO_MAX_SAMPLES = 4_000_000  # every voxel of the bricks up to this: a subsample lets 4-64-unit nets overfit
 AUTO_FIRST_ROUND = 0.4        # share of the budget left for the first round
@@ -1275,8 +1277,13 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
             if secs <= 0.05 and all(params[i] is not None and not forced[i] for i in members):
                 continue
             init = None
+            # A brick that stays at its level restarts from a fresh draw every
+            # other round (AUTO_RESTART): small nets stall in local minima, and
+            # the fresh start is kept only where it ends lower.
+            restart = AUTO_RESTART and rnd % AUTO_RESTART_EVERY == 1 % AUTO_RESTART_EVERY
             if any(params[i] is not None or warm_init[i] is not None for i in members):
-                init = [_shrink(params[i], H) if params[i] is not None else
+                init = [(np.zeros((0, 3)), np.zeros(0)) if restart and params[i] is not None and level[i] == lv else
+                        _shrink(params[i], H) if params[i] is not None else
                         (warm_init[i] if warm_init[i] is not None else (np.zeros((0, 3)), np.zeros(0)))
                         for i in members]
             clock.stage = f"auto round {rnd}: {len(members)} bricks x {H} units"
