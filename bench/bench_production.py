@@ -96,7 +96,7 @@ MODES = {
     ),
 }
 
-# Operations per unit in the kernel's SIMD loop (kernel_numba._units_sum: _exps + _finish, plus
+# Operations per unit in the kernel's SIMD loop (kernel_numba._units_eval: _exps + _finish, plus
 # the loop's loads, select, store), counted from the source: two range reductions (7 each), two
 # degree-12 expm1 polynomials (12 each), fdlibm's log1p (about 30, one division), the sigmoid and
 # 1/D merged into one division, clamps and form selects.  Gather (_gather, per unit: 3 dot
@@ -258,16 +258,14 @@ def _loops():
 
     from qnet_addon.proxy import kernel_numba as kn
 
-    units_sum, consts = kn._units_sum, kn._consts
+    units_eval = kn._units_eval
 
-    # the kernel's own flags (kernel_numba: FMA contraction, numpy error model, so divisions do not branch)
-    @numba.njit(cache=False, fastmath=kn._FLAGS, error_model="numpy")
-    def unit_loop(A, V, C, CI, reps):
-        # the kernel's own SIMD batch loop over a ray's queued units (kernel_numba._units_sum)
-        c, ci = consts(C, CI)
-        s = 0.0
+    @numba.njit(cache=False, error_model="numpy")
+    def unit_loop(Q, V, C, CI, reps):
+        # the kernel's own SIMD loop over the queued units of many rays (kernel_numba._units_eval)
+        s = 0
         for _ in range(reps):
-            s += units_sum(A, V, A.shape[1], c, ci)
+            s += units_eval(Q, V, Q.shape[1], C, CI)
         return s
 
     _LOOPS.update(fma=fma_loop, div=div_loop, unit=unit_loop)
@@ -283,10 +281,10 @@ def hardware_cases(cfg):
     rng = np.random.default_rng(0)
     x = rng.uniform(-0.35, 0.35, lanes)
     out = np.empty(lanes)
-    # the kernel's batch of queued units on typical fitted pre-activations (a0 ~ N(0, 3), |delta| ~ |N(0, 3)|,
-    # L = 1, y_scale w2 = 1): rows a0, delta, L, weight as kernel_numba._gather writes them
-    m = -(-lanes // 16) * 16
-    A = np.ones((4, m))
+    # the kernel's queue of units on typical fitted pre-activations (a0 ~ N(0, 3), |delta| ~ |N(0, 3)|,
+    # y_scale w2 L = 1): rows a0, delta, y_scale w2 L as kernel_numba._gather writes them
+    m = -(-lanes // kn._QPAD) * kn._QPAD
+    A = np.ones((3, m))
     A[0] = rng.normal(size=m) * 3.0
     A[1] = np.abs(rng.normal(size=m)) * 3.0 + 1e-3
     V = np.empty(m)
@@ -578,10 +576,10 @@ def write_summary(fig, out_dir):
     lines += ["## Costs per unit of work (per core) and their bounds", "",
               f"Measured on this CPU with pure-arithmetic numba loops over L1-resident lanes: one vector FMA lane-op "
               f"{k['fma_ns_per_lane_op']:.3f} ns, one division lane-op {k['div_ns_per_lane_op']:.3f} ns; the kernel's "
-              f"SIMD batch of queued units alone (`kernel_numba._units_sum`, no traversal or gather) "
+              f"SIMD batch of queued units alone (`kernel_numba._units_eval`, no traversal or gather) "
               f"{k['unit_formula_alone_ns']:.2f} ns per unit.", "",
               f"Unit bound: ~{k['unit_ops']['arithmetic']} lane-ops per unit ({k['unit_ops']['divisions']} divisions), "
-              f"counted from `_units_sum`: x those measured throughputs = {k['unit_bound_ns']:.2f} ns "
+              f"counted from `_units_eval`: x those measured throughputs = {k['unit_bound_ns']:.2f} ns "
               f"({k['unit_bound_with_gather_ns']:.2f} ns with the gather's ~{k['unit_ops']['gather']} more); "
               f"port model (2 FP pipes x {k['vector_lanes_float64']} float64 lanes at {k['clock_ghz']:.2f} GHz, "
               f"divisions as measured) {k['unit_bound_ports_ns']:.2f} ns ({k['unit_bound_ports_with_gather_ns']:.2f} "

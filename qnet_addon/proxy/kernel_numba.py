@@ -88,7 +88,7 @@ _CONSTS = np.array([1.0 / math.factorial(n) for n in range(12, 1, -1)] + [
     1.531383769920937332e-01,
     1.479819860511658591e-01,
     1.0, 0.5, 2.0,                  # 22-24
-    1e-290, 700.0, -708.0, -668.0,  # 25-28: range of the batch formula
+    1e-290, 700.0, -708.0, -600.0,  # 25-28: range of the batch formula (27: exp arguments clamped here)
     1e-280,                         # 29: below, expm1(D) sigmoid(a_lo) has lost digits to underflow
     40.0, -600.0,                   # 30-31: the wide form beyond
 ])
@@ -97,8 +97,10 @@ _ICONSTS = np.array([0x4338000000000000,                   # 0: bits of SHIFT
                      0x3ff0000000000000 - 0x3fe6a09e667f3bcd,   # 2: moves sqrt(1/2) to 1
                      0x000fffffffffffff,                   # 3: mantissa
                      0x3fe6a09e667f3bcd], dtype=np.int64)   # 4: bits of sqrt(1/2)
-_BATCH = 16             # a ray's queued units are padded to a multiple of this
-PAD = 1                  # units per net are padded to a multiple of this (none: rays pad their queue)
+_LANES = 8              # float64 lanes of one AVX-512 register: the SIMD loops' block
+_QPAD = 32              # the unit loop's vector body (8 lanes x 4 interleaved): the queue is padded to it
+_QUEUE = 1024           # units queued (from many rays) per evaluation of the unit loop
+PAD = _LANES             # units per net are stored padded (zero units) to a multiple of this
 _RAYS_PER_TASK = 256     # rays per parallel task (one scratch accumulator each)
 
 
@@ -126,6 +128,7 @@ class _Pack:
         self.const = np.empty(n)
         self.off = np.empty(n, dtype=np.int64)
         self.hpad = np.empty(n, dtype=np.int64)
+        self.hidden = np.empty(n, dtype=np.int64)
         total = 0
         for b, net in enumerate(nets):
             sl = tuple(slice(int(np.searchsorted(self.planes[j], net.lo[j])),
@@ -138,15 +141,15 @@ class _Pack:
             self.const[b] = net.y_shift + net.y_scale * net.b2
             self.off[b] = total
             self.hpad[b] = -(-net.hidden // PAD) * PAD
+            self.hidden[b] = net.hidden
             total += int(self.hpad[b])
         self.cell_net = cell_net
-        self.W = np.zeros((4, total))       # rows: W1x, W1y, W1z, b1 (padding units: all 0)
-        self.w2s = np.zeros(total)          # y_scale * w2 (padding units: 0, never flagged)
+        self.W = np.zeros((5, total))       # rows: W1x, W1y, W1z, b1, y_scale w2 (padding units: all 0)
         for b, net in enumerate(nets):
             s = int(self.off[b])
             self.W[:3, s:s + net.hidden] = net.W1.T
             self.W[3, s:s + net.hidden] = net.b1
-            self.w2s[s:s + net.hidden] = net.y_scale * net.w2
+            self.W[4, s:s + net.hidden] = net.y_scale * net.w2
         self.hmax = int(self.hpad.max())
 
 
@@ -201,7 +204,7 @@ def proxy_optical_depth_numba(proxy, origins, directions, density_multiplier=1.0
     if n:
         _trace(o, d, tmin, tmax, np.ascontiguousarray(proxy.world_to_index[:3]),
                pack.planes[0], pack.planes[1], pack.planes[2], pack.cell_net,
-               pack.lo, pack.scale, pack.const, pack.off, pack.hpad, pack.W, pack.w2s, pack.hmax, tau,
+               pack.lo, pack.scale, pack.const, pack.off, pack.hpad, pack.hidden, pack.W, pack.hmax, tau,
                _CONSTS, _ICONSTS)
     if density_multiplier != 1.0:
         tau *= float(density_multiplier)
@@ -244,6 +247,15 @@ if _numba is not None:
             return builder.bitcast(args[0], _ir.IntType(64))
         return sig, codegen
 
+    @_intrinsic
+    def _wide_vectors(typingctx):
+        """Let LLVM vectorise the calling function's loops with 512-bit registers.  Its cost model
+        for this CPU (rocketlake: "prefer-256-bit") otherwise picks 4 float64 lanes of 8."""
+        def codegen(context, builder, signature, args):
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')   # (a string attribute)
+            return context.get_dummy_value()
+        return _numba.types.none(), codegen
+
     @_njit(inline="always")
     def _expm1_poly(r, c):
         """expm1(r) for |r| <= ln2/2: Taylor series to r^12 (truncation < 2e-16 relative)."""
@@ -280,12 +292,13 @@ if _numba is not None:
         k = (b >> 52) - ci[1]
         f = _i2f((b & ci[3]) + ci[4]) - one
         f = z if k == 0 else f
-        s = f / (c[24] + f)
+        fs = 0.0 if abs(f) < 1e-20 else f     # log1p(f) = f there; keeps s^4 clear of underflow
+        s = fs / (c[24] + fs)
         z2 = s * s
         w = z2 * z2
         t1 = w * (c[16] + w * (c[18] + w * c[20]))
         t2 = z2 * (c[15] + w * (c[17] + w * (c[19] + w * c[21])))
-        hfsq = c[23] * f * f
+        hfsq = c[23] * fs * fs
         kf = float(k)
         return kf * c[13] - ((hfsq - (s * (hfsq + t2 + t1) + kf * c[14])) - f)
 
@@ -309,8 +322,8 @@ if _numba is not None:
         return alo, ahi, D, e1, e2, wide
 
     @_njit(inline="always")
-    def _finish(alo, ahi, D, e1, e2, wide, L, c, ci):
-        """(L g, flagged).  sigmoid(a_lo) = num / (1 + e1); one division serves it and / D.
+    def _finish(alo, ahi, D, e1, e2, wide, c, ci):
+        """(g, flagged).  sigmoid(a_lo) = num / (1 + e1); one division serves it and / D.
 
         Main:  g D = log1p(expm1(D) sigmoid(a_lo)).
         Wide:  g D = softplus(a_hi) - softplus(a_lo)
@@ -324,7 +337,7 @@ if _numba is not None:
         relu_diff = (D if alo >= 0.0 else max(ahi, 0.0)) if wide else 0.0
         y = relu_diff + _log1p_gt_m1(z, c, ci)
         flagged = (D < c[25]) | ((z < c[29]) & ~wide)
-        return (y * den) * (q * L), flagged
+        return (y * den) * q, flagged
 
     @_njit(inline="always")
     def _mean_sigmoid_ref(a0, delta):
@@ -361,89 +374,200 @@ if _numba is not None:
         c, ci = _consts(C, CI)
         for i in range(a0.size):
             alo, ahi, D, e1, e2, wide = _exps(a0[i], delta[i], c, ci)
-            v, bad = _finish(alo, ahi, D, e1, e2, wide, 1.0, c, ci)
+            v, bad = _finish(alo, ahi, D, e1, e2, wide, c, ci)
             out[i] = _mean_sigmoid_ref(a0[i], delta[i]) if bad else v
 
+    @_intrinsic
+    def _gather_block(typingctx, W, i, Q, j, u0x, u0y, u0z, udx, udy, udz, L):
+        """Units i..i+7 of W (rows W1x, W1y, W1z, b1, y_scale w2) over one ray segment, as one
+        SIMD register per quantity: Q[0, j:j+8] = a0 (eq 2.14: W1 . u0 + b1), Q[1, j:j+8] = delta
+        (W1 . u_d L), Q[2, j:j+8] = y_scale w2 L.  Written as LLVM vector code because the loop
+        vectoriser leaves loops of 8-32 iterations scalar (its vector body takes 32 lanes)."""
+        sig = _numba.types.none(W, i, Q, j, u0x, u0y, u0z, udx, udy, udz, L)
+
+        def codegen(context, builder, signature, args):
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+            w_arr = context.make_array(signature.args[0])(context, builder, args[0])
+            q_arr = context.make_array(signature.args[2])(context, builder, args[2])
+            wn = builder.extract_value(w_arr.shape, 1)
+            qn = builder.extract_value(q_arr.shape, 1)
+            f64 = _ir.DoubleType()
+            vt = _ir.VectorType(f64, _LANES)
+
+            def ptr(arr, n, row, col):
+                return builder.gep(arr.data, [builder.add(builder.mul(n, _ir.Constant(n.type, row)), col)])
+
+            def load(row):
+                return builder.load(builder.bitcast(ptr(w_arr, wn, row, args[1]), vt.as_pointer()), align=8)
+
+            def store(v, row):
+                builder.store(v, builder.bitcast(ptr(q_arr, qn, row, args[3]), vt.as_pointer()), align=8)
+
+            def splat(x):
+                v = builder.insert_element(_ir.Constant(vt, _ir.Undefined), x, _ir.Constant(_ir.IntType(32), 0))
+                return builder.shuffle_vector(v, _ir.Constant(vt, _ir.Undefined),
+                                              _ir.Constant(_ir.VectorType(_ir.IntType(32), _LANES), [0] * _LANES))
+
+            fma_fn = builder.module.globals.get("llvm.fma.v8f64") or _ir.Function(
+                builder.module, _ir.FunctionType(vt, [vt, vt, vt]), "llvm.fma.v8f64")
+
+            def fma(a, b, c):
+                return builder.call(fma_fn, [a, b, c])
+
+            wx, wy, wz, b, w2 = (load(r) for r in range(5))
+            ux, uy, uz, dx, dy, dz, ll = (splat(a) for a in args[4:])
+            a0 = builder.fadd(fma(uz, wz, fma(uy, wy, builder.fmul(ux, wx))), b)
+            delta = builder.fmul(fma(dz, wz, fma(dy, wy, builder.fmul(dx, wx))), ll)
+            store(a0, 0)
+            store(delta, 1)
+            store(builder.fmul(w2, ll), 2)
+            return context.get_dummy_value()
+        return sig, codegen
+
     @_njit(inline="always")
-    def _gather(W, w2s, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, A, j):
-        """Queue the units of one net over the ray segment [ta, ta + L]: rows of A get each
-        unit's a0 (eq 2.14: the 1-D net in t), delta, L and y_scale w2.  Returns the new count."""
+    def _gather(W, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, Q, j):
+        """Queue the units of one net over the ray segment [ta, ta + L] at Q[:, j:]: rows get each
+        unit's a0, delta and y_scale w2 L.  The net's hp units (padded with zero units to a multiple
+        of _LANES) go in blocks of _LANES; the caller advances j by the net's true unit count, so
+        the next net overwrites the padding."""
         udx = dx * sc[0]
         udy = dy * sc[1]
         udz = dz * sc[2]
         u0x = ((ox - lo[0]) * sc[0] - 1.0) + ta * udx     # normalised start of the sub-domain
         u0y = ((oy - lo[1]) * sc[1] - 1.0) + ta * udy
         u0z = ((oz - lo[2]) * sc[2] - 1.0) + ta * udz
-        for k in range(hp):
-            i = off + k
-            wx = W[0, i]
-            wy = W[1, i]
-            wz = W[2, i]
-            A[0, j + k] = u0x * wx + u0y * wy + u0z * wz + W[3, i]
-            A[1, j + k] = (udx * wx + udy * wy + udz * wz) * L
-            A[2, j + k] = L
-            A[3, j + k] = w2s[i]
-        return j + hp
+        for k0 in range(0, hp, _LANES):
+            _gather_block(W, off + k0, Q, j + k0, u0x, u0y, u0z, udx, udy, udz, L)
 
-    @_njit(inline="always")
-    def _units_sum(A, V, m, c, ci):
-        """Sum of y_scale w2 L g over the m queued units of a ray: one branch-free SIMD loop
-        (m is padded to a multiple of 16 with zero-weight units), four partial sums, then the
-        flagged lanes redone by the reference formulas."""
+    @_njit(fastmath=_FLAGS, error_model="numpy")
+    def _units_eval(Q, V, m, C, CI):
+        """V[j] = y_scale w2 L g for the m queued units (rows of Q as _gather writes them; m a
+        multiple of _QPAD, the tail zero units): one branch-free loop over the queued units of
+        many rays, which LLVM vectorises with 512-bit registers.  Flagged lanes get NaN
+        (or 0 for zero units); returns their count."""
+        _wide_vectors()
+        c, ci = _consts(C, CI)
         nbad = 0
         for j in range(m):
-            alo, ahi, D, e1, e2, wide = _exps(A[0, j], A[1, j], c, ci)
-            v, bad = _finish(alo, ahi, D, e1, e2, wide, A[2, j], c, ci)
-            w = A[3, j]
-            V[j] = 0.0 if bad else w * v
-            nbad += 1 if (bad & (w != 0.0)) else 0
+            alo, ahi, D, e1, e2, wide = _exps(Q[0, j], Q[1, j], c, ci)
+            v, bad = _finish(alo, ahi, D, e1, e2, wide, c, ci)
+            w = Q[2, j]
+            flag = bad & (w != 0.0)
+            V[j] = np.nan if flag else (0.0 if bad else w * v)
+            nbad += 1 if flag else 0
+        return nbad
+
+    @_njit(inline="always")
+    def _flush(Q, V, m, start, const, r0, r1, out, C, CI):
+        """Evaluate the queue (rays r0..r1-1, ray r's units at start[r - r0]..start[r - r0 + 1])
+        and write out[r] = const + its units' sum, in a fixed order per ray (4 partial sums over
+        the ray's own units), so a ray's bits do not depend on the rays queued with it."""
+        mp = -(-m // _QPAD) * _QPAD
+        for j in range(m, mp):
+            Q[0, j] = 0.0
+            Q[1, j] = 0.0
+            Q[2, j] = 0.0
+        nbad = _units_eval(Q, V, mp, C, CI)
         if nbad:
             for j in range(m):
-                w = A[3, j]
-                alo, ahi, D, e1, e2, wide = _exps(A[0, j], A[1, j], c, ci)
-                v, bad = _finish(alo, ahi, D, e1, e2, wide, A[2, j], c, ci)
-                if bad and w != 0.0:
-                    V[j] = w * (A[2, j] * _mean_sigmoid_ref(A[0, j], A[1, j]))
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        s3 = 0.0
-        for j in range(0, m, 4):
-            s0 += V[j]
-            s1 += V[j + 1]
-            s2 += V[j + 2]
-            s3 += V[j + 3]
-        return (s0 + s1) + (s2 + s3)
+                if V[j] != V[j]:
+                    V[j] = Q[2, j] * _mean_sigmoid_ref(Q[0, j], Q[1, j])
+        for r in range(r0, r1):
+            a = start[r - r0]
+            b = start[r - r0 + 1]
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            s3 = 0.0
+            j = a
+            while j + 4 <= b:
+                s0 += V[j]
+                s1 += V[j + 1]
+                s2 += V[j + 2]
+                s3 += V[j + 3]
+                j += 4
+            while j < b:
+                s0 += V[j]
+                j += 1
+            out[r] = const[r - r0] + ((s0 + s1) + (s2 + s3))
 
     @_njit(error_model="numpy")
-    def _ray_setup(o_w, d_w, tmin, tmax, M, r):
-        """World ray r -> (ok, index-space origin, direction per unit world arc length,
-        s_min, s_max): the arithmetic of :func:`.closed_form._rays_to_index` in the same
-        order (no FMA contraction: compiled without fastmath), so faces match bit for bit."""
-        a0, a1, a2 = d_w[r, 0], d_w[r, 1], d_w[r, 2]
-        big = max(abs(a0), max(abs(a1), abs(a2)))
-        if not (big > 0.0):
-            return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        a0 = a0 / big
-        a1 = a1 / big
-        a2 = a2 / big
-        nrm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        a0 = a0 / nrm
-        a1 = a1 / nrm
-        a2 = a2 / nrm
-        dlen = big * nrm
-        p0, p1, p2 = o_w[r, 0], o_w[r, 1], o_w[r, 2]
-        ox = p0 * M[0, 0] + p1 * M[0, 1] + p2 * M[0, 2] + M[0, 3]
-        oy = p0 * M[1, 0] + p1 * M[1, 1] + p2 * M[1, 2] + M[1, 3]
-        oz = p0 * M[2, 0] + p1 * M[2, 1] + p2 * M[2, 2] + M[2, 3]
-        dx = a0 * M[0, 0] + a1 * M[0, 1] + a2 * M[0, 2]
-        dy = a0 * M[1, 0] + a1 * M[1, 1] + a2 * M[1, 2]
-        dz = a0 * M[2, 0] + a1 * M[2, 1] + a2 * M[2, 2]
-        smin = tmin * dlen
-        smin = 0.0 if (smin != smin or smin < 0.0) else smin
-        smax = tmax * dlen
-        smax = np.inf if smax != smax else smax
-        return True, ox, oy, oz, dx, dy, dz, smin, smax
+    def _setup_block(o_w, d_w, tmin, tmax, M, px, py, pz, first, last, S):
+        """Rays first..last-1 -> rows of S (column r - first): index-space origin (0-2),
+        direction (3-5, components below 1e-300 zeroed: parallel, the reference's rule), their
+        reciprocals (6-8, 0 where parallel), the range [t0, t1] clipped to the union box (9, 10;
+        closed faces) and 1.0 where the ray crosses it, else 0.0 (11).  The arithmetic of
+        closed_form._rays_to_index and of its slab tests in the same order and without contraction,
+        as selects instead of branches, so this loop runs in SIMD lanes (its divisions and square
+        root, a latency chain of some 70 cycles per ray when scalar, overlap across rays)."""
+        _wide_vectors()
+        P0x = px[0]
+        P1x = px[px.size - 1]
+        P0y = py[0]
+        P1y = py[py.size - 1]
+        P0z = pz[0]
+        P1z = pz[pz.size - 1]
+        for r in range(first, last):
+            a0, a1, a2 = d_w[r, 0], d_w[r, 1], d_w[r, 2]
+            big = max(abs(a0), max(abs(a1), abs(a2)))
+            ok = big > 0.0
+            a0 = a0 / big
+            a1 = a1 / big
+            a2 = a2 / big
+            nrm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            a0 = a0 / nrm
+            a1 = a1 / nrm
+            a2 = a2 / nrm
+            dlen = big * nrm
+            p0, p1, p2 = o_w[r, 0], o_w[r, 1], o_w[r, 2]
+            ox = p0 * M[0, 0] + p1 * M[0, 1] + p2 * M[0, 2] + M[0, 3]
+            oy = p0 * M[1, 0] + p1 * M[1, 1] + p2 * M[1, 2] + M[1, 3]
+            oz = p0 * M[2, 0] + p1 * M[2, 1] + p2 * M[2, 2] + M[2, 3]
+            dx = a0 * M[0, 0] + a1 * M[0, 1] + a2 * M[0, 2]
+            dy = a0 * M[1, 0] + a1 * M[1, 1] + a2 * M[1, 2]
+            dz = a0 * M[2, 0] + a1 * M[2, 1] + a2 * M[2, 2]
+            t0 = tmin[r] * dlen
+            t0 = 0.0 if (t0 != t0 or t0 < 0.0) else t0
+            t1 = tmax[r] * dlen
+            t1 = np.inf if t1 != t1 else t1
+            dx = 0.0 if abs(dx) < 1e-300 else dx
+            dy = 0.0 if abs(dy) < 1e-300 else dy
+            dz = 0.0 if abs(dz) < 1e-300 else dz
+            ix = 1.0 / (dx if dx != 0.0 else 1.0)
+            iy = 1.0 / (dy if dy != 0.0 else 1.0)
+            iz = 1.0 / (dz if dz != 0.0 else 1.0)
+            ix = ix if dx != 0.0 else 0.0
+            iy = iy if dy != 0.0 else 0.0
+            iz = iz if dz != 0.0 else 0.0
+            # slab test against the union box (closed faces); a parallel axis only tests the origin
+            ta = (P0x - ox) * ix
+            tb = (P1x - ox) * ix
+            t0 = max(t0, min(ta, tb)) if dx != 0.0 else t0
+            t1 = min(t1, max(ta, tb)) if dx != 0.0 else t1
+            ta = (P0y - oy) * iy
+            tb = (P1y - oy) * iy
+            t0 = max(t0, min(ta, tb)) if dy != 0.0 else t0
+            t1 = min(t1, max(ta, tb)) if dy != 0.0 else t1
+            ta = (P0z - oz) * iz
+            tb = (P1z - oz) * iz
+            t0 = max(t0, min(ta, tb)) if dz != 0.0 else t0
+            t1 = min(t1, max(ta, tb)) if dz != 0.0 else t1
+            miss = (((dx == 0.0) & ((ox < P0x) | (ox > P1x))) | ((dy == 0.0) & ((oy < P0y) | (oy > P1y)))
+                    | ((dz == 0.0) & ((oz < P0z) | (oz > P1z))))
+            live = ok & ~miss & (t1 > t0) & (abs(t0) < np.inf) & (abs(t1) < np.inf)
+            k = r - first
+            S[0, k] = ox
+            S[1, k] = oy
+            S[2, k] = oz
+            S[3, k] = dx
+            S[4, k] = dy
+            S[5, k] = dz
+            S[6, k] = ix
+            S[7, k] = iy
+            S[8, k] = iz
+            S[9, k] = t0
+            S[10, k] = t1
+            S[11, k] = 1.0 if live else 0.0
 
     @_njit(inline="always")
     def _axis_cell(P, o, d, inv, t0):
@@ -471,106 +595,97 @@ if _numba is not None:
 
     @_njit(cache=True, fastmath=_FLAGS, error_model="numpy")
     def _trace_rays(first, last, o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c,
-                    net_off, net_hp, W, w2s, hmax, out, C, CI):
+                    net_off, net_hp, net_h, W, hmax, out, C, CI):
         """Rays first..last-1, one at a time: setup, union slab test, lattice DDA, net segments."""
         nx = px.size - 1
         ny = py.size - 1
         nz = pz.size - 1
-        cap = (nx + ny + nz + 1) * hmax + _BATCH        # units a ray can queue (cells crossed x hmax)
-        A = np.zeros((4, cap))
-        V = np.empty(cap)
-        c, ci = _consts(C, CI)
+        cap = (nx + ny + nz + 1) * hmax + _LANES       # units a ray can queue (cells crossed x hmax)
+        qcap = max(_QUEUE, cap) + cap + _QPAD
+        Q = np.zeros((3, qcap))
+        V = np.empty(qcap)
+        start = np.zeros(last - first + 1, dtype=np.int64)
+        const = np.zeros(last - first)
+        S = np.empty((12, last - first))
+        _setup_block(o_w, d_w, tmin, tmax, M, px, py, pz, first, last, S)
+        m = 0                  # queued units
+        r0 = first             # first ray of the queue
         for r in range(first, last):
-            out[r] = 0.0
-            ok, ox, oy, oz, dx, dy, dz, t0, t1 = _ray_setup(o_w, d_w, tmin[r], tmax[r], M, r)
-            if not ok:
+            if m >= _QUEUE:
+                start[r - r0] = m
+                _flush(Q, V, m, start, const, r0, r, out, C, CI)
+                m = 0
+                r0 = r
+            start[r - r0] = m
+            const[r - r0] = 0.0
+            k = r - first
+            if S[11, k] == 0.0:
                 continue
-            # |d| < 1e-300 is parallel to the planes (the reference's rule)
-            dx = 0.0 if abs(dx) < 1e-300 else dx
-            dy = 0.0 if abs(dy) < 1e-300 else dy
-            dz = 0.0 if abs(dz) < 1e-300 else dz
-            ix = 1.0 / dx if dx != 0.0 else 0.0
-            iy = 1.0 / dy if dy != 0.0 else 0.0
-            iz = 1.0 / dz if dz != 0.0 else 0.0
-            # slab test against the union box (closed faces)
-            miss = False
-            for j in range(3):
-                P = px if j == 0 else (py if j == 1 else pz)
-                o = ox if j == 0 else (oy if j == 1 else oz)
-                d = dx if j == 0 else (dy if j == 1 else dz)
-                inv = ix if j == 0 else (iy if j == 1 else iz)
-                if d == 0.0:
-                    if o < P[0] or o > P[P.size - 1]:
-                        miss = True
-                else:
-                    ta = (P[0] - o) * inv
-                    tb = (P[P.size - 1] - o) * inv
-                    t0 = max(t0, min(ta, tb))
-                    t1 = min(t1, max(ta, tb))
-            if miss or not (t1 > t0) or not (np.isfinite(t0) and np.isfinite(t1)):
-                continue
+            ox, oy, oz = S[0, k], S[1, k], S[2, k]
+            dx, dy, dz = S[3, k], S[4, k], S[5, k]
+            ix, iy, iz = S[6, k], S[7, k], S[8, k]
+            t0, t1 = S[9, k], S[10, k]
             cx, tx = _axis_cell(px, ox, dx, ix, t0)
             cy, ty = _axis_cell(py, oy, dy, iy, t0)
             cz, tz = _axis_cell(pz, oz, dz, iz, t0)
             sx = 1 if dx > 0.0 else -1
             sy = 1 if dy > 0.0 else -1
             sz = 1 if dz > 0.0 else -1
+            fx = 1 if dx > 0.0 else 0      # the exit plane of cell c is P[c + f]
+            fy = 1 if dy > 0.0 else 0
+            fz = 1 if dz > 0.0 else 0
             s = 0.0
             cur = -1               # net of the open segment [seg0, t]
             seg0 = t0
             t = t0
-            m = 0                  # queued units
             while True:
                 b = cell_net[cx, cy, cz]
                 if b != cur:
                     if cur >= 0 and t > seg0:
                         L = t - seg0
-                        m = _gather(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
-                                    ox, oy, oz, dx, dy, dz, seg0, L, A, m)
+                        _gather(W, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
+                                ox, oy, oz, dx, dy, dz, seg0, L, Q, m)
+                        m += net_h[cur]
                         s += L * net_c[cur]
                     cur = b
                     seg0 = t
-                tn, axis = next_crossing(tx, ty, tz)
+                # the step of walk.next_crossing (ties to the lower axis), without branches on the
+                # axis: which axis comes next is data, not a pattern the branch predictor learns
+                mx = (tx <= ty) & (tx <= tz)
+                my = (ty <= tz) & ~mx
+                mz = ~(mx | my)
+                tn = min(tx, min(ty, tz))
                 if tn >= t1:
                     t = t1
                     break
                 t = tn
-                if axis == 0:
-                    cx += sx
-                    if cx < 0 or cx >= nx:
-                        break
-                    tx = (px[cx + 1] - ox) * ix if dx > 0.0 else (px[cx] - ox) * ix
-                elif axis == 1:
-                    cy += sy
-                    if cy < 0 or cy >= ny:
-                        break
-                    ty = (py[cy + 1] - oy) * iy if dy > 0.0 else (py[cy] - oy) * iy
-                else:
-                    cz += sz
-                    if cz < 0 or cz >= nz:
-                        break
-                    tz = (pz[cz + 1] - oz) * iz if dz > 0.0 else (pz[cz] - oz) * iz
+                cx += sx if mx else 0
+                cy += sy if my else 0
+                cz += sz if mz else 0
+                if (cx < 0) | (cx >= nx) | (cy < 0) | (cy >= ny) | (cz < 0) | (cz >= nz):
+                    break
+                nxt = (px[cx + fx] - ox) * ix
+                nyt = (py[cy + fy] - oy) * iy
+                nzt = (pz[cz + fz] - oz) * iz
+                tx = nxt if mx else tx
+                ty = nyt if my else ty
+                tz = nzt if mz else tz
             if cur >= 0 and t > seg0:
                 L = t - seg0
-                m = _gather(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
-                            ox, oy, oz, dx, dy, dz, seg0, L, A, m)
+                _gather(W, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
+                        ox, oy, oz, dx, dy, dz, seg0, L, Q, m)
+                m += net_h[cur]
                 s += L * net_c[cur]
-            if m:
-                mp = -(-m // _BATCH) * _BATCH
-                for j in range(m, mp):        # zero-weight padding lanes (flagged, never counted)
-                    A[0, j] = 0.0
-                    A[1, j] = 0.0
-                    A[2, j] = 0.0
-                    A[3, j] = 0.0
-                s += _units_sum(A, V, mp, c, ci)
-            out[r] = s
+            const[r - r0] = s
+        start[last - r0] = m
+        _flush(Q, V, m, start, const, r0, last, out, C, CI)
 
     @_njit(parallel=True, cache=True)
-    def _trace(o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp,
-               W, w2s, hmax, out, C, CI):
+    def _trace(o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, net_h,
+               W, hmax, out, C, CI):
         """All rays, in parallel tasks of _RAYS_PER_TASK rays."""
         nrays = o_w.shape[0]
         ntask = (nrays + _RAYS_PER_TASK - 1) // _RAYS_PER_TASK
         for task in _prange(ntask):
             _trace_rays(task * _RAYS_PER_TASK, min(nrays, (task + 1) * _RAYS_PER_TASK), o_w, d_w, tmin, tmax, M,
-                        px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, W, w2s, hmax, out, C, CI)
+                        px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, net_h, W, hmax, out, C, CI)
