@@ -144,13 +144,24 @@ class _Pack:
             self.hidden[b] = net.hidden
             total += int(self.hpad[b])
         self.cell_net = cell_net
-        self.W = np.zeros((5, total))       # rows: W1x, W1y, W1z, b1, y_scale w2 (padding units: all 0)
+        # rows: W1x, W1y, W1z, b1, y_scale w2 (padding units: all 0); 64-byte aligned, so each
+        # block of 8 units is one cache line (split loads cost the gather about a third more)
+        self.W = _aligned_zeros((5, total))
         for b, net in enumerate(nets):
             s = int(self.off[b])
             self.W[:3, s:s + net.hidden] = net.W1.T
             self.W[3, s:s + net.hidden] = net.b1
             self.W[4, s:s + net.hidden] = net.y_scale * net.w2
         self.hmax = int(self.hpad.max())
+
+
+def _aligned_zeros(shape):
+    """np.zeros(shape) whose data starts on a 64-byte boundary (rows too, when the last axis is a
+    multiple of 8)."""
+    n = int(np.prod(shape))
+    buf = np.zeros(n + _LANES)
+    k = (-buf.ctypes.data % 64) // 8
+    return buf[k:k + n].reshape(shape)
 
 
 def _pack_key(proxy):
@@ -492,8 +503,10 @@ if _numba is not None:
             out[r] = const[r - r0] + ((s0 + s1) + (s2 + s3))
 
     @_njit(error_model="numpy")
-    def _setup_block(o_w, d_w, tmin, tmax, M, px, py, pz, first, last, S):
-        """Rays first..last-1 -> rows of S (column r - first): index-space origin (0-2),
+    def _setup_block(o_w, d_w, tmin, tmax, M, px, py, pz, S):
+        """Up to _RAYS_PER_TASK rays (o_w, d_w flattened, xyz per ray; slices indexed from 0)
+        -> rows of S (row i at S[i * _RAYS_PER_TASK:], a constant stride, so LLVM proves the rows
+        apart instead of giving up on run-time alias checks): index-space origin (0-2),
         direction (3-5, components below 1e-300 zeroed: parallel, the reference's rule), their
         reciprocals (6-8, 0 where parallel), the range [t0, t1] clipped to the union box (9, 10;
         closed faces) and 1.0 where the ray crosses it, else 0.0 (11).  The arithmetic of
@@ -507,8 +520,8 @@ if _numba is not None:
         P1y = py[py.size - 1]
         P0z = pz[0]
         P1z = pz[pz.size - 1]
-        for r in range(first, last):
-            a0, a1, a2 = d_w[r, 0], d_w[r, 1], d_w[r, 2]
+        for r in range(tmin.size):
+            a0, a1, a2 = d_w[3 * r], d_w[3 * r + 1], d_w[3 * r + 2]
             big = max(abs(a0), max(abs(a1), abs(a2)))
             ok = big > 0.0
             a0 = a0 / big
@@ -519,7 +532,7 @@ if _numba is not None:
             a1 = a1 / nrm
             a2 = a2 / nrm
             dlen = big * nrm
-            p0, p1, p2 = o_w[r, 0], o_w[r, 1], o_w[r, 2]
+            p0, p1, p2 = o_w[3 * r], o_w[3 * r + 1], o_w[3 * r + 2]
             ox = p0 * M[0, 0] + p1 * M[0, 1] + p2 * M[0, 2] + M[0, 3]
             oy = p0 * M[1, 0] + p1 * M[1, 1] + p2 * M[1, 2] + M[1, 3]
             oz = p0 * M[2, 0] + p1 * M[2, 1] + p2 * M[2, 2] + M[2, 3]
@@ -555,42 +568,50 @@ if _numba is not None:
             miss = (((dx == 0.0) & ((ox < P0x) | (ox > P1x))) | ((dy == 0.0) & ((oy < P0y) | (oy > P1y)))
                     | ((dz == 0.0) & ((oz < P0z) | (oz > P1z))))
             live = ok & ~miss & (t1 > t0) & (abs(t0) < np.inf) & (abs(t1) < np.inf)
-            k = r - first
-            S[0, k] = ox
-            S[1, k] = oy
-            S[2, k] = oz
-            S[3, k] = dx
-            S[4, k] = dy
-            S[5, k] = dz
-            S[6, k] = ix
-            S[7, k] = iy
-            S[8, k] = iz
-            S[9, k] = t0
-            S[10, k] = t1
-            S[11, k] = 1.0 if live else 0.0
+            k = r
+            S[0 * _RAYS_PER_TASK + k] = ox
+            S[1 * _RAYS_PER_TASK + k] = oy
+            S[2 * _RAYS_PER_TASK + k] = oz
+            S[3 * _RAYS_PER_TASK + k] = dx
+            S[4 * _RAYS_PER_TASK + k] = dy
+            S[5 * _RAYS_PER_TASK + k] = dz
+            S[6 * _RAYS_PER_TASK + k] = ix
+            S[7 * _RAYS_PER_TASK + k] = iy
+            S[8 * _RAYS_PER_TASK + k] = iz
+            S[9 * _RAYS_PER_TASK + k] = t0
+            S[10 * _RAYS_PER_TASK + k] = t1
+            S[11 * _RAYS_PER_TASK + k] = 1.0 if live else 0.0
 
     @_njit(inline="always")
     def _axis_cell(P, o, d, inv, t0):
-        """Lattice cell along one axis at t0 and the time of its exit plane (inf if parallel)."""
+        """Lattice cell along one axis at t0 and the time of its exit plane (inf if parallel).
+
+        Parallel (d = 0): lo <= o < hi, the outermost upper face closed.  d > 0: the last plane
+        with T <= t0 (T = (P[i] - o) * inv, the crossing time the walk uses).  d < 0: the first
+        cell whose lower plane has T <= t0.  T is monotone in i (correctly rounded operations
+        are), so each rule is a binary search over the inner planes 1..n-1 for the first plane
+        that fails it (or passes it, for d < 0); the cell is that plane's index - 1."""
         n = P.size - 1
-        if d == 0.0:                       # parallel: lo <= o < hi, the outermost upper face closed
-            c = n - 1
-            for i in range(1, n):
-                if o < P[i]:
-                    c = i - 1
-                    break
+        lo = 1
+        hi = n
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            T = (P[mid] - o) * inv
+            if d == 0.0:
+                left = o < P[mid]
+            elif d > 0.0:
+                left = T > t0
+            else:
+                left = T <= t0
+            if left:
+                hi = mid
+            else:
+                lo = mid + 1
+        c = lo - 1
+        if d == 0.0:
             return c, np.inf
-        if d > 0.0:                        # last plane with T <= t0
-            c = 0
-            for i in range(1, n):
-                if (P[i] - o) * inv <= t0:
-                    c = i
+        if d > 0.0:
             return c, (P[c + 1] - o) * inv
-        c = n - 1                          # first cell whose lower plane has T <= t0
-        for i in range(n - 1, 0, -1):
-            if (P[i] - o) * inv > t0:
-                break
-            c = i - 1
         return c, (P[c] - o) * inv
 
     @_njit(cache=True, fastmath=_FLAGS, error_model="numpy")
@@ -602,15 +623,21 @@ if _numba is not None:
         nz = pz.size - 1
         cap = (nx + ny + nz + 1) * hmax + _LANES       # units a ray can queue (cells crossed x hmax)
         qcap = max(_QUEUE, cap) + cap + _QPAD
-        Q = np.zeros((3, qcap))
+        qcap = -(-qcap // _LANES) * _LANES
+        buf = np.zeros(3 * qcap + _LANES)    # the queue, 64-byte aligned (see _aligned_zeros)
+        k = (-buf.ctypes.data % 64) // 8
+        Q = buf[k:k + 3 * qcap].reshape((3, qcap))
         V = np.empty(qcap)
         start = np.zeros(last - first + 1, dtype=np.int64)
         const = np.zeros(last - first)
-        S = np.empty((12, last - first))
-        _setup_block(o_w, d_w, tmin, tmax, M, px, py, pz, first, last, S)
+        S = np.empty(12 * _RAYS_PER_TASK)
         m = 0                  # queued units
         r0 = first             # first ray of the queue
         for r in range(first, last):
+            k = (r - first) % _RAYS_PER_TASK
+            if k == 0:
+                b1 = min(last, r + _RAYS_PER_TASK)
+                _setup_block(o_w[r:b1].reshape(-1), d_w[r:b1].reshape(-1), tmin[r:b1], tmax[r:b1], M, px, py, pz, S)
             if m >= _QUEUE:
                 start[r - r0] = m
                 _flush(Q, V, m, start, const, r0, r, out, C, CI)
@@ -618,13 +645,13 @@ if _numba is not None:
                 r0 = r
             start[r - r0] = m
             const[r - r0] = 0.0
-            k = r - first
-            if S[11, k] == 0.0:
+            R = _RAYS_PER_TASK
+            if S[11 * R + k] == 0.0:
                 continue
-            ox, oy, oz = S[0, k], S[1, k], S[2, k]
-            dx, dy, dz = S[3, k], S[4, k], S[5, k]
-            ix, iy, iz = S[6, k], S[7, k], S[8, k]
-            t0, t1 = S[9, k], S[10, k]
+            ox, oy, oz = S[k], S[R + k], S[2 * R + k]
+            dx, dy, dz = S[3 * R + k], S[4 * R + k], S[5 * R + k]
+            ix, iy, iz = S[6 * R + k], S[7 * R + k], S[8 * R + k]
+            t0, t1 = S[9 * R + k], S[10 * R + k]
             cx, tx = _axis_cell(px, ox, dx, ix, t0)
             cy, ty = _axis_cell(py, oy, dy, iy, t0)
             cz, tz = _axis_cell(pz, oz, dz, iz, t0)
