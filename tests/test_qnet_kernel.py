@@ -9,6 +9,9 @@
 * Every ray test of the stability suite (tests/test_qnet_closed_form.py), rerun
   here with the numba backend as the default: the same hard cases against
   quadrature, with the same bound.
+* The unit queue shared by many rays: flushes inside a batch, rays with more
+  units than the queue, lanes flagged for the reference formulas next to
+  ordinary lanes of other rays (a ray's bits never depend on its neighbours).
 """
 import functools
 import inspect
@@ -276,3 +279,67 @@ def test_backend_none_picks_the_kernel_and_unknown_backends_are_refused():
     from qnet_addon.errors import ProxyError
     with pytest.raises(ProxyError, match="numba"):
         p.optical_depth(o, d, backend="fortran")
+
+
+# ------------------------------------------------------------ the cross-ray unit queue
+def test_queue_flushes_and_rays_longer_than_the_queue():
+    """Units of many rays share one SIMD loop (kernel_numba._QUEUE per evaluation): rays that
+    straddle a flush, and rays whose own units exceed the queue, still get the reference's tau,
+    and each ray's bits do not depend on the rays queued with it."""
+    rng = np.random.default_rng(11)
+    big = kernel_numba._QUEUE // 3 + 5                 # three bricks of these overflow the queue
+    p, _ = _bricked_proxy(rng, grid=(4, 3, 3), empty=0.1, hidden=(big - 40, big))
+    o, d = _rays_at(p, rng, 700, spread=0.8)
+    per_ray = qnet.proxy_optical_depth(p, o, d)
+    got = p.optical_depth(o, d, backend="numba")
+    assert_close_to_reference(got, per_ray)
+    from bench.bench_kernels import work_units
+    units = work_units(p, o, d, None, None, per_ray=True)
+    assert units.max() > kernel_numba._QUEUE and np.count_nonzero(units) > 300
+    for s in (0, 1, 137, 401):
+        assert np.array_equal(p.optical_depth(o[s:s + 1], d[s:s + 1], backend="numba"), got[s:s + 1])
+
+
+def test_flagged_lanes_are_redone_without_touching_the_rays_queued_with_them():
+    """Units with a slope of exactly 0 along a ray (D = 0: the batch formula flags them; the
+    reference's midpoint series redoes them) sit in the queue next to ordinary units of other
+    rays: both kinds match the reference, and a ray alone gives the same bits as in the batch."""
+    rng = np.random.default_rng(12)
+    h = 24
+    W1 = rng.normal(size=(h, 3)) * 3.0
+    W1[::3, 0] = 0.0                       # no x dependence: zero slope along x
+    net = Net(W1, rng.normal(size=h), rng.normal(size=h), 0.1, [-1, -1, -1], [1, 1, 1])
+    p = Proxy(np.eye(4), (2, 2, 2), [net])
+    n = 400
+    o = np.column_stack([np.full(n, -3.0), rng.uniform(-0.9, 0.9, (n, 2))])
+    d = np.tile([1.0, 0.0, 0.0], (n, 1))
+    d[1::2] = rng.normal(size=(n // 2, 3))           # every other ray oblique: no flagged lanes
+    o[1::2] = -3.0 * d[1::2] / np.linalg.norm(d[1::2], axis=1, keepdims=True)
+    got, ref = _both(p, o, d)
+    assert np.count_nonzero(ref[::2]) == n // 2 and np.count_nonzero(ref[1::2]) > n // 4
+    assert_close_to_reference(got, ref)
+    for s in (0, 1, 2, 3, 398, 399):
+        assert np.array_equal(p.optical_depth(o[s:s + 1], d[s:s + 1], backend="numba"), got[s:s + 1])
+
+
+def test_the_unit_loop_flags_exactly_the_lanes_it_cannot_do():
+    """kernel_numba._units_eval marks lanes it leaves to the reference formulas (D below 1e-290,
+    with a nonzero weight) with NaN and counts them; zero-weight padding lanes give 0, the
+    others y_scale w2 L g."""
+    rng = np.random.default_rng(13)
+    m = 4 * kernel_numba._QPAD
+    Q = np.zeros((3, m))
+    Q[0] = rng.normal(size=m) * 4
+    Q[1] = rng.normal(size=m) * 4
+    Q[2] = rng.normal(size=m)
+    Q[1, 5::9] = 0.0                       # flagged
+    Q[1, 7::11] = 1e-300                   # flagged
+    Q[2, 7::22] = 0.0                      # zero weight: padding, not flagged
+    V = np.empty(m)
+    nbad = kernel_numba._units_eval(Q, V, m, kernel_numba._CONSTS, kernel_numba._ICONSTS)
+    flagged = (np.abs(Q[1]) < 1e-290) & (Q[2] != 0)
+    assert nbad == flagged.sum() > 10
+    assert np.array_equal(np.isnan(V), flagged)
+    assert np.all(V[(np.abs(Q[1]) < 1e-290) & (Q[2] == 0)] == 0)
+    ok = ~flagged & (Q[2] != 0)
+    assert_close_to_reference(V[ok], Q[2, ok] * qnet.mean_sigmoid(Q[0, ok], Q[1, ok]))

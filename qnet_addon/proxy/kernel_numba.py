@@ -3,22 +3,40 @@
 The same integral as :func:`.closed_form.proxy_optical_depth` (the NumPy
 reference, which stays the fallback), organised for the hardware:
 
+* **Ray setup as one SIMD pass** per block of rays (:func:`_setup_block`):
+  direction normalisation, index-space transform, reciprocals and the slab
+  test against the union box, with the reference's arithmetic in the same
+  order and without FMA contraction, as selects, so 8 rays share each
+  division (scalar, its divisions and square root were a ~70-cycle latency
+  chain per ray).  Its output rows sit at a constant stride: with 12 rows at
+  run-time strides LLVM gave up on the alias checks and left it scalar.
 * **Coarse DDA over the brick lattice.**  The distinct face planes of all
   nets form a rectilinear lattice; each lattice cell holds one net or none.
   A ray steps through the lattice cells it crosses (Amanatides-Woo over the
-  planes), so empty bricks and bricks the ray misses cost nothing, and there
-  is no slab test against every brick.  The crossing times are computed as
-  ``(plane - x_o) * (1 / d)`` exactly like the reference's shared-plane slab
-  tests, so each net's sub-domain [t0, t1] is the reference's, bit for bit;
-  faces follow the same rule (bricks own their lower faces, the union's outer
-  upper faces are closed; direction components below 1e-300 are parallel).
-* **Units in SIMD batches.**  Per net segment the units' pre-activations
-  (a0, delta) are computed from contiguous structure-of-arrays weights and
-  queued; after the ray's traversal one branch-free loop over all its queued
-  units (padded to a multiple of 16) evaluates ``y_scale w2 L g``, which
-  LLVM vectorises, and four partial sums add them up.  (Per segment, the
-  vector loop's entry cost and scalar remainder made nets of 16 units cost
-  twice their units.)
+  planes; the next axis chosen by selects), so empty bricks and bricks the
+  ray misses cost nothing, and there is no slab test against every brick.
+  The crossing times are ``(plane - x_o) * (1 / d)`` exactly like the
+  reference's shared-plane slab tests (the first cell by binary search on
+  them, which are monotone), so each net's sub-domain [t0, t1] is the
+  reference's, bit for bit; faces follow the same rule (bricks own their
+  lower faces, the union's outer upper faces are closed; direction
+  components below 1e-300 are parallel).
+* **Units queued across rays.**  Per net segment the units' a0, delta and
+  y_scale w2 L are written by :func:`_gather_block`, explicit 8-lane LLVM
+  vector code over 64-byte aligned weights (units padded per net to a
+  multiple of 8); the queue collects the units of many rays (_QUEUE) and one
+  branch-free loop over all of them evaluates ``y_scale w2 L g``.  LLVM
+  vectorises that loop 8 lanes x 4 interleaved, so its vector body needs 32
+  lanes: loops over one ray's units (28 on average on the bench proxies,
+  9 on small auto fits) or one net's (8-64) mostly ran in the scalar
+  remainder.  Each ray's units are then summed in a fixed order (4 partial
+  sums over its own lanes), so a ray's bits do not depend on the rays
+  queued with it, nor on how a render splits its rays.
+* **512-bit vectors.**  numba targets the host CPU (here "rocketlake", whose
+  LLVM tuning prefers 256-bit vectors); :func:`_wide_vectors` sets the
+  function attribute ``prefer-vector-width=512`` on the kernels, which
+  doubles the lanes of the unit loop (bench/bench_kernels.py counts the zmm
+  instructions of the compiled loops rather than assuming them).
 * **The mean sigmoid without libm.**  Per unit, with a_lo <= a_hi the
   pre-activations at the segment's ends and D = a_hi - a_lo:
 
@@ -30,32 +48,69 @@ reference, which stays the fallback), organised for the hardware:
     difference, whose cancellation is harmless there;
 
   both with exp, expm1 and log1p written as float64 polynomials (exponents
-  by bit casts; one range reduction gives exp or expm1), the two divisions
-  of sigmoid and of ``/ D`` merged into one, and the lane's form chosen by
-  selects, so the loop stays SIMD.  A plain numba loop calling libm costs
-  ~40 ns per unit and does not vectorise.
+  by bit casts; one range reduction gives exp or expm1; exp arguments
+  clamped at -600, and log1p(f) = f for |f| < 1e-20, so no lane underflows
+  into the subnormal range, whose microcode assists cost ~100 cycles), the
+  two divisions of sigmoid and of ``/ D`` merged into one, and the lane's
+  form chosen by selects, so the loop stays SIMD.  A plain numba loop
+  calling libm costs ~40 ns per unit and does not vectorise.
 
-  Error bound per unit: exp and expm1 are Taylor series to degree 12 on
-  |r| <= ln2/2 after exact Cody-Waite reduction (truncation < 2e-16), log1p
-  is fdlibm's polynomial (< 2^-58) after an exact exponent split (its
-  correction term, dropped, moves it by < 2.3e-16 absolute); g is within
-  1e-14 relative, plus the conditioning of rounding a_lo itself (|a_lo| ulp,
-  shared by any float64 implementation), or within 1e-250 absolute where
-  g < e^-600; tests/test_qnet_kernel.py checks this against mpmath over
-  |delta| in [0, 1e7] and |a0| up to 1e6.  Lanes with D < 1e-290 (zero
-  slopes, including padding) or whose expm1(D) sigmoid(a_lo) underflows
-  are flagged in the batch and recomputed by the reference's formulas
-  (libm; midpoint series).
+Error bound.  Per unit: exp and expm1 are Taylor series to degree 12 on
+|r| <= ln2/2 after exact Cody-Waite reduction (truncation < 2e-16), log1p is
+fdlibm's polynomial (< 2^-58) after an exact exponent split (its correction
+term, dropped, moves it by < 2.3e-16 absolute); g is within 1e-14 relative,
+plus the conditioning of rounding a_lo itself (|a_lo| ulp, shared by any
+float64 implementation), or within 1e-250 absolute where g < e^-600 (the
+clamps); tests/test_qnet_kernel.py checks this against mpmath over |delta|
+in [0, 1e7] and |a0| up to 1e6.  Lanes with D < 1e-290 (zero slopes) or
+whose expm1(D) sigmoid(a_lo) underflows are flagged (NaN in the queue) and
+recomputed by the reference's formulas (libm; midpoint series).  Per ray,
+|tau - tau_ref| <= sum_k |term_k| (e_k + e_ref,k) + the two summations'
+rounding, e ~ 1e-14: the contract (1e-6 relative or 1e-9 absolute) holds
+while the cancellation sum_k |term_k| / |tau| stays below ~1e7.  On the
+auto fit of smoke128 that ratio is 85 at the median, 3.6e4 at the 99th
+percentile and 2e6 at the 99.9th (bench/bench_kernels.py); the measured
+agreement is |diff| <= 2e-5 of the tolerance.
 
-Float32 transcendentals are not used: the float32 unit formula is 2-3x
-faster in NumPy, but its 6e-8 per unit is amplified by cancellation between
-units of mixed sign (tau is a signed sum over units), so it cannot promise
-the 1e-6 bound on adversarial proxies.
+Float32 is rejected for the same reason, by those numbers: a float32 unit
+(6e-8 relative at best, 2.2x faster in NumPy) meets 1e-6 only on rays whose
+cancellation ratio is below ~10, and the median ray's is 85.  A per-ray
+error certificate with a float64 fallback would send almost every ray to
+the fallback, so it would only add the float32 pass to the cost.
+
+Measured (bench/bench_kernels.py, one core of this 2-core Xeon, CPU time,
+min of 7 round-robin, load average 1.8; old = this module at 2c1ed6b, in
+the same process):
+
+  ========================================  ======  ======
+  ns per ray x unit                          old     new
+  ========================================  ======  ======
+  plume, bricks 4x4x4 x 16 units (28/ray)     9.6     5.3
+  smoke128, auto fit: 1754 nets of 8-64       12.2    6.9
+  unit loop alone (queued lanes of smoke128)  5.3     3.0
+  ========================================  ======  ======
+
+Where the time goes (plume proxy, an rdtsc-instrumented copy, 6.0 ns in
+all): unit loop 2.9, lattice walk and gathers 1.1, per-ray sums 0.5, first
+lattice cell 0.4, ray setup 0.3, the rest (call, rays that miss, the
+counters) 0.8.  The unit loop is near the machine's limit for this formula:
+about 100 vector ops per lane (two range-reduced degree-12 polynomials,
+log1p, selects) at the measured 512-bit FMA throughput (0.022 ns per lane)
+is ~2.2 ns per lane, and its two divisions alone take 2 x 1.1 ns
+per lane of the divider (a 512-bit division costs ~28 cycles per 8 lanes
+here), overlapped with the rest.  Replacing the divisions by Newton
+reciprocals (from a bit-trick or a float32 seed) or lowering the
+polynomial degree moved the loop by less than the run-to-run noise, or
+made it slower (more ops on the same ports); so did Estrin instead of
+Horner, and splitting the loop in two passes.  The issue's <= 3 ns per ray
+x unit would need the unit loop alone at ~1.5 ns: fewer than one division
+and ~70 ops per lane, i.e. dropping float64 transcendentals, which the
+cancellation above rules out.
 
 The packed arrays are built once per :class:`Proxy` and kept on it
-(``_kernel_pack``), keyed by the identity of its nets and their arrays;
-assigning new arrays or nets re-packs, editing an array in place does not
-(call :func:`clear_pack`).
+(``_kernel_pack``), keyed by the identity of its nets and the count of
+attribute assignments on any :class:`.model.Net`; assigning new arrays or
+nets re-packs, editing an array in place does not (call :func:`clear_pack`).
 """
 from __future__ import annotations
 
@@ -165,8 +220,11 @@ def _aligned_zeros(shape):
 
 
 def _pack_key(proxy):
-    return tuple((id(n), id(n.W1), id(n.b1), id(n.w2), n.b2, n.y_scale, n.y_shift,
-                  n.lo.tobytes(), n.hi.tobytes()) for n in proxy.nets)
+    """The nets (by identity) and the count of attribute assignments on any Net: a new net, a
+    reordered list or a new weight array gives a new key.  (Comparing every net's arrays took
+    0.4 ms per call on a proxy of 1754 nets.)"""
+    nets = proxy.nets
+    return tuple(map(id, nets)), (type(nets[0])._edits if nets else 0)    # (Net, without importing .model)
 
 
 def packed(proxy) -> _Pack:
@@ -676,27 +734,26 @@ if _numba is not None:
                         s += L * net_c[cur]
                     cur = b
                     seg0 = t
-                # the step of walk.next_crossing (ties to the lower axis), without branches on the
-                # axis: which axis comes next is data, not a pattern the branch predictor learns
-                mx = (tx <= ty) & (tx <= tz)
-                my = (ty <= tz) & ~mx
-                mz = ~(mx | my)
-                tn = min(tx, min(ty, tz))
+                tn, axis = next_crossing(tx, ty, tz)
                 if tn >= t1:
                     t = t1
                     break
                 t = tn
-                cx += sx if mx else 0
-                cy += sy if my else 0
-                cz += sz if mz else 0
-                if (cx < 0) | (cx >= nx) | (cy < 0) | (cy >= ny) | (cz < 0) | (cz >= nz):
-                    break
-                nxt = (px[cx + fx] - ox) * ix
-                nyt = (py[cy + fy] - oy) * iy
-                nzt = (pz[cz + fz] - oz) * iz
-                tx = nxt if mx else tx
-                ty = nyt if my else ty
-                tz = nzt if mz else tz
+                if axis == 0:
+                    cx += sx
+                    if cx < 0 or cx >= nx:
+                        break
+                    tx = (px[cx + fx] - ox) * ix
+                elif axis == 1:
+                    cy += sy
+                    if cy < 0 or cy >= ny:
+                        break
+                    ty = (py[cy + fy] - oy) * iy
+                else:
+                    cz += sz
+                    if cz < 0 or cz >= nz:
+                        break
+                    tz = (pz[cz + fz] - oz) * iz
             if cur >= 0 and t > seg0:
                 L = t - seg0
                 _gather(W, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],

@@ -59,6 +59,10 @@ def _describe(meta, frame):
 class Net:
     """One sigmoid MLP over the index-space box ``[lo, hi]``."""
 
+    #: Attribute assignments on any Net so far (not a field): lets caches of packed nets (the
+    #: compiled kernel's) notice new weights in O(1) per net instead of comparing every array.
+    _edits = 0
+
     W1: np.ndarray
     b1: np.ndarray
     w2: np.ndarray
@@ -67,6 +71,10 @@ class Net:
     hi: np.ndarray
     y_scale: float = 1.0
     y_shift: float = 0.0
+
+    def __setattr__(self, name, value):
+        object.__setattr__(self, name, value)
+        Net._edits += 1
 
     def __post_init__(self):
         self.W1 = np.ascontiguousarray(np.asarray(self.W1, dtype=np.float64))
