@@ -493,6 +493,29 @@ if _numba is not None:
             return context.get_dummy_value()
         return sig, codegen
 
+    @_intrinsic
+    def _add_block(typingctx, ACC, V, j, n):
+        """ACC[0:8] += V[j:j+8], lanes k >= n counting 0 (V is readable 8 past its last lane):
+        one vector add per 8 units of a ray, in a fixed order."""
+        sig = _numba.types.none(ACC, V, j, n)
+
+        def codegen(context, builder, signature, args):
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+            acc = context.make_array(signature.args[0])(context, builder, args[0])
+            v = context.make_array(signature.args[1])(context, builder, args[1])
+            vt = _ir.VectorType(_ir.DoubleType(), _LANES)
+            it = _ir.VectorType(args[3].type, _LANES)
+            pacc = builder.bitcast(acc.data, vt.as_pointer())
+            x = builder.load(builder.bitcast(builder.gep(v.data, [args[2]]), vt.as_pointer()), align=8)
+            nv = builder.insert_element(_ir.Constant(it, _ir.Undefined), args[3], _ir.Constant(_ir.IntType(32), 0))
+            nv = builder.shuffle_vector(nv, _ir.Constant(it, _ir.Undefined),
+                                        _ir.Constant(_ir.VectorType(_ir.IntType(32), _LANES), [0] * _LANES))
+            keep = builder.icmp_signed("<", _ir.Constant(it, list(range(_LANES))), nv)
+            x = builder.select(keep, x, _ir.Constant(vt, [0.0] * _LANES))
+            builder.store(builder.fadd(builder.load(pacc, align=8), x), pacc, align=8)
+            return context.get_dummy_value()
+        return sig, codegen
+
     @_njit(inline="always")
     def _gather(W, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, Q, j):
         """Queue the units of one net over the ray segment [ta, ta + L] at Q[:, j:]: rows get each
@@ -527,7 +550,7 @@ if _numba is not None:
         return nbad
 
     @_njit(inline="always")
-    def _flush(Q, V, m, start, const, r0, r1, out, C, CI):
+    def _flush(Q, V, ACC, m, start, const, r0, r1, out, C, CI):
         """Evaluate the queue (rays r0..r1-1, ray r's units at start[r - r0]..start[r - r0 + 1])
         and write out[r] = const + its units' sum, in a fixed order per ray (4 partial sums over
         the ray's own units), so a ray's bits do not depend on the rays queued with it."""
@@ -544,21 +567,11 @@ if _numba is not None:
         for r in range(r0, r1):
             a = start[r - r0]
             b = start[r - r0 + 1]
-            s0 = 0.0
-            s1 = 0.0
-            s2 = 0.0
-            s3 = 0.0
-            j = a
-            while j + 4 <= b:
-                s0 += V[j]
-                s1 += V[j + 1]
-                s2 += V[j + 2]
-                s3 += V[j + 3]
-                j += 4
-            while j < b:
-                s0 += V[j]
-                j += 1
-            out[r] = const[r - r0] + ((s0 + s1) + (s2 + s3))
+            for k in range(_LANES):
+                ACC[k] = 0.0
+            for j in range(a, b, _LANES):
+                _add_block(ACC, V, j, b - j)
+            out[r] = const[r - r0] + (((ACC[0] + ACC[1]) + (ACC[2] + ACC[3])) + ((ACC[4] + ACC[5]) + (ACC[6] + ACC[7])))
 
     @_njit(error_model="numpy")
     def _setup_block(o_w, d_w, tmin, tmax, M, px, py, pz, S):
@@ -644,32 +657,23 @@ if _numba is not None:
     def _axis_cell(P, o, d, inv, t0):
         """Lattice cell along one axis at t0 and the time of its exit plane (inf if parallel).
 
-        Parallel (d = 0): lo <= o < hi, the outermost upper face closed.  d > 0: the last plane
-        with T <= t0 (T = (P[i] - o) * inv, the crossing time the walk uses).  d < 0: the first
-        cell whose lower plane has T <= t0.  T is monotone in i (correctly rounded operations
-        are), so each rule is a binary search over the inner planes 1..n-1 for the first plane
-        that fails it (or passes it, for d < 0); the cell is that plane's index - 1."""
+        Parallel (d = 0): lo <= o < hi, the outermost upper face closed: the count of inner
+        planes at or below o.  d > 0: the last plane with T <= t0 (T = (P[i] - o) * inv, the
+        crossing time the walk uses).  d < 0: the first cell whose lower plane has T <= t0.  T is
+        monotone in i (correctly rounded operations are), so each rule is a count of the inner
+        planes 1..n-1 that pass a test: a loop without branches (a binary search mispredicts
+        about every other step)."""
         n = P.size - 1
-        lo = 1
-        hi = n
-        while lo < hi:
-            mid = (lo + hi) >> 1
-            T = (P[mid] - o) * inv
-            if d == 0.0:
-                left = o < P[mid]
-            elif d > 0.0:
-                left = T > t0
-            else:
-                left = T <= t0
-            if left:
-                hi = mid
-            else:
-                lo = mid + 1
-        c = lo - 1
+        cnt = 0
         if d == 0.0:
-            return c, np.inf
+            for i in range(1, n):
+                cnt += 1 if P[i] <= o else 0
+            return cnt, np.inf
+        for i in range(1, n):
+            cnt += 1 if (P[i] - o) * inv <= t0 else 0
         if d > 0.0:
-            return c, (P[c + 1] - o) * inv
+            return cnt, (P[cnt + 1] - o) * inv
+        c = n - 1 - cnt
         return c, (P[c] - o) * inv
 
     @_njit(cache=True, fastmath=_FLAGS, error_model="numpy")
@@ -686,6 +690,7 @@ if _numba is not None:
         k = (-buf.ctypes.data % 64) // 8
         Q = buf[k:k + 3 * qcap].reshape((3, qcap))
         V = np.empty(qcap)
+        ACC = np.zeros(_LANES)
         start = np.zeros(last - first + 1, dtype=np.int64)
         const = np.zeros(last - first)
         S = np.empty(12 * _RAYS_PER_TASK)
@@ -698,7 +703,7 @@ if _numba is not None:
                 _setup_block(o_w[r:b1].reshape(-1), d_w[r:b1].reshape(-1), tmin[r:b1], tmax[r:b1], M, px, py, pz, S)
             if m >= _QUEUE:
                 start[r - r0] = m
-                _flush(Q, V, m, start, const, r0, r, out, C, CI)
+                _flush(Q, V, ACC, m, start, const, r0, r, out, C, CI)
                 m = 0
                 r0 = r
             start[r - r0] = m
@@ -762,7 +767,7 @@ if _numba is not None:
                 s += L * net_c[cur]
             const[r - r0] = s
         start[last - r0] = m
-        _flush(Q, V, m, start, const, r0, last, out, C, CI)
+        _flush(Q, V, ACC, m, start, const, r0, last, out, C, CI)
 
     @_njit(parallel=True, cache=True)
     def _trace(o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, net_h,
