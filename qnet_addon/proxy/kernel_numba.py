@@ -50,15 +50,18 @@ reference, which stays the fallback), organised for the hardware:
   both with exp, expm1 and log1p written as float64 polynomials (exponents
   by bit casts; one range reduction gives exp or expm1; exp arguments
   clamped at -600, and log1p(f) = f for |f| < 1e-20, so no lane underflows
-  into the subnormal range, whose microcode assists cost ~100 cycles), the
-  two divisions of sigmoid and of ``/ D`` merged into one, and the lane's
-  form chosen by selects, so the loop stays SIMD.  A plain numba loop
+  into the subnormal range, whose microcode assists cost ~100 cycles), one
+  division per unit for sigmoid, log1p and ``/ D`` together (see
+  :func:`_finish`), and the lane's form chosen by selects, so the loop stays
+  SIMD.  A plain numba loop
   calling libm costs ~40 ns per unit and does not vectorise.
 
 Error bound.  Per unit: exp and expm1 are Taylor series to degree 12 on
 |r| <= ln2/2 after exact Cody-Waite reduction (truncation < 2e-16), log1p is
-fdlibm's polynomial (< 2^-58) after an exact exponent split (its correction
-term, dropped, moves it by < 2.3e-16 absolute); g is within 1e-14 relative,
+fdlibm's polynomial (< 2^-58) in s = f / (2 + f) after an exact exponent
+split (its correction term, dropped, moves it by < 2.3e-16 absolute), with s
+and 1/D from one division (a few roundings more than fdlibm's s: a few ulp
+of the result); g is within 1e-14 relative,
 plus the conditioning of rounding a_lo itself (|a_lo| ulp, shared by any
 float64 implementation), or within 1e-250 absolute where g < e^-600 (the
 clamps); tests/test_qnet_kernel.py checks this against mpmath over |delta|
@@ -96,13 +99,17 @@ lattice cell 0.4, ray setup 0.3, the rest (call, rays that miss, the
 counters) 0.8.  The unit loop is near the machine's limit for this formula:
 about 100 vector ops per lane (two range-reduced degree-12 polynomials,
 log1p, selects) at the measured 512-bit FMA throughput (0.022 ns per lane)
-is ~2.2 ns per lane, and its two divisions alone take 2 x 1.1 ns
-per lane of the divider (a 512-bit division costs ~28 cycles per 8 lanes
-here), overlapped with the rest.  Replacing the divisions by Newton
-reciprocals (from a bit-trick or a float32 seed) or lowering the
-polynomial degree moved the loop by less than the run-to-run noise, or
-made it slower (more ops on the same ports); so did Estrin instead of
-Horner, and splitting the loop in two passes.  The issue's <= 3 ns per ray
+is ~2.2 ns per lane; the compiled loop has ~165 vector instructions per 8
+lanes, a third of them register copies and reloads (LLVM interleaves 4
+vectors and keeps the 38 constants in registers).  Its divisions are not
+the limit: a 512-bit division costs ~28 cycles per 8 lanes (1.1 ns per
+lane) on the divider, beside the other ports, and going from two divisions
+per unit to one (log1p's s = (U - E) / (U + E) needs no 1/den) moved the
+loop by less than the run-to-run noise; Newton reciprocals (from a bit-trick
+or a float32 seed) made it slower (more ops on the same ports), and so did
+Estrin instead of Horner, splitting the loop in two passes, and literal
+constants (fewer copies, but LLVM then interleaves only 2 vectors); a lower
+polynomial degree (2 FMAs fewer per exp) was within the noise.  The issue's <= 3 ns per ray
 x unit would need the unit loop alone at ~1.5 ns: fewer than one division
 and ~70 ops per lane, i.e. dropping float64 transcendentals, which the
 cancellation above rules out.
@@ -146,6 +153,7 @@ _CONSTS = np.array([1.0 / math.factorial(n) for n in range(12, 1, -1)] + [
     1e-290, 700.0, -708.0, -600.0,  # 25-28: range of the batch formula (27: exp arguments clamped here)
     1e-280,                         # 29: below, expm1(D) sigmoid(a_lo) has lost digits to underflow
     40.0, -600.0,                   # 30-31: the wide form beyond
+    0.70710678118654752440,         # 32: sqrt(1/2)
 ])
 _ICONSTS = np.array([0x4338000000000000,                   # 0: bits of SHIFT
                      1023,                                 # 1: exponent bias
@@ -351,27 +359,6 @@ if _numba is not None:
         return r, _i2f((k + ci[1]) << 52)
 
     @_njit(inline="always")
-    def _log1p_gt_m1(z, c, ci):
-        """log1p(z) for -1/2 <= z < 2^1023: u = 1 + z = 2^k m with m in [sqrt(1/2), sqrt(2)),
-        log u = k ln2 + log1p(m - 1) (fdlibm); for k = 0, m - 1 is z itself (exact).  For
-        k != 0 the rounding of 1 + z (fdlibm's correction term, dropped) moves the result by
-        < 2.3e-16 absolute, < 7e-16 of it for z > 0 (the wide form adds it to D > 40)."""
-        one = c[22]
-        b = _f2i(one + z) + ci[2]
-        k = (b >> 52) - ci[1]
-        f = _i2f((b & ci[3]) + ci[4]) - one
-        f = z if k == 0 else f
-        fs = 0.0 if abs(f) < 1e-20 else f     # log1p(f) = f there; keeps s^4 clear of underflow
-        s = fs / (c[24] + fs)
-        z2 = s * s
-        w = z2 * z2
-        t1 = w * (c[16] + w * (c[18] + w * c[20]))
-        t2 = z2 * (c[15] + w * (c[17] + w * (c[19] + w * c[21])))
-        hfsq = c[23] * fs * fs
-        kf = float(k)
-        return kf * c[13] - ((hfsq - (s * (hfsq + t2 + t1) + kf * c[14])) - f)
-
-    @_njit(inline="always")
     def _exps(a0, delta, c, ci):
         """The two exponentials of one unit, arguments clamped to [-708, 700].
 
@@ -392,21 +379,45 @@ if _numba is not None:
 
     @_njit(inline="always")
     def _finish(alo, ahi, D, e1, e2, wide, c, ci):
-        """(g, flagged).  sigmoid(a_lo) = num / (1 + e1); one division serves it and / D.
+        """(g, flagged), with one division.
 
-        Main:  g D = log1p(expm1(D) sigmoid(a_lo)).
-        Wide:  g D = softplus(a_hi) - softplus(a_lo)
-                   = relu(a_hi) - relu(a_lo) + log1p((e2 - e1) / (1 + e1)),
-        whose cancellation is harmless for D > 40 (and whose value is < e^-600 otherwise)."""
-        num = c[22] if alo >= 0.0 else e1
-        den = c[22] + e1
-        q = c[22] / (den * max(D, c[25]))
-        Dq = D * q
-        z = (e2 - e1) * Dq if wide else e2 * num * Dq
+        Main:  g D = log1p(z), z = expm1(D) sigmoid(a_lo) = N / den, N = e2 num, den = 1 + e1.
+        Wide:  g D = softplus(a_hi) - softplus(a_lo) = relu(a_hi) - relu(a_lo) + log1p(z),
+               z = (e2 - e1) / den, whose cancellation is harmless for D > 40 (and whose value
+               is < e^-600 otherwise).
+
+        log1p(z) as fdlibm's log: 1 + z = U / den (U = den + N) = 2^k (1 + f) with 1 + f in
+        [sqrt(1/2), sqrt(2)), s = f / (2 + f), log1p(z) = k ln2 + 2s + s R(s^2).  k comes from
+        U's exponent and one comparison with den (no division), and s without f:
+        s = (U - E) / (U + E) with E = den 2^k (U - E exact, Sterbenz); for k = 0,
+        s = N / (2 den + N) from N itself, exact to its rounding.  (Rounding U moves log1p by
+        < 2.3e-16 absolute when k != 0, fdlibm's dropped correction term.)  The division
+        r = 1 / (D (U + E)) gives both s = (U - E) D r and 1 / D = (U + E) r."""
+        one = c[22]
+        num = one if alo >= 0.0 else e1
+        den = one + e1
+        N = (e2 - e1) if wide else e2 * num
+        U = den + N
+        b = _f2i(U) + ci[2]
+        kU = (b >> 52) - ci[1]
+        mU = _i2f((b & ci[3]) + ci[4])               # U = 2^kU mU, mU in [sqrt(1/2), sqrt(2))
+        k = kU - (1 if mU < den * c[32] else 0)      # U / den = 2^k (1 + f)
+        E = den * _i2f((k + ci[1]) << 52)
+        k0 = k == 0
+        sn = N if k0 else U - E
+        sd = (den + den) + N if k0 else U + E
+        r = one / (max(D, c[25]) * sd)
+        s = sn * (D * r)
+        ss = 0.0 if abs(s) < 1e-20 else s            # 2s is log1p there; keeps s^4 clear of underflow
+        z2 = ss * ss
+        w = z2 * z2
+        t1 = w * (c[16] + w * (c[18] + w * c[20]))
+        t2 = z2 * (c[15] + w * (c[17] + w * (c[19] + w * c[21])))
+        kf = float(k)
+        lg = kf * c[13] + ((s + s) + (s * (t1 + t2) + kf * c[14]))
         relu_diff = (D if alo >= 0.0 else max(ahi, 0.0)) if wide else 0.0
-        y = relu_diff + _log1p_gt_m1(z, c, ci)
-        flagged = (D < c[25]) | ((z < c[29]) & ~wide)
-        return (y * den) * q, flagged
+        flagged = (D < c[25]) | ((N < c[29] * den) & ~wide)
+        return (relu_diff + lg) * (sd * r), flagged
 
     @_njit(inline="always")
     def _mean_sigmoid_ref(a0, delta):
@@ -434,7 +445,7 @@ if _numba is not None:
         """The constants as tuples of loop-invariant values (see _CONSTS)."""
         c = (C[0], C[1], C[2], C[3], C[4], C[5], C[6], C[7], C[8], C[9], C[10], C[11], C[12], C[13], C[14],
              C[15], C[16], C[17], C[18], C[19], C[20], C[21], C[22], C[23], C[24], C[25], C[26], C[27], C[28], C[29],
-             C[30], C[31])
+             C[30], C[31], C[32])
         ci = (CI[0], CI[1], CI[2], CI[3], CI[4])
         return c, ci
 
