@@ -391,8 +391,8 @@ def main(argv=None):
     ratios.update({
         "unit loop alone / 512-bit FMA (lane-ops per unit at FMA throughput)":
             ns("unit loop alone: kernel (_units_eval)") / ns("512-bit FMA throughput (per FMA)"),
-        "2 divisions per unit / unit loop alone (the divider's share)":
-            2 * ns("512-bit division throughput (per division)") / ns("unit loop alone: kernel (_units_eval)"),
+        "1 division per unit / unit loop alone (the divider's share)":
+            ns("512-bit division throughput (per division)") / ns("unit loop alone: kernel (_units_eval)"),
         "numba ns per ray-unit (plume) / numpy-float32 formula ns per unit":
             per_unit["plume 4x4x4x16"]["new"] / ns("unit formula numpy float32 (2M lanes)"),
         "dda nearest no skip / skip": by["dda nearest no skip"]["cpu_min"] / by["dda nearest skip"]["cpu_min"],

@@ -98,10 +98,11 @@ MODES = {
 
 # Operations per unit in the kernel's SIMD loop (kernel_numba._units_eval: _exps + _finish, plus
 # the loop's loads, select, store), counted from the source: two range reductions (7 each), two
-# degree-12 expm1 polynomials (12 each), fdlibm's log1p (about 30, one division), the sigmoid and
-# 1/D merged into one division, clamps and form selects.  Gather (_gather, per unit: 3 dot
-# products, 4 stores) adds about 15.  Every operation counts as one lane-op; FMA counts once.
-UNIT_OPS = {"arithmetic": 120, "divisions": 2, "gather": 15}
+# degree-12 expm1 polynomials (12 each), fdlibm's log1p polynomial (about 25), one division for
+# the sigmoid, log1p's s and 1/D together, clamps and form selects.  Gather (_gather_block, per
+# unit: 2 dot products, 5 loads, 3 stores) adds about 15.  Every operation counts as one lane-op;
+# FMA counts once.
+UNIT_OPS = {"arithmetic": 120, "divisions": 1, "gather": 15}
 # Operations per DDA cell step, counted from dda._nb_march the same way: traversal (the axis
 # choice, the segment, the next crossing) about 12; a trilinear cell adds 8 loads and 2 samples
 # of (3 coordinates + 7 lerps) = 56 more; a nearest cell adds 1 load and 1 FMA.

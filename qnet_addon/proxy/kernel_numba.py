@@ -82,25 +82,25 @@ error certificate with a float64 fallback would send almost every ray to
 the fallback, so it would only add the float32 pass to the cost.
 
 Measured (bench/bench_kernels.py, one core of this 2-core Xeon, CPU time,
-min of 7 round-robin, load average 1.8; old = this module at 2c1ed6b, in
-the same process):
+min of 7 round-robin, load average 1.4-1.5; old = this module at 2c1ed6b,
+in the same process):
 
   ========================================  ======  ======
   ns per ray x unit                          old     new
   ========================================  ======  ======
-  plume, bricks 4x4x4 x 16 units (28/ray)     9.6     5.3
-  smoke128, auto fit: 1754 nets of 8-64       12.2    6.9
-  unit loop alone (queued lanes of smoke128)  5.3     3.0
+  plume, bricks 4x4x4 x 16 units (28/ray)     9.4     4.7
+  smoke128, auto fit: 1754 nets of 8-64       12.0    6.0
+  unit loop alone (queued lanes of smoke128)  5.4     3.0
   ========================================  ======  ======
 
-Where the time goes (plume proxy, an rdtsc-instrumented copy, 6.0 ns in
-all): unit loop 2.9, lattice walk and gathers 1.1, per-ray sums 0.5, first
-lattice cell 0.4, ray setup 0.3, the rest (call, rays that miss, the
+Where the time goes (plume proxy, an rdtsc-instrumented copy, 5.5 ns in
+all): unit loop 2.8, lattice walk and gathers 1.0, first lattice cell 0.4,
+per-ray sums 0.3, ray setup 0.3, the rest (call, rays that miss, the
 counters) 0.8.  The unit loop is near the machine's limit for this formula:
 about 100 vector ops per lane (two range-reduced degree-12 polynomials,
 log1p, selects) at the measured 512-bit FMA throughput (0.022 ns per lane)
-is ~2.2 ns per lane; the compiled loop has ~165 vector instructions per 8
-lanes, a third of them register copies and reloads (LLVM interleaves 4
+is ~2.2 ns per lane; the compiled loop has ~157 vector instructions per 8
+lanes, a quarter of them register copies and reloads (LLVM interleaves 4
 vectors and keeps the 38 constants in registers).  Its divisions are not
 the limit: a 512-bit division costs ~28 cycles per 8 lanes (1.1 ns per
 lane) on the divider, beside the other ports, and going from two divisions
