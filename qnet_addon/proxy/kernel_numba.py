@@ -13,12 +13,12 @@ reference, which stays the fallback), organised for the hardware:
 * **Coarse DDA over the brick lattice.**  The distinct face planes of all
   nets form a rectilinear lattice; each lattice cell holds one net or none.
   A ray steps through the lattice cells it crosses (Amanatides-Woo over the
-  planes; the next axis chosen by selects), so empty bricks and bricks the
-  ray misses cost nothing, and there is no slab test against every brick.
-  The crossing times are ``(plane - x_o) * (1 / d)`` exactly like the
-  reference's shared-plane slab tests (the first cell by binary search on
-  them, which are monotone), so each net's sub-domain [t0, t1] is the
-  reference's, bit for bit; faces follow the same rule (bricks own their
+  planes, :func:`..walk.next_crossing`), so empty bricks and bricks the ray
+  misses cost nothing, and there is no slab test against every brick.  The
+  crossing times are ``(plane - x_o) * (1 / d)`` exactly like the
+  reference's shared-plane slab tests (the first cell from a branch-free
+  count of them, which are monotone), so each net's sub-domain [t0, t1] is
+  the reference's, bit for bit; faces follow the same rule (bricks own their
   lower faces, the union's outer upper faces are closed; direction
   components below 1e-300 are parallel).
 * **Units queued across rays.**  Per net segment the units' a0, delta and
@@ -29,9 +29,10 @@ reference, which stays the fallback), organised for the hardware:
   vectorises that loop 8 lanes x 4 interleaved, so its vector body needs 32
   lanes: loops over one ray's units (28 on average on the bench proxies,
   9 on small auto fits) or one net's (8-64) mostly ran in the scalar
-  remainder.  Each ray's units are then summed in a fixed order (4 partial
-  sums over its own lanes), so a ray's bits do not depend on the rays
-  queued with it, nor on how a render splits its rays.
+  remainder.  Each ray's units are then summed in a fixed order (8 partial
+  sums over its own lanes, one vector add per 8, :func:`_add_block`), so a
+  ray's bits do not depend on the rays queued with it, nor on how a render
+  splits its rays.
 * **512-bit vectors.**  numba targets the host CPU (here "rocketlake", whose
   LLVM tuning prefers 256-bit vectors); :func:`_wide_vectors` sets the
   function attribute ``prefer-vector-width=512`` on the kernels, which
@@ -53,16 +54,16 @@ reference, which stays the fallback), organised for the hardware:
   into the subnormal range, whose microcode assists cost ~100 cycles), one
   division per unit for sigmoid, log1p and ``/ D`` together (see
   :func:`_finish`), and the lane's form chosen by selects, so the loop stays
-  SIMD.  A plain numba loop
-  calling libm costs ~40 ns per unit and does not vectorise.
+  SIMD.  A plain numba loop calling libm costs ~40 ns per unit and does not
+  vectorise.
 
 Error bound.  Per unit: exp and expm1 are Taylor series to degree 12 on
 |r| <= ln2/2 after exact Cody-Waite reduction (truncation < 2e-16), log1p is
 fdlibm's polynomial (< 2^-58) in s = f / (2 + f) after an exact exponent
 split (its correction term, dropped, moves it by < 2.3e-16 absolute), with s
 and 1/D from one division (a few roundings more than fdlibm's s: a few ulp
-of the result); g is within 1e-14 relative,
-plus the conditioning of rounding a_lo itself (|a_lo| ulp, shared by any
+of the result); g is within 1e-14 relative, plus the conditioning of
+rounding a_lo itself (|a_lo| ulp, shared by any
 float64 implementation), or within 1e-250 absolute where g < e^-600 (the
 clamps); tests/test_qnet_kernel.py checks this against mpmath over |delta|
 in [0, 1e7] and |a0| up to 1e6.  Lanes with D < 1e-290 (zero slopes) or
@@ -109,10 +110,11 @@ loop by less than the run-to-run noise; Newton reciprocals (from a bit-trick
 or a float32 seed) made it slower (more ops on the same ports), and so did
 Estrin instead of Horner, splitting the loop in two passes, and literal
 constants (fewer copies, but LLVM then interleaves only 2 vectors); a lower
-polynomial degree (2 FMAs fewer per exp) was within the noise.  The issue's <= 3 ns per ray
-x unit would need the unit loop alone at ~1.5 ns: fewer than one division
-and ~70 ops per lane, i.e. dropping float64 transcendentals, which the
-cancellation above rules out.
+polynomial degree (2 FMAs fewer per exp) was within the noise.  The issue's
+<= 3 ns per ray x unit, with the rest near its 1.8 ns, would need the unit
+loop alone at ~1.3 ns, ~60 vector ops per lane instead of ~100: three
+float64 transcendentals per unit do not fit in that, and float32 ones are
+ruled out by the cancellation above.
 
 The packed arrays are built once per :class:`Proxy` and kept on it
 (``_kernel_pack``), keyed by the identity of its nets and the count of
@@ -563,8 +565,8 @@ if _numba is not None:
     @_njit(inline="always")
     def _flush(Q, V, ACC, m, start, const, r0, r1, out, C, CI):
         """Evaluate the queue (rays r0..r1-1, ray r's units at start[r - r0]..start[r - r0 + 1])
-        and write out[r] = const + its units' sum, in a fixed order per ray (4 partial sums over
-        the ray's own units), so a ray's bits do not depend on the rays queued with it."""
+        and write out[r] = const + its units' sum, in a fixed order per ray (8 partial sums over
+        the ray's own units, _add_block), so a ray's bits do not depend on the rays queued with it."""
         mp = -(-m // _QPAD) * _QPAD
         for j in range(m, mp):
             Q[0, j] = 0.0
