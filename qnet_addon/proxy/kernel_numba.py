@@ -3,22 +3,41 @@
 The same integral as :func:`.closed_form.proxy_optical_depth` (the NumPy
 reference, which stays the fallback), organised for the hardware:
 
+* **Ray setup as one SIMD pass** per block of rays (:func:`_setup_block`):
+  direction normalisation, index-space transform, reciprocals and the slab
+  test against the union box, with the reference's arithmetic in the same
+  order and without FMA contraction, as selects, so 8 rays share each
+  division (scalar, its divisions and square root were a ~70-cycle latency
+  chain per ray).  Its output rows sit at a constant stride: with 12 rows at
+  run-time strides LLVM gave up on the alias checks and left it scalar.
 * **Coarse DDA over the brick lattice.**  The distinct face planes of all
   nets form a rectilinear lattice; each lattice cell holds one net or none.
   A ray steps through the lattice cells it crosses (Amanatides-Woo over the
-  planes), so empty bricks and bricks the ray misses cost nothing, and there
-  is no slab test against every brick.  The crossing times are computed as
-  ``(plane - x_o) * (1 / d)`` exactly like the reference's shared-plane slab
-  tests, so each net's sub-domain [t0, t1] is the reference's, bit for bit;
-  faces follow the same rule (bricks own their lower faces, the union's outer
-  upper faces are closed; direction components below 1e-300 are parallel).
-* **Units in SIMD batches.**  Per net segment the units' pre-activations
-  (a0, delta) are computed from contiguous structure-of-arrays weights and
-  queued; after the ray's traversal one branch-free loop over all its queued
-  units (padded to a multiple of 16) evaluates ``y_scale w2 L g``, which
-  LLVM vectorises, and four partial sums add them up.  (Per segment, the
-  vector loop's entry cost and scalar remainder made nets of 16 units cost
-  twice their units.)
+  planes, :func:`..walk.next_crossing`), so empty bricks and bricks the ray
+  misses cost nothing, and there is no slab test against every brick.  The
+  crossing times are ``(plane - x_o) * (1 / d)`` exactly like the
+  reference's shared-plane slab tests (the first cell from a branch-free
+  count of them, which are monotone), so each net's sub-domain [t0, t1] is
+  the reference's, bit for bit; faces follow the same rule (bricks own their
+  lower faces, the union's outer upper faces are closed; direction
+  components below 1e-300 are parallel).
+* **Units queued across rays.**  Per net segment the units' a0, delta and
+  y_scale w2 L are written by :func:`_gather_block`, explicit 8-lane LLVM
+  vector code over 64-byte aligned weights (units padded per net to a
+  multiple of 8); the queue collects the units of many rays (_QUEUE) and one
+  branch-free loop over all of them evaluates ``y_scale w2 L g``.  LLVM
+  vectorises that loop 8 lanes x 4 interleaved, so its vector body needs 32
+  lanes: loops over one ray's units (28 on average on the bench proxies,
+  9 on small auto fits) or one net's (8-64) mostly ran in the scalar
+  remainder.  Each ray's units are then summed in a fixed order (8 partial
+  sums over its own lanes, one vector add per 8, :func:`_add_block`), so a
+  ray's bits do not depend on the rays queued with it, nor on how a render
+  splits its rays.
+* **512-bit vectors.**  numba targets the host CPU (here "rocketlake", whose
+  LLVM tuning prefers 256-bit vectors); :func:`_wide_vectors` sets the
+  function attribute ``prefer-vector-width=512`` on the kernels, which
+  doubles the lanes of the unit loop (bench/bench_kernels.py counts the zmm
+  instructions of the compiled loops rather than assuming them).
 * **The mean sigmoid without libm.**  Per unit, with a_lo <= a_hi the
   pre-activations at the segment's ends and D = a_hi - a_lo:
 
@@ -30,32 +49,77 @@ reference, which stays the fallback), organised for the hardware:
     difference, whose cancellation is harmless there;
 
   both with exp, expm1 and log1p written as float64 polynomials (exponents
-  by bit casts; one range reduction gives exp or expm1), the two divisions
-  of sigmoid and of ``/ D`` merged into one, and the lane's form chosen by
-  selects, so the loop stays SIMD.  A plain numba loop calling libm costs
-  ~40 ns per unit and does not vectorise.
+  by bit casts; one range reduction gives exp or expm1; exp arguments
+  clamped at -600, and log1p(f) = f for |f| < 1e-20, so no lane underflows
+  into the subnormal range, whose microcode assists cost ~100 cycles), one
+  division per unit for sigmoid, log1p and ``/ D`` together (see
+  :func:`_finish`), and the lane's form chosen by selects, so the loop stays
+  SIMD.  A plain numba loop calling libm costs ~40 ns per unit and does not
+  vectorise.
 
-  Error bound per unit: exp and expm1 are Taylor series to degree 12 on
-  |r| <= ln2/2 after exact Cody-Waite reduction (truncation < 2e-16), log1p
-  is fdlibm's polynomial (< 2^-58) after an exact exponent split (its
-  correction term, dropped, moves it by < 2.3e-16 absolute); g is within
-  1e-14 relative, plus the conditioning of rounding a_lo itself (|a_lo| ulp,
-  shared by any float64 implementation), or within 1e-250 absolute where
-  g < e^-600; tests/test_qnet_kernel.py checks this against mpmath over
-  |delta| in [0, 1e7] and |a0| up to 1e6.  Lanes with D < 1e-290 (zero
-  slopes, including padding) or whose expm1(D) sigmoid(a_lo) underflows
-  are flagged in the batch and recomputed by the reference's formulas
-  (libm; midpoint series).
+Error bound.  Per unit: exp and expm1 are Taylor series to degree 12 on
+|r| <= ln2/2 after exact Cody-Waite reduction (truncation < 2e-16), log1p is
+fdlibm's polynomial (< 2^-58) in s = f / (2 + f) after an exact exponent
+split (its correction term, dropped, moves it by < 2.3e-16 absolute), with s
+and 1/D from one division (a few roundings more than fdlibm's s: a few ulp
+of the result); g is within 1e-14 relative, plus the conditioning of
+rounding a_lo itself (|a_lo| ulp, shared by any
+float64 implementation), or within 1e-250 absolute where g < e^-600 (the
+clamps); tests/test_qnet_kernel.py checks this against mpmath over |delta|
+in [0, 1e7] and |a0| up to 1e6.  Lanes with D < 1e-290 (zero slopes) or
+whose expm1(D) sigmoid(a_lo) underflows are flagged (NaN in the queue) and
+recomputed by the reference's formulas (libm; midpoint series).  Per ray,
+|tau - tau_ref| <= sum_k |term_k| (e_k + e_ref,k) + the two summations'
+rounding, e ~ 1e-14: the contract (1e-6 relative or 1e-9 absolute) holds
+while the cancellation sum_k |term_k| / |tau| stays below ~1e7.  On the
+auto fit of smoke128 that ratio is 85 at the median, 3.6e4 at the 99th
+percentile and 2e6 at the 99.9th (bench/bench_kernels.py); the measured
+agreement is |diff| <= 2e-5 of the tolerance.
 
-Float32 transcendentals are not used: the float32 unit formula is 2-3x
-faster in NumPy, but its 6e-8 per unit is amplified by cancellation between
-units of mixed sign (tau is a signed sum over units), so it cannot promise
-the 1e-6 bound on adversarial proxies.
+Float32 is rejected for the same reason, by those numbers: a float32 unit
+(6e-8 relative at best, 2.2x faster in NumPy) meets 1e-6 only on rays whose
+cancellation ratio is below ~10, and the median ray's is 85.  A per-ray
+error certificate with a float64 fallback would send almost every ray to
+the fallback, so it would only add the float32 pass to the cost.
+
+Measured (bench/bench_kernels.py, one core of this 2-core Xeon, CPU time,
+min of 7 round-robin, load average 1.4-1.5; old = this module at 2c1ed6b,
+in the same process):
+
+  ========================================  ======  ======
+  ns per ray x unit                          old     new
+  ========================================  ======  ======
+  plume, bricks 4x4x4 x 16 units (28/ray)     9.4     4.7
+  smoke128, auto fit: 1754 nets of 8-64       12.0    6.0
+  unit loop alone (queued lanes of smoke128)  5.4     3.0
+  ========================================  ======  ======
+
+Where the time goes (plume proxy, an rdtsc-instrumented copy, 5.5 ns in
+all): unit loop 2.8, lattice walk and gathers 1.0, first lattice cell 0.4,
+per-ray sums 0.3, ray setup 0.3, the rest (call, rays that miss, the
+counters) 0.8.  The unit loop is near the machine's limit for this formula:
+about 100 vector ops per lane (two range-reduced degree-12 polynomials,
+log1p, selects) at the measured 512-bit FMA throughput (0.022 ns per lane)
+is ~2.2 ns per lane; the compiled loop has ~157 vector instructions per 8
+lanes, a quarter of them register copies and reloads (LLVM interleaves 4
+vectors and keeps the 38 constants in registers).  Its divisions are not
+the limit: a 512-bit division costs ~28 cycles per 8 lanes (1.1 ns per
+lane) on the divider, beside the other ports, and going from two divisions
+per unit to one (log1p's s = (U - E) / (U + E) needs no 1/den) moved the
+loop by less than the run-to-run noise; Newton reciprocals (from a bit-trick
+or a float32 seed) made it slower (more ops on the same ports), and so did
+Estrin instead of Horner, splitting the loop in two passes, and literal
+constants (fewer copies, but LLVM then interleaves only 2 vectors); a lower
+polynomial degree (2 FMAs fewer per exp) was within the noise.  The issue's
+<= 3 ns per ray x unit, with the rest near its 1.8 ns, would need the unit
+loop alone at ~1.3 ns, ~60 vector ops per lane instead of ~100: three
+float64 transcendentals per unit do not fit in that, and float32 ones are
+ruled out by the cancellation above.
 
 The packed arrays are built once per :class:`Proxy` and kept on it
-(``_kernel_pack``), keyed by the identity of its nets and their arrays;
-assigning new arrays or nets re-packs, editing an array in place does not
-(call :func:`clear_pack`).
+(``_kernel_pack``), keyed by the identity of its nets and the count of
+attribute assignments on any :class:`.model.Net`; assigning new arrays or
+nets re-packs, editing an array in place does not (call :func:`clear_pack`).
 """
 from __future__ import annotations
 
@@ -88,17 +152,20 @@ _CONSTS = np.array([1.0 / math.factorial(n) for n in range(12, 1, -1)] + [
     1.531383769920937332e-01,
     1.479819860511658591e-01,
     1.0, 0.5, 2.0,                  # 22-24
-    1e-290, 700.0, -708.0, -668.0,  # 25-28: range of the batch formula
+    1e-290, 700.0, -708.0, -600.0,  # 25-28: range of the batch formula (27: exp arguments clamped here)
     1e-280,                         # 29: below, expm1(D) sigmoid(a_lo) has lost digits to underflow
     40.0, -600.0,                   # 30-31: the wide form beyond
+    0.70710678118654752440,         # 32: sqrt(1/2)
 ])
 _ICONSTS = np.array([0x4338000000000000,                   # 0: bits of SHIFT
                      1023,                                 # 1: exponent bias
                      0x3ff0000000000000 - 0x3fe6a09e667f3bcd,   # 2: moves sqrt(1/2) to 1
                      0x000fffffffffffff,                   # 3: mantissa
                      0x3fe6a09e667f3bcd], dtype=np.int64)   # 4: bits of sqrt(1/2)
-_BATCH = 16             # a ray's queued units are padded to a multiple of this
-PAD = 1                  # units per net are padded to a multiple of this (none: rays pad their queue)
+_LANES = 8              # float64 lanes of one AVX-512 register: the SIMD loops' block
+_QPAD = 32              # the unit loop's vector body (8 lanes x 4 interleaved): the queue is padded to it
+_QUEUE = 1024           # units queued (from many rays) per evaluation of the unit loop
+PAD = _LANES             # units per net are stored padded (zero units) to a multiple of this
 _RAYS_PER_TASK = 256     # rays per parallel task (one scratch accumulator each)
 
 
@@ -126,6 +193,7 @@ class _Pack:
         self.const = np.empty(n)
         self.off = np.empty(n, dtype=np.int64)
         self.hpad = np.empty(n, dtype=np.int64)
+        self.hidden = np.empty(n, dtype=np.int64)
         total = 0
         for b, net in enumerate(nets):
             sl = tuple(slice(int(np.searchsorted(self.planes[j], net.lo[j])),
@@ -138,21 +206,35 @@ class _Pack:
             self.const[b] = net.y_shift + net.y_scale * net.b2
             self.off[b] = total
             self.hpad[b] = -(-net.hidden // PAD) * PAD
+            self.hidden[b] = net.hidden
             total += int(self.hpad[b])
         self.cell_net = cell_net
-        self.W = np.zeros((4, total))       # rows: W1x, W1y, W1z, b1 (padding units: all 0)
-        self.w2s = np.zeros(total)          # y_scale * w2 (padding units: 0, never flagged)
+        # rows: W1x, W1y, W1z, b1, y_scale w2 (padding units: all 0); 64-byte aligned, so each
+        # block of 8 units is one cache line (split loads cost the gather about a third more)
+        self.W = _aligned_zeros((5, total))
         for b, net in enumerate(nets):
             s = int(self.off[b])
             self.W[:3, s:s + net.hidden] = net.W1.T
             self.W[3, s:s + net.hidden] = net.b1
-            self.w2s[s:s + net.hidden] = net.y_scale * net.w2
+            self.W[4, s:s + net.hidden] = net.y_scale * net.w2
         self.hmax = int(self.hpad.max())
 
 
+def _aligned_zeros(shape):
+    """np.zeros(shape) whose data starts on a 64-byte boundary (rows too, when the last axis is a
+    multiple of 8)."""
+    n = int(np.prod(shape))
+    buf = np.zeros(n + _LANES)
+    k = (-buf.ctypes.data % 64) // 8
+    return buf[k:k + n].reshape(shape)
+
+
 def _pack_key(proxy):
-    return tuple((id(n), id(n.W1), id(n.b1), id(n.w2), n.b2, n.y_scale, n.y_shift,
-                  n.lo.tobytes(), n.hi.tobytes()) for n in proxy.nets)
+    """The nets (by identity) and the count of attribute assignments on any Net: a new net, a
+    reordered list or a new weight array gives a new key.  (Comparing every net's arrays took
+    0.4 ms per call on a proxy of 1754 nets.)"""
+    nets = proxy.nets
+    return tuple(map(id, nets)), (type(nets[0])._edits if nets else 0)    # (Net, without importing .model)
 
 
 def packed(proxy) -> _Pack:
@@ -201,7 +283,7 @@ def proxy_optical_depth_numba(proxy, origins, directions, density_multiplier=1.0
     if n:
         _trace(o, d, tmin, tmax, np.ascontiguousarray(proxy.world_to_index[:3]),
                pack.planes[0], pack.planes[1], pack.planes[2], pack.cell_net,
-               pack.lo, pack.scale, pack.const, pack.off, pack.hpad, pack.W, pack.w2s, pack.hmax, tau,
+               pack.lo, pack.scale, pack.const, pack.off, pack.hpad, pack.hidden, pack.W, pack.hmax, tau,
                _CONSTS, _ICONSTS)
     if density_multiplier != 1.0:
         tau *= float(density_multiplier)
@@ -244,6 +326,15 @@ if _numba is not None:
             return builder.bitcast(args[0], _ir.IntType(64))
         return sig, codegen
 
+    @_intrinsic
+    def _wide_vectors(typingctx):
+        """Let LLVM vectorise the calling function's loops with 512-bit registers.  Its cost model
+        for this CPU (rocketlake: "prefer-256-bit") otherwise picks 4 float64 lanes of 8."""
+        def codegen(context, builder, signature, args):
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')   # (a string attribute)
+            return context.get_dummy_value()
+        return _numba.types.none(), codegen
+
     @_njit(inline="always")
     def _expm1_poly(r, c):
         """expm1(r) for |r| <= ln2/2: Taylor series to r^12 (truncation < 2e-16 relative)."""
@@ -270,26 +361,6 @@ if _numba is not None:
         return r, _i2f((k + ci[1]) << 52)
 
     @_njit(inline="always")
-    def _log1p_gt_m1(z, c, ci):
-        """log1p(z) for -1/2 <= z < 2^1023: u = 1 + z = 2^k m with m in [sqrt(1/2), sqrt(2)),
-        log u = k ln2 + log1p(m - 1) (fdlibm); for k = 0, m - 1 is z itself (exact).  For
-        k != 0 the rounding of 1 + z (fdlibm's correction term, dropped) moves the result by
-        < 2.3e-16 absolute, < 7e-16 of it for z > 0 (the wide form adds it to D > 40)."""
-        one = c[22]
-        b = _f2i(one + z) + ci[2]
-        k = (b >> 52) - ci[1]
-        f = _i2f((b & ci[3]) + ci[4]) - one
-        f = z if k == 0 else f
-        s = f / (c[24] + f)
-        z2 = s * s
-        w = z2 * z2
-        t1 = w * (c[16] + w * (c[18] + w * c[20]))
-        t2 = z2 * (c[15] + w * (c[17] + w * (c[19] + w * c[21])))
-        hfsq = c[23] * f * f
-        kf = float(k)
-        return kf * c[13] - ((hfsq - (s * (hfsq + t2 + t1) + kf * c[14])) - f)
-
-    @_njit(inline="always")
     def _exps(a0, delta, c, ci):
         """The two exponentials of one unit, arguments clamped to [-708, 700].
 
@@ -309,22 +380,46 @@ if _numba is not None:
         return alo, ahi, D, e1, e2, wide
 
     @_njit(inline="always")
-    def _finish(alo, ahi, D, e1, e2, wide, L, c, ci):
-        """(L g, flagged).  sigmoid(a_lo) = num / (1 + e1); one division serves it and / D.
+    def _finish(alo, ahi, D, e1, e2, wide, c, ci):
+        """(g, flagged), with one division.
 
-        Main:  g D = log1p(expm1(D) sigmoid(a_lo)).
-        Wide:  g D = softplus(a_hi) - softplus(a_lo)
-                   = relu(a_hi) - relu(a_lo) + log1p((e2 - e1) / (1 + e1)),
-        whose cancellation is harmless for D > 40 (and whose value is < e^-600 otherwise)."""
-        num = c[22] if alo >= 0.0 else e1
-        den = c[22] + e1
-        q = c[22] / (den * max(D, c[25]))
-        Dq = D * q
-        z = (e2 - e1) * Dq if wide else e2 * num * Dq
+        Main:  g D = log1p(z), z = expm1(D) sigmoid(a_lo) = N / den, N = e2 num, den = 1 + e1.
+        Wide:  g D = softplus(a_hi) - softplus(a_lo) = relu(a_hi) - relu(a_lo) + log1p(z),
+               z = (e2 - e1) / den, whose cancellation is harmless for D > 40 (and whose value
+               is < e^-600 otherwise).
+
+        log1p(z) as fdlibm's log: 1 + z = U / den (U = den + N) = 2^k (1 + f) with 1 + f in
+        [sqrt(1/2), sqrt(2)), s = f / (2 + f), log1p(z) = k ln2 + 2s + s R(s^2).  k comes from
+        U's exponent and one comparison with den (no division), and s without f:
+        s = (U - E) / (U + E) with E = den 2^k (U - E exact, Sterbenz); for k = 0,
+        s = N / (2 den + N) from N itself, exact to its rounding.  (Rounding U moves log1p by
+        < 2.3e-16 absolute when k != 0, fdlibm's dropped correction term.)  The division
+        r = 1 / (D (U + E)) gives both s = (U - E) D r and 1 / D = (U + E) r."""
+        one = c[22]
+        num = one if alo >= 0.0 else e1
+        den = one + e1
+        N = (e2 - e1) if wide else e2 * num
+        U = den + N
+        b = _f2i(U) + ci[2]
+        kU = (b >> 52) - ci[1]
+        mU = _i2f((b & ci[3]) + ci[4])               # U = 2^kU mU, mU in [sqrt(1/2), sqrt(2))
+        k = kU - (1 if mU < den * c[32] else 0)      # U / den = 2^k (1 + f)
+        E = den * _i2f((k + ci[1]) << 52)
+        k0 = k == 0
+        sn = N if k0 else U - E
+        sd = (den + den) + N if k0 else U + E
+        r = one / (max(D, c[25]) * sd)
+        s = sn * (D * r)
+        ss = 0.0 if abs(s) < 1e-20 else s            # 2s is log1p there; keeps s^4 clear of underflow
+        z2 = ss * ss
+        w = z2 * z2
+        t1 = w * (c[16] + w * (c[18] + w * c[20]))
+        t2 = z2 * (c[15] + w * (c[17] + w * (c[19] + w * c[21])))
+        kf = float(k)
+        lg = kf * c[13] + ((s + s) + (s * (t1 + t2) + kf * c[14]))
         relu_diff = (D if alo >= 0.0 else max(ahi, 0.0)) if wide else 0.0
-        y = relu_diff + _log1p_gt_m1(z, c, ci)
-        flagged = (D < c[25]) | ((z < c[29]) & ~wide)
-        return (y * den) * (q * L), flagged
+        flagged = (D < c[25]) | ((N < c[29] * den) & ~wide)
+        return (relu_diff + lg) * (sd * r), flagged
 
     @_njit(inline="always")
     def _mean_sigmoid_ref(a0, delta):
@@ -352,7 +447,7 @@ if _numba is not None:
         """The constants as tuples of loop-invariant values (see _CONSTS)."""
         c = (C[0], C[1], C[2], C[3], C[4], C[5], C[6], C[7], C[8], C[9], C[10], C[11], C[12], C[13], C[14],
              C[15], C[16], C[17], C[18], C[19], C[20], C[21], C[22], C[23], C[24], C[25], C[26], C[27], C[28], C[29],
-             C[30], C[31])
+             C[30], C[31], C[32])
         ci = (CI[0], CI[1], CI[2], CI[3], CI[4])
         return c, ci
 
@@ -361,172 +456,299 @@ if _numba is not None:
         c, ci = _consts(C, CI)
         for i in range(a0.size):
             alo, ahi, D, e1, e2, wide = _exps(a0[i], delta[i], c, ci)
-            v, bad = _finish(alo, ahi, D, e1, e2, wide, 1.0, c, ci)
+            v, bad = _finish(alo, ahi, D, e1, e2, wide, c, ci)
             out[i] = _mean_sigmoid_ref(a0[i], delta[i]) if bad else v
 
+    @_intrinsic
+    def _gather_block(typingctx, W, i, Q, j, u0x, u0y, u0z, udx, udy, udz, L):
+        """Units i..i+7 of W (rows W1x, W1y, W1z, b1, y_scale w2) over one ray segment, as one
+        SIMD register per quantity: Q[0, j:j+8] = a0 (eq 2.14: W1 . u0 + b1), Q[1, j:j+8] = delta
+        (W1 . u_d L), Q[2, j:j+8] = y_scale w2 L.  Written as LLVM vector code because the loop
+        vectoriser leaves loops of 8-32 iterations scalar (its vector body takes 32 lanes)."""
+        sig = _numba.types.none(W, i, Q, j, u0x, u0y, u0z, udx, udy, udz, L)
+
+        def codegen(context, builder, signature, args):
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+            w_arr = context.make_array(signature.args[0])(context, builder, args[0])
+            q_arr = context.make_array(signature.args[2])(context, builder, args[2])
+            wn = builder.extract_value(w_arr.shape, 1)
+            qn = builder.extract_value(q_arr.shape, 1)
+            f64 = _ir.DoubleType()
+            vt = _ir.VectorType(f64, _LANES)
+
+            def ptr(arr, n, row, col):
+                return builder.gep(arr.data, [builder.add(builder.mul(n, _ir.Constant(n.type, row)), col)])
+
+            def load(row):
+                return builder.load(builder.bitcast(ptr(w_arr, wn, row, args[1]), vt.as_pointer()), align=8)
+
+            def store(v, row):
+                builder.store(v, builder.bitcast(ptr(q_arr, qn, row, args[3]), vt.as_pointer()), align=8)
+
+            def splat(x):
+                v = builder.insert_element(_ir.Constant(vt, _ir.Undefined), x, _ir.Constant(_ir.IntType(32), 0))
+                return builder.shuffle_vector(v, _ir.Constant(vt, _ir.Undefined),
+                                              _ir.Constant(_ir.VectorType(_ir.IntType(32), _LANES), [0] * _LANES))
+
+            fma_fn = builder.module.globals.get("llvm.fma.v8f64") or _ir.Function(
+                builder.module, _ir.FunctionType(vt, [vt, vt, vt]), "llvm.fma.v8f64")
+
+            def fma(a, b, c):
+                return builder.call(fma_fn, [a, b, c])
+
+            wx, wy, wz, b, w2 = (load(r) for r in range(5))
+            ux, uy, uz, dx, dy, dz, ll = (splat(a) for a in args[4:])
+            a0 = builder.fadd(fma(uz, wz, fma(uy, wy, builder.fmul(ux, wx))), b)
+            delta = builder.fmul(fma(dz, wz, fma(dy, wy, builder.fmul(dx, wx))), ll)
+            store(a0, 0)
+            store(delta, 1)
+            store(builder.fmul(w2, ll), 2)
+            return context.get_dummy_value()
+        return sig, codegen
+
+    @_intrinsic
+    def _add_block(typingctx, ACC, V, j, n):
+        """ACC[0:8] += V[j:j+8], lanes k >= n counting 0 (V is readable 8 past its last lane):
+        one vector add per 8 units of a ray, in a fixed order."""
+        sig = _numba.types.none(ACC, V, j, n)
+
+        def codegen(context, builder, signature, args):
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+            acc = context.make_array(signature.args[0])(context, builder, args[0])
+            v = context.make_array(signature.args[1])(context, builder, args[1])
+            vt = _ir.VectorType(_ir.DoubleType(), _LANES)
+            it = _ir.VectorType(args[3].type, _LANES)
+            pacc = builder.bitcast(acc.data, vt.as_pointer())
+            x = builder.load(builder.bitcast(builder.gep(v.data, [args[2]]), vt.as_pointer()), align=8)
+            nv = builder.insert_element(_ir.Constant(it, _ir.Undefined), args[3], _ir.Constant(_ir.IntType(32), 0))
+            nv = builder.shuffle_vector(nv, _ir.Constant(it, _ir.Undefined),
+                                        _ir.Constant(_ir.VectorType(_ir.IntType(32), _LANES), [0] * _LANES))
+            keep = builder.icmp_signed("<", _ir.Constant(it, list(range(_LANES))), nv)
+            x = builder.select(keep, x, _ir.Constant(vt, [0.0] * _LANES))
+            builder.store(builder.fadd(builder.load(pacc, align=8), x), pacc, align=8)
+            return context.get_dummy_value()
+        return sig, codegen
+
     @_njit(inline="always")
-    def _gather(W, w2s, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, A, j):
-        """Queue the units of one net over the ray segment [ta, ta + L]: rows of A get each
-        unit's a0 (eq 2.14: the 1-D net in t), delta, L and y_scale w2.  Returns the new count."""
+    def _gather(W, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, Q, j):
+        """Queue the units of one net over the ray segment [ta, ta + L] at Q[:, j:]: rows get each
+        unit's a0, delta and y_scale w2 L.  The net's hp units (padded with zero units to a multiple
+        of _LANES) go in blocks of _LANES; the caller advances j by the net's true unit count, so
+        the next net overwrites the padding."""
         udx = dx * sc[0]
         udy = dy * sc[1]
         udz = dz * sc[2]
         u0x = ((ox - lo[0]) * sc[0] - 1.0) + ta * udx     # normalised start of the sub-domain
         u0y = ((oy - lo[1]) * sc[1] - 1.0) + ta * udy
         u0z = ((oz - lo[2]) * sc[2] - 1.0) + ta * udz
-        for k in range(hp):
-            i = off + k
-            wx = W[0, i]
-            wy = W[1, i]
-            wz = W[2, i]
-            A[0, j + k] = u0x * wx + u0y * wy + u0z * wz + W[3, i]
-            A[1, j + k] = (udx * wx + udy * wy + udz * wz) * L
-            A[2, j + k] = L
-            A[3, j + k] = w2s[i]
-        return j + hp
+        for k0 in range(0, hp, _LANES):
+            _gather_block(W, off + k0, Q, j + k0, u0x, u0y, u0z, udx, udy, udz, L)
 
-    @_njit(inline="always")
-    def _units_sum(A, V, m, c, ci):
-        """Sum of y_scale w2 L g over the m queued units of a ray: one branch-free SIMD loop
-        (m is padded to a multiple of 16 with zero-weight units), four partial sums, then the
-        flagged lanes redone by the reference formulas."""
+    @_njit(fastmath=_FLAGS, error_model="numpy")
+    def _units_eval(Q, V, m, C, CI):
+        """V[j] = y_scale w2 L g for the m queued units (rows of Q as _gather writes them; m a
+        multiple of _QPAD, the tail zero units): one branch-free loop over the queued units of
+        many rays, which LLVM vectorises with 512-bit registers.  Flagged lanes get NaN
+        (or 0 for zero units); returns their count."""
+        _wide_vectors()
+        c, ci = _consts(C, CI)
         nbad = 0
         for j in range(m):
-            alo, ahi, D, e1, e2, wide = _exps(A[0, j], A[1, j], c, ci)
-            v, bad = _finish(alo, ahi, D, e1, e2, wide, A[2, j], c, ci)
-            w = A[3, j]
-            V[j] = 0.0 if bad else w * v
-            nbad += 1 if (bad & (w != 0.0)) else 0
+            alo, ahi, D, e1, e2, wide = _exps(Q[0, j], Q[1, j], c, ci)
+            v, bad = _finish(alo, ahi, D, e1, e2, wide, c, ci)
+            w = Q[2, j]
+            flag = bad & (w != 0.0)
+            V[j] = np.nan if flag else (0.0 if bad else w * v)
+            nbad += 1 if flag else 0
+        return nbad
+
+    @_njit(inline="always")
+    def _flush(Q, V, ACC, m, start, const, r0, r1, out, C, CI):
+        """Evaluate the queue (rays r0..r1-1, ray r's units at start[r - r0]..start[r - r0 + 1])
+        and write out[r] = const + its units' sum, in a fixed order per ray (8 partial sums over
+        the ray's own units, _add_block), so a ray's bits do not depend on the rays queued with it."""
+        mp = -(-m // _QPAD) * _QPAD
+        for j in range(m, mp):
+            Q[0, j] = 0.0
+            Q[1, j] = 0.0
+            Q[2, j] = 0.0
+        nbad = _units_eval(Q, V, mp, C, CI)
         if nbad:
             for j in range(m):
-                w = A[3, j]
-                alo, ahi, D, e1, e2, wide = _exps(A[0, j], A[1, j], c, ci)
-                v, bad = _finish(alo, ahi, D, e1, e2, wide, A[2, j], c, ci)
-                if bad and w != 0.0:
-                    V[j] = w * (A[2, j] * _mean_sigmoid_ref(A[0, j], A[1, j]))
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        s3 = 0.0
-        for j in range(0, m, 4):
-            s0 += V[j]
-            s1 += V[j + 1]
-            s2 += V[j + 2]
-            s3 += V[j + 3]
-        return (s0 + s1) + (s2 + s3)
+                if V[j] != V[j]:
+                    V[j] = Q[2, j] * _mean_sigmoid_ref(Q[0, j], Q[1, j])
+        for r in range(r0, r1):
+            a = start[r - r0]
+            b = start[r - r0 + 1]
+            for k in range(_LANES):
+                ACC[k] = 0.0
+            for j in range(a, b, _LANES):
+                _add_block(ACC, V, j, b - j)
+            out[r] = const[r - r0] + (((ACC[0] + ACC[1]) + (ACC[2] + ACC[3])) + ((ACC[4] + ACC[5]) + (ACC[6] + ACC[7])))
 
     @_njit(error_model="numpy")
-    def _ray_setup(o_w, d_w, tmin, tmax, M, r):
-        """World ray r -> (ok, index-space origin, direction per unit world arc length,
-        s_min, s_max): the arithmetic of :func:`.closed_form._rays_to_index` in the same
-        order (no FMA contraction: compiled without fastmath), so faces match bit for bit."""
-        a0, a1, a2 = d_w[r, 0], d_w[r, 1], d_w[r, 2]
-        big = max(abs(a0), max(abs(a1), abs(a2)))
-        if not (big > 0.0):
-            return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        a0 = a0 / big
-        a1 = a1 / big
-        a2 = a2 / big
-        nrm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        a0 = a0 / nrm
-        a1 = a1 / nrm
-        a2 = a2 / nrm
-        dlen = big * nrm
-        p0, p1, p2 = o_w[r, 0], o_w[r, 1], o_w[r, 2]
-        ox = p0 * M[0, 0] + p1 * M[0, 1] + p2 * M[0, 2] + M[0, 3]
-        oy = p0 * M[1, 0] + p1 * M[1, 1] + p2 * M[1, 2] + M[1, 3]
-        oz = p0 * M[2, 0] + p1 * M[2, 1] + p2 * M[2, 2] + M[2, 3]
-        dx = a0 * M[0, 0] + a1 * M[0, 1] + a2 * M[0, 2]
-        dy = a0 * M[1, 0] + a1 * M[1, 1] + a2 * M[1, 2]
-        dz = a0 * M[2, 0] + a1 * M[2, 1] + a2 * M[2, 2]
-        smin = tmin * dlen
-        smin = 0.0 if (smin != smin or smin < 0.0) else smin
-        smax = tmax * dlen
-        smax = np.inf if smax != smax else smax
-        return True, ox, oy, oz, dx, dy, dz, smin, smax
+    def _setup_block(o_w, d_w, tmin, tmax, M, px, py, pz, S):
+        """Up to _RAYS_PER_TASK rays (o_w, d_w flattened, xyz per ray; slices indexed from 0)
+        -> rows of S (row i at S[i * _RAYS_PER_TASK:], a constant stride, so LLVM proves the rows
+        apart instead of giving up on run-time alias checks): index-space origin (0-2),
+        direction (3-5, components below 1e-300 zeroed: parallel, the reference's rule), their
+        reciprocals (6-8, 0 where parallel), the range [t0, t1] clipped to the union box (9, 10;
+        closed faces) and 1.0 where the ray crosses it, else 0.0 (11).  The arithmetic of
+        closed_form._rays_to_index and of its slab tests in the same order and without contraction,
+        as selects instead of branches, so this loop runs in SIMD lanes (its divisions and square
+        root, a latency chain of some 70 cycles per ray when scalar, overlap across rays)."""
+        _wide_vectors()
+        P0x = px[0]
+        P1x = px[px.size - 1]
+        P0y = py[0]
+        P1y = py[py.size - 1]
+        P0z = pz[0]
+        P1z = pz[pz.size - 1]
+        for r in range(tmin.size):
+            a0, a1, a2 = d_w[3 * r], d_w[3 * r + 1], d_w[3 * r + 2]
+            big = max(abs(a0), max(abs(a1), abs(a2)))
+            ok = big > 0.0
+            a0 = a0 / big
+            a1 = a1 / big
+            a2 = a2 / big
+            nrm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            a0 = a0 / nrm
+            a1 = a1 / nrm
+            a2 = a2 / nrm
+            dlen = big * nrm
+            p0, p1, p2 = o_w[3 * r], o_w[3 * r + 1], o_w[3 * r + 2]
+            ox = p0 * M[0, 0] + p1 * M[0, 1] + p2 * M[0, 2] + M[0, 3]
+            oy = p0 * M[1, 0] + p1 * M[1, 1] + p2 * M[1, 2] + M[1, 3]
+            oz = p0 * M[2, 0] + p1 * M[2, 1] + p2 * M[2, 2] + M[2, 3]
+            dx = a0 * M[0, 0] + a1 * M[0, 1] + a2 * M[0, 2]
+            dy = a0 * M[1, 0] + a1 * M[1, 1] + a2 * M[1, 2]
+            dz = a0 * M[2, 0] + a1 * M[2, 1] + a2 * M[2, 2]
+            t0 = tmin[r] * dlen
+            t0 = 0.0 if (t0 != t0 or t0 < 0.0) else t0
+            t1 = tmax[r] * dlen
+            t1 = np.inf if t1 != t1 else t1
+            dx = 0.0 if abs(dx) < 1e-300 else dx
+            dy = 0.0 if abs(dy) < 1e-300 else dy
+            dz = 0.0 if abs(dz) < 1e-300 else dz
+            ix = 1.0 / (dx if dx != 0.0 else 1.0)
+            iy = 1.0 / (dy if dy != 0.0 else 1.0)
+            iz = 1.0 / (dz if dz != 0.0 else 1.0)
+            ix = ix if dx != 0.0 else 0.0
+            iy = iy if dy != 0.0 else 0.0
+            iz = iz if dz != 0.0 else 0.0
+            # slab test against the union box (closed faces); a parallel axis only tests the origin
+            ta = (P0x - ox) * ix
+            tb = (P1x - ox) * ix
+            t0 = max(t0, min(ta, tb)) if dx != 0.0 else t0
+            t1 = min(t1, max(ta, tb)) if dx != 0.0 else t1
+            ta = (P0y - oy) * iy
+            tb = (P1y - oy) * iy
+            t0 = max(t0, min(ta, tb)) if dy != 0.0 else t0
+            t1 = min(t1, max(ta, tb)) if dy != 0.0 else t1
+            ta = (P0z - oz) * iz
+            tb = (P1z - oz) * iz
+            t0 = max(t0, min(ta, tb)) if dz != 0.0 else t0
+            t1 = min(t1, max(ta, tb)) if dz != 0.0 else t1
+            miss = (((dx == 0.0) & ((ox < P0x) | (ox > P1x))) | ((dy == 0.0) & ((oy < P0y) | (oy > P1y)))
+                    | ((dz == 0.0) & ((oz < P0z) | (oz > P1z))))
+            live = ok & ~miss & (t1 > t0) & (abs(t0) < np.inf) & (abs(t1) < np.inf)
+            k = r
+            S[0 * _RAYS_PER_TASK + k] = ox
+            S[1 * _RAYS_PER_TASK + k] = oy
+            S[2 * _RAYS_PER_TASK + k] = oz
+            S[3 * _RAYS_PER_TASK + k] = dx
+            S[4 * _RAYS_PER_TASK + k] = dy
+            S[5 * _RAYS_PER_TASK + k] = dz
+            S[6 * _RAYS_PER_TASK + k] = ix
+            S[7 * _RAYS_PER_TASK + k] = iy
+            S[8 * _RAYS_PER_TASK + k] = iz
+            S[9 * _RAYS_PER_TASK + k] = t0
+            S[10 * _RAYS_PER_TASK + k] = t1
+            S[11 * _RAYS_PER_TASK + k] = 1.0 if live else 0.0
 
     @_njit(inline="always")
     def _axis_cell(P, o, d, inv, t0):
-        """Lattice cell along one axis at t0 and the time of its exit plane (inf if parallel)."""
+        """Lattice cell along one axis at t0 and the time of its exit plane (inf if parallel).
+
+        Parallel (d = 0): lo <= o < hi, the outermost upper face closed: the count of inner
+        planes at or below o.  d > 0: the last plane with T <= t0 (T = (P[i] - o) * inv, the
+        crossing time the walk uses).  d < 0: the first cell whose lower plane has T <= t0.  T is
+        monotone in i (correctly rounded operations are), so each rule is a count of the inner
+        planes 1..n-1 that pass a test: a loop without branches (a binary search mispredicts
+        about every other step)."""
         n = P.size - 1
-        if d == 0.0:                       # parallel: lo <= o < hi, the outermost upper face closed
-            c = n - 1
+        cnt = 0
+        if d == 0.0:
             for i in range(1, n):
-                if o < P[i]:
-                    c = i - 1
-                    break
-            return c, np.inf
-        if d > 0.0:                        # last plane with T <= t0
-            c = 0
-            for i in range(1, n):
-                if (P[i] - o) * inv <= t0:
-                    c = i
-            return c, (P[c + 1] - o) * inv
-        c = n - 1                          # first cell whose lower plane has T <= t0
-        for i in range(n - 1, 0, -1):
-            if (P[i] - o) * inv > t0:
-                break
-            c = i - 1
+                cnt += 1 if P[i] <= o else 0
+            return cnt, np.inf
+        for i in range(1, n):
+            cnt += 1 if (P[i] - o) * inv <= t0 else 0
+        if d > 0.0:
+            return cnt, (P[cnt + 1] - o) * inv
+        c = n - 1 - cnt
         return c, (P[c] - o) * inv
 
     @_njit(cache=True, fastmath=_FLAGS, error_model="numpy")
     def _trace_rays(first, last, o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c,
-                    net_off, net_hp, W, w2s, hmax, out, C, CI):
+                    net_off, net_hp, net_h, W, hmax, out, C, CI):
         """Rays first..last-1, one at a time: setup, union slab test, lattice DDA, net segments."""
         nx = px.size - 1
         ny = py.size - 1
         nz = pz.size - 1
-        cap = (nx + ny + nz + 1) * hmax + _BATCH        # units a ray can queue (cells crossed x hmax)
-        A = np.zeros((4, cap))
-        V = np.empty(cap)
-        c, ci = _consts(C, CI)
+        cap = (nx + ny + nz + 1) * hmax + _LANES       # units a ray can queue (cells crossed x hmax)
+        qcap = max(_QUEUE, cap) + cap + _QPAD
+        qcap = -(-qcap // _LANES) * _LANES
+        buf = np.zeros(3 * qcap + _LANES)    # the queue, 64-byte aligned (see _aligned_zeros)
+        k = (-buf.ctypes.data % 64) // 8
+        Q = buf[k:k + 3 * qcap].reshape((3, qcap))
+        V = np.empty(qcap)
+        ACC = np.zeros(_LANES)
+        start = np.zeros(last - first + 1, dtype=np.int64)
+        const = np.zeros(last - first)
+        S = np.empty(12 * _RAYS_PER_TASK)
+        m = 0                  # queued units
+        r0 = first             # first ray of the queue
         for r in range(first, last):
-            out[r] = 0.0
-            ok, ox, oy, oz, dx, dy, dz, t0, t1 = _ray_setup(o_w, d_w, tmin[r], tmax[r], M, r)
-            if not ok:
+            k = (r - first) % _RAYS_PER_TASK
+            if k == 0:
+                b1 = min(last, r + _RAYS_PER_TASK)
+                _setup_block(o_w[r:b1].reshape(-1), d_w[r:b1].reshape(-1), tmin[r:b1], tmax[r:b1], M, px, py, pz, S)
+            if m >= _QUEUE:
+                start[r - r0] = m
+                _flush(Q, V, ACC, m, start, const, r0, r, out, C, CI)
+                m = 0
+                r0 = r
+            start[r - r0] = m
+            const[r - r0] = 0.0
+            R = _RAYS_PER_TASK
+            if S[11 * R + k] == 0.0:
                 continue
-            # |d| < 1e-300 is parallel to the planes (the reference's rule)
-            dx = 0.0 if abs(dx) < 1e-300 else dx
-            dy = 0.0 if abs(dy) < 1e-300 else dy
-            dz = 0.0 if abs(dz) < 1e-300 else dz
-            ix = 1.0 / dx if dx != 0.0 else 0.0
-            iy = 1.0 / dy if dy != 0.0 else 0.0
-            iz = 1.0 / dz if dz != 0.0 else 0.0
-            # slab test against the union box (closed faces)
-            miss = False
-            for j in range(3):
-                P = px if j == 0 else (py if j == 1 else pz)
-                o = ox if j == 0 else (oy if j == 1 else oz)
-                d = dx if j == 0 else (dy if j == 1 else dz)
-                inv = ix if j == 0 else (iy if j == 1 else iz)
-                if d == 0.0:
-                    if o < P[0] or o > P[P.size - 1]:
-                        miss = True
-                else:
-                    ta = (P[0] - o) * inv
-                    tb = (P[P.size - 1] - o) * inv
-                    t0 = max(t0, min(ta, tb))
-                    t1 = min(t1, max(ta, tb))
-            if miss or not (t1 > t0) or not (np.isfinite(t0) and np.isfinite(t1)):
-                continue
+            ox, oy, oz = S[k], S[R + k], S[2 * R + k]
+            dx, dy, dz = S[3 * R + k], S[4 * R + k], S[5 * R + k]
+            ix, iy, iz = S[6 * R + k], S[7 * R + k], S[8 * R + k]
+            t0, t1 = S[9 * R + k], S[10 * R + k]
             cx, tx = _axis_cell(px, ox, dx, ix, t0)
             cy, ty = _axis_cell(py, oy, dy, iy, t0)
             cz, tz = _axis_cell(pz, oz, dz, iz, t0)
             sx = 1 if dx > 0.0 else -1
             sy = 1 if dy > 0.0 else -1
             sz = 1 if dz > 0.0 else -1
+            fx = 1 if dx > 0.0 else 0      # the exit plane of cell c is P[c + f]
+            fy = 1 if dy > 0.0 else 0
+            fz = 1 if dz > 0.0 else 0
             s = 0.0
             cur = -1               # net of the open segment [seg0, t]
             seg0 = t0
             t = t0
-            m = 0                  # queued units
             while True:
                 b = cell_net[cx, cy, cz]
                 if b != cur:
                     if cur >= 0 and t > seg0:
                         L = t - seg0
-                        m = _gather(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
-                                    ox, oy, oz, dx, dy, dz, seg0, L, A, m)
+                        _gather(W, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
+                                ox, oy, oz, dx, dy, dz, seg0, L, Q, m)
+                        m += net_h[cur]
                         s += L * net_c[cur]
                     cur = b
                     seg0 = t
@@ -539,38 +761,33 @@ if _numba is not None:
                     cx += sx
                     if cx < 0 or cx >= nx:
                         break
-                    tx = (px[cx + 1] - ox) * ix if dx > 0.0 else (px[cx] - ox) * ix
+                    tx = (px[cx + fx] - ox) * ix
                 elif axis == 1:
                     cy += sy
                     if cy < 0 or cy >= ny:
                         break
-                    ty = (py[cy + 1] - oy) * iy if dy > 0.0 else (py[cy] - oy) * iy
+                    ty = (py[cy + fy] - oy) * iy
                 else:
                     cz += sz
                     if cz < 0 or cz >= nz:
                         break
-                    tz = (pz[cz + 1] - oz) * iz if dz > 0.0 else (pz[cz] - oz) * iz
+                    tz = (pz[cz + fz] - oz) * iz
             if cur >= 0 and t > seg0:
                 L = t - seg0
-                m = _gather(W, w2s, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
-                            ox, oy, oz, dx, dy, dz, seg0, L, A, m)
+                _gather(W, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
+                        ox, oy, oz, dx, dy, dz, seg0, L, Q, m)
+                m += net_h[cur]
                 s += L * net_c[cur]
-            if m:
-                mp = -(-m // _BATCH) * _BATCH
-                for j in range(m, mp):        # zero-weight padding lanes (flagged, never counted)
-                    A[0, j] = 0.0
-                    A[1, j] = 0.0
-                    A[2, j] = 0.0
-                    A[3, j] = 0.0
-                s += _units_sum(A, V, mp, c, ci)
-            out[r] = s
+            const[r - r0] = s
+        start[last - r0] = m
+        _flush(Q, V, ACC, m, start, const, r0, last, out, C, CI)
 
     @_njit(parallel=True, cache=True)
-    def _trace(o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp,
-               W, w2s, hmax, out, C, CI):
+    def _trace(o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, net_h,
+               W, hmax, out, C, CI):
         """All rays, in parallel tasks of _RAYS_PER_TASK rays."""
         nrays = o_w.shape[0]
         ntask = (nrays + _RAYS_PER_TASK - 1) // _RAYS_PER_TASK
         for task in _prange(ntask):
             _trace_rays(task * _RAYS_PER_TASK, min(nrays, (task + 1) * _RAYS_PER_TASK), o_w, d_w, tmin, tmax, M,
-                        px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, W, w2s, hmax, out, C, CI)
+                        px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, net_h, W, hmax, out, C, CI)
