@@ -253,7 +253,7 @@ def _dilate(mask, r):
 class _Problem:
     """Tight-bounds data, brick partition and (weighted) training samples."""
 
-    def __init__(self, volume, bricks, max_samples, rng, corners=False):
+    def __init__(self, volume, bricks, max_samples, rng, corners=False, edges=None):
         """``corners``: where a brick is sampled in full, also train on the
         corners of its voxel cells (the points halfway between voxel centres,
         its box's faces included), each with the trilinear value there and
@@ -290,8 +290,12 @@ class _Problem:
         tmask = t != 0
         near = _dilate(tmask, DILATION)
         grads = np.gradient(t / self.y_scale) if min(t.shape) > 1 else [np.zeros_like(t)] * 3
-        self.grid = _normalise_bricks(bricks, self.shape)
-        e = [_edges(n, b) for n, b in zip(self.shape, self.grid)]
+        if edges is not None:      # explicit brick boundaries per axis, tight-array voxels 0..n
+            e = [[int(v) for v in x] for x in edges]
+            self.grid = tuple(len(x) - 1 for x in e)
+        else:
+            self.grid = _normalise_bricks(bricks, self.shape)
+            e = [_edges(n, b) for n, b in zip(self.shape, self.grid)]
         self.edges = e
         self.bricks = []   # dicts for the non-empty bricks
         self.empty = 0
@@ -1136,6 +1140,47 @@ def _auto_grid(shape, edge):
     return tuple(max(1, int(math.ceil(n / edge))) for n in shape)
 
 
+def _tight(d):
+    """(offset, mask) of the non-zero voxels' bounding box."""
+    mask = d != 0
+    lo, hi = [], []
+    for axis in range(3):
+        nz = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
+        lo.append(int(nz[0]))
+        hi.append(int(nz[-1]) + 1)
+    return np.array(lo), mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+
+
+def _lattice_anchor(index_to_world):
+    """The integer index (per axis) of a fixed world point, the origin: brick
+    planes sit at anchor + k * edge, so the frames of a sequence whose grids
+    differ by whole voxels (an adaptive domain following its smoke) share one
+    lattice in world space, and a warm start finds the same brick under every
+    brick.  (0.3 is an arbitrary offset, so that a domain centred on the origin,
+    whose origin sits on a voxel face, does not round differently per frame.)"""
+    p = np.linalg.solve(np.asarray(index_to_world, dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))[:3]
+    return np.floor(p + 0.3).astype(np.int64) if np.all(np.isfinite(p)) and np.all(np.abs(p) < 2 ** 52) \
+        else np.zeros(3, dtype=np.int64)
+
+
+def _anchored_edges(offset, shape, edge, anchor):
+    """Brick boundaries over the tight box (tight-array voxels 0..n per axis)
+    on the planes anchor + k * edge (the outer bricks may be thinner)."""
+    out = []
+    for a in range(3):
+        n = int(shape[a])
+        first = int((anchor[a] - offset[a]) % edge)
+        out.append(sorted({0, n, *range(first, n, edge)}))
+    return out
+
+
+def _count_bricks(mask, edges):
+    occ = mask
+    for axis, e in enumerate(edges):
+        occ = np.logical_or.reduceat(occ, np.asarray(e[:-1], dtype=np.intp), axis=axis)
+    return int(np.count_nonzero(occ))
+
+
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
               warm=None):
     """Adaptive search for the least render cost that meets the target.
@@ -1172,7 +1217,6 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     out, or a round changes nothing; the result says the reached RMSE and the
     target either way.
     """
-    rng = np.random.default_rng(seed)
     d = np.asarray(volume.density)
     if target_rmse is None:
         peak = float(np.max(np.abs(d))) if d.size else 0.0
@@ -1184,15 +1228,18 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     lowest = 1 if ladder[0] == 0 else 0        # the smallest real net
     fl = [0 if h == 0 else _net_floats(h) for h in ladder]
     if bricks == "auto":
-        probe = _Problem(volume, (1, 1, 1), 1, rng)
+        # bricks of `edge` voxels on a lattice anchored in world space, coarsened
+        # (counted before anything is built) while even the smallest nets miss the cap
+        offset, mask = _tight(d)
+        anchor = _lattice_anchor(volume.index_to_world)
         edge = AUTO_BRICK_EDGE
         while True:
-            grid = _auto_grid(probe.shape, edge)
-            prob = _Problem(volume, grid, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed),
-                            corners=True)
-            if len(prob.bricks) * fl[lowest] <= cap or grid == (1, 1, 1):
+            edges = _anchored_edges(offset, mask.shape, edge, anchor)
+            if _count_bricks(mask, edges) * fl[lowest] <= cap or all(len(x) <= 2 for x in edges):
                 break
-            edge *= 1.5
+            edge = int(math.ceil(edge * 1.5))
+        prob = _Problem(volume, None, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed),
+                        corners=True, edges=edges)
     else:
         prob = _Problem(volume, bricks, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed), corners=True)
     cap_total = cap
