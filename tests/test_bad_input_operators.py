@@ -41,6 +41,10 @@ def test_ctrl_c_during_a_synchronous_fit_is_a_cancel(ext, tmp_path):
     bpy = ext
     dom = with_model(bpy, tmp_path)
     model = dom.qnet.data
+    # a target no fit meets, so the fit runs its whole budget and the interrupt
+    # finds it running (a fit that meets the panel's 3 % can end before the
+    # watcher has seen its worker)
+    bpy.context.scene.qnet.target_error = 0.001
     pattern = os.path.join(tempfile.gettempdir(), f"qnet_fit_{os.getpid()}_*")
     stop = threading.Event()
 
