@@ -859,12 +859,28 @@ def _warm_units(prob, warm, index_to_world):
     W1 u_o + b1 = (W1 diag(a) R diag(h)) u_n + W1 (a (R m + q - lo_o) - 1) + b1."""
     A = warm.world_to_index @ np.asarray(index_to_world, dtype=np.float64)
     R, q = A[:3, :3], A[:3, 3]
+    lat = warm.lattice()
+    if lat is not None:
+        # the warm net under a point: its lattice cell (a lookup, not a scan over every net)
+        edges, cell = lat
+        cells = tuple(len(e) - 1 for e in edges)
+        by_cell = dict(zip(cell.tolist(), warm.nets))
+
+        def holder(c):
+            ijk = [int(np.searchsorted(e, v, side="right")) - 1 for e, v in zip(edges, c)]
+            if any(i < 0 or i >= n for i, n in zip(ijk, cells)):
+                return None
+            src = by_cell.get(int(np.ravel_multi_index(ijk, cells)))
+            return src if src is not None and src.contains(c[None, :])[0] else None
+    else:
+        def holder(c):
+            return next((n for n in warm.nets if n.contains(c[None, :])[0]), None)
     out = []
     for b in prob.bricks:
         lo_n, hi_n = np.asarray(b["lo"], dtype=np.float64), np.asarray(b["hi"], dtype=np.float64)
         m, h = 0.5 * (lo_n + hi_n), 0.5 * (hi_n - lo_n)
         c = R @ m + q
-        src = next((n for n in warm.nets if n.contains(c[None, :])[0]), None)
+        src = holder(c)
         if src is None:
             out.append(None)
             continue
@@ -1261,13 +1277,18 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     params = [None] * B
     warm_init = [None] * B
     if warm is not None:
-        # each brick starts where the warm proxy's net over it stopped: its units and its unit count
+        # each brick starts where the warm proxy's net over it stopped: its units and its unit count;
+        # a brick the warm proxy gave no net (empty or dropped there) starts with the smallest net
         for k, u in enumerate(_warm_units(prob, warm, volume.index_to_world)):
             if u is not None:
                 warm_init[k] = u[:2]
                 level[k] = lowest + int(np.argmin([abs(h - u[2].hidden) for h in ladder[lowest:]]))
+            else:
+                level[k] = lowest
         while level.max() > lowest and floats_of(level) > cap:
-            level = np.maximum(level - 1, lowest)
+            # over the cap (the smoke grew): the biggest nets give a step first
+            top = level.max()
+            level = np.where(level == top, top - 1, level)
     sse = np.full(B, np.inf)
     mx = np.zeros(B)
     seen = [dict() for _ in range(B)]   # per brick: level -> (sse, max_abs, params), the best met there
