@@ -4,7 +4,6 @@ For every command line: no traceback (``cli.main`` raises nothing), exit status 
 line ``error: ...`` on stderr, and the files that were there before are byte for byte the same after a
 failure (after a success, only the outputs the command printed may have changed).  A few hundred
 command lines in about ten seconds: the inputs are tiny and most lines fail in argument checking."""
-import hashlib
 import json
 import os
 import random
@@ -13,18 +12,10 @@ import numpy as np
 import pytest
 
 from qnet_addon import cli
+from tests.test_bad_input_cli import digest
 
 CASES = 240
 
-
-def _digest(folder):
-    out = {}
-    for base, dirs, files in os.walk(folder):
-        for f in files:
-            p = os.path.join(base, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, folder)] = hashlib.sha256(fh.read()).hexdigest()
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +127,7 @@ def test_random_malformed_command_lines(world, capsys, monkeypatch):
     failures = []
     for i in range(CASES):
         argv = _argv(rng, world)
-        before = _digest(world)
+        before = digest(world)
         try:
             code = cli.main(argv)
         except SystemExit as exc:      # --help only
@@ -146,7 +137,7 @@ def test_random_malformed_command_lines(world, capsys, monkeypatch):
             capsys.readouterr()
             continue
         out, err = capsys.readouterr()
-        after = _digest(world)
+        after = digest(world)
         if code == 2:
             lines = err.strip().splitlines()
             if len(lines) != 1 or not lines[0].startswith("error: ") or "Traceback" in err:

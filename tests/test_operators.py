@@ -53,22 +53,33 @@ def ext(blender):
         mod.unregister()
 
 
-def plume_copy(bpy, tmp_path, frame=38, seconds=3.0):
-    """Copy samples/plume to tmp, set small fit/render settings, save, and reopen it."""
-    dst = tmp_path / "plume"
+def _open_sample_copy(bpy, tmp_path, name, frame, seconds):
+    """Copy samples/NAME (its .blend and cache) to tmp, open it at ``frame`` with the fit budget ``seconds``;
+    the caller sets the rest, then saves and reopens with :func:`_save_reopen`."""
+    dst = tmp_path / name
     if not dst.exists():
-        shutil.copytree(os.path.join(SAMPLES, "plume"), dst,
+        shutil.copytree(os.path.join(SAMPLES, name), dst,
                         ignore=shutil.ignore_patterns("*.npy", "*.npz", "*.json", "*.exr"))
-    path = str(dst / "plume.blend")
+    path = str(dst / f"{name}.blend")
     bpy.ops.wm.open_mainfile(filepath=path)
     sc = bpy.context.scene
     sc.frame_set(frame)
     sc.qnet.seconds = seconds
-    sc.qnet.neurons = 32
-    sc.qnet.resolution_percentage = 20          # 160x120 camera -> 32x24
+    return path, sc
+
+
+def _save_reopen(bpy, path):
     bpy.ops.wm.save_mainfile(filepath=path)
     bpy.ops.wm.open_mainfile(filepath=path)
     return path
+
+
+def plume_copy(bpy, tmp_path, frame=38, seconds=3.0):
+    """Copy samples/plume to tmp, set small fit/render settings, save, and reopen it."""
+    path, sc = _open_sample_copy(bpy, tmp_path, "plume", frame, seconds)
+    sc.qnet.neurons = 32
+    sc.qnet.resolution_percentage = 20          # 160x120 camera -> 32x24
+    return _save_reopen(bpy, path)
 
 
 def model_text(bpy, tmp_path):
@@ -737,21 +748,11 @@ def test_render_with_a_proxy_sequence_picks_the_frame_or_says_it_was_not_fitted(
 def cloud_copy(bpy, tmp_path, first=38, last=40, seconds=1.0):
     """Copy samples/cloud (the smallest sample with several cached frames, 36-40) to tmp, set a custom
     fit range with a small per-frame budget and the 32x24 render size, save, and reopen it."""
-    dst = tmp_path / "cloud"
-    if not dst.exists():
-        shutil.copytree(os.path.join(SAMPLES, "cloud"), dst,
-                        ignore=shutil.ignore_patterns("*.npy", "*.npz", "*.json", "*.exr"))
-    path = str(dst / "cloud.blend")
-    bpy.ops.wm.open_mainfile(filepath=path)
-    sc = bpy.context.scene
-    sc.frame_set(first)
-    sc.qnet.seconds = seconds
+    path, sc = _open_sample_copy(bpy, tmp_path, "cloud", first, seconds)
     sc.qnet.fit_range = 'CUSTOM'
     sc.qnet.fit_frame_start, sc.qnet.fit_frame_end = first, last
     sc.qnet.resolution_percentage = 20          # 160x120 camera -> 32x24
-    bpy.ops.wm.save_mainfile(filepath=path)
-    bpy.ops.wm.open_mainfile(filepath=path)
-    return path
+    return _save_reopen(bpy, path)
 
 
 def _core(name):

@@ -34,6 +34,15 @@ from .vdb import read_grid_dense
 from .volume import Volume
 
 
+def _finite_array(value, shape):
+    """``value`` as a finite float64 array of ``shape``, or None."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    return a if a.shape == shape and np.all(np.isfinite(a)) else None
+
+
 @dataclass
 class MantaConfig:
     """The fields of ``config/config_####.uni`` (gzip, little-endian)."""
@@ -127,19 +136,11 @@ class DomainSpec:
                 raise VolumeError(f"The domain setting {name} is {v!r}; give a whole number.")
         if self.noise_scale < 1:
             raise VolumeError(f"The domain setting noise_scale is {self.noise_scale}; give 1 or more.")
-        try:
-            m = np.asarray(self.matrix_world, dtype=np.float64)
-        except (TypeError, ValueError):
-            m = None
-        if m is None or m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        if _finite_array(self.matrix_world, (4, 4)) is None:
             raise VolumeError(f"The domain setting matrix_world is {self.matrix_world!r:.80}; give the object's "
                               "finite 4x4 world matrix.")
         if self.mesh_bounds is not None:
-            try:
-                b = np.asarray(self.mesh_bounds, dtype=np.float64)
-            except (TypeError, ValueError):
-                b = None
-            if b is None or b.shape != (2, 3) or not np.all(np.isfinite(b)):
+            if _finite_array(self.mesh_bounds, (2, 3)) is None:
                 raise VolumeError(f"The domain setting mesh_bounds is {self.mesh_bounds!r:.80}; give None or "
                                   "[[minx, miny, minz], [maxx, maxy, maxz]].")
 
