@@ -1279,16 +1279,14 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     if warm is not None:
         # each brick starts where the warm proxy's net over it stopped: its units and its unit count;
         # a brick the warm proxy gave no net (empty or dropped there) starts with the smallest net
+        no_warm = np.zeros(B, dtype=bool)
         for k, u in enumerate(_warm_units(prob, warm, volume.index_to_world)):
             if u is not None:
                 warm_init[k] = u[:2]
                 level[k] = lowest + int(np.argmin([abs(h - u[2].hidden) for h in ladder[lowest:]]))
             else:
                 level[k] = lowest
-        while level.max() > lowest and floats_of(level) > cap:
-            # over the cap (the smoke grew): the biggest nets give a step first
-            top = level.max()
-            level = np.where(level == top, top - 1, level)
+                no_warm[k] = True
     sse = np.full(B, np.inf)
     mx = np.zeros(B)
     seen = [dict() for _ in range(B)]   # per brick: level -> (sse, max_abs, params), the best met there
@@ -1310,10 +1308,17 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
             acc += zero_sse[k]
             level[k] = 0
             dropped += 1
+        if warm is not None:
+            level[no_warm & may_drop] = 0      # empty or dropped in the frame before, and still faint
         for k in np.flatnonzero(may_drop):
             seen[k][0] = (float(zero_sse[k]), float(zero_mx[k]), None)
             if level[k] == 0:
                 sse[k], mx[k] = zero_sse[k], zero_mx[k]
+    if warm is not None:
+        while level.max() > lowest and floats_of(level) > cap:
+            # over the cap (the smoke grew): the biggest nets give a step first
+            top = level.max()
+            level = np.where(level == top, top - 1, level)
     trial = level.copy()           # the unit level each brick trains at next
     floor = np.zeros(B, dtype=int)  # the lowest level a brick may still try when shrinking
     forced = np.zeros(B, dtype=bool)  # a planned step down that pays for a step up: kept whatever it costs
@@ -1356,8 +1361,10 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
                         for i in members]
             clock.stage = f"auto round {rnd}: {len(members)} bricks x {H} units"
             m = _pick_method(method, H)
+            # a warm start's first round only measures it: a frame like the one before may already meet the target
+            iters = 0 if (rnd == 1 and warm is not None) else AUTO_MAX_ITER[m]
             tr, s_new, m_new = _train(torch, prob, [prob.bricks[i] for i in members], H, secs, None, dev,
-                                      seed + rnd, dt, clock, m, max_iter=AUTO_MAX_ITER[m], init=init)
+                                      seed + rnd, dt, clock, m, max_iter=iters, init=init)
             iterations += tr.iterations
             history += tr.history
             for j, i in enumerate(tr.brick_params()):
@@ -1411,6 +1418,8 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
             # the rest keep training where they are
             todo |= (sse / n_b > 0.25 * T2) & (level > 0)
         else:
+            if warm is not None:
+                break              # a warm-started frame stops at the target: its allocation came shrunk already
             per = sse / n_b
             for k in np.flatnonzero((per < AUTO_SMOOTH * T2) & (level > np.maximum(floor, lowest))):
                 trial[k] = level[k] - 1
