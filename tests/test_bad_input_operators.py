@@ -55,6 +55,9 @@ def test_ctrl_c_during_a_synchronous_fit_is_a_cancel(ext, tmp_path):
                 return
             stop.wait(0.02)
 
+    # Ctrl-C as an interactive session has it: a process started in the background
+    # (nohup, `cmd &` in a script; some CI runners) begins with SIGINT ignored
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     t = threading.Thread(target=interrupt_once_the_worker_runs)
     t.start()
     try:
@@ -62,6 +65,7 @@ def test_ctrl_c_during_a_synchronous_fit_is_a_cancel(ext, tmp_path):
     finally:
         stop.set()
         t.join()
+        signal.signal(signal.SIGINT, previous)
     assert bpy.data.objects["Domain"].qnet.data == model
     assert glob.glob(pattern) == []
     no_leaks()
