@@ -27,6 +27,21 @@ import tempfile
 from ..errors import OutputError
 
 
+def temp_beside(path):
+    """``(fd, name)`` of a new temp file in ``path``'s folder (made if missing), named like it:
+    renamed onto ``path`` it replaces the file atomically.  Raises the OSError as it comes."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    return tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=directory)
+
+
+def plain_permissions(name):
+    """Give a temp file the permissions a plain ``open()`` would (mkstemp makes it private, 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(name, 0o666 & ~umask)
+
+
 def _key(path):
     return os.path.normcase(os.path.realpath(os.path.abspath(path)))
 
@@ -117,10 +132,8 @@ class Outputs:
         """Write ``path``'s new content with ``write(file)`` (or bytes) into a temp file beside it."""
         path = os.fspath(path)
         role = self._planned.get(_key(path), ("output", path))[0]
-        directory = os.path.dirname(os.path.abspath(path))
         try:
-            os.makedirs(directory, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=directory)
+            fd, tmp = temp_beside(path)
         except OSError as exc:
             raise OutputError(f"The {role} {path!r} cannot be written ({_reason(exc)}); nothing was written, "
                               "give a path in a folder you can write to.") from None
@@ -131,9 +144,7 @@ class Outputs:
                     f.write(write)
                 else:
                     write(f)
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
+            plain_permissions(tmp)
         except OSError as exc:
             raise OutputError(f"Writing the {role} {path!r} failed ({_reason(exc)}); nothing was written.") \
                 from None

@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..errors import OutputError, VolumeError
 from ..integrators.fields import field_pad
+from .outputs import plain_permissions, temp_beside
 
 NPZ_KEYS = ("density", "index_to_world")
 
@@ -21,20 +21,15 @@ def atomic_write(path, write):
     path = os.fspath(path)
     if os.path.isdir(path):
         raise OutputError(f"{path!r} is a directory; give a file name to write.")
-    directory = os.path.dirname(os.path.abspath(path))
     try:
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=directory)
+        fd, tmp = temp_beside(path)
     except OSError as exc:
         raise OutputError(f"{path!r} cannot be written ({exc.strerror or type(exc).__name__}); give a path in a "
                           "folder you can write to.") from None
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
-        # mkstemp makes the file private (0600); give it the permissions a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        plain_permissions(tmp)
         os.replace(tmp, path)
     except BaseException as exc:
         try:
