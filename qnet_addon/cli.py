@@ -259,13 +259,12 @@ def cmd_fit(args):
     if args.frames:
         return _fit_frames(args, t0, out)
     vol, _, info = load_input(args.input, args.frame, args.domain, args.grid)
-    from .proxy.model import density_fingerprint
     from .render import check_renderable
     check_renderable(vol)
     vol.meta.setdefault("source", os.path.abspath(args.input))
     proxy, fit_seconds = _fit_volume(vol, args, _fit_progress(args))
     proxy.meta.update({"source": os.path.abspath(args.input), "frame": info.get("frame", vol.meta.get("frame")),
-                       "grid": vol.meta.get("grid", args.grid), "density_fingerprint": density_fingerprint(vol.density)})
+                       "grid": vol.meta.get("grid", args.grid)})
     _save_model(proxy, args.output, out)
     closing = _fit_closing(proxy, vol)
     if not args.quiet or proxy.meta.get("target_met") is False:

@@ -172,8 +172,6 @@ def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
     if frac:
         kwargs["target_rmse"] = float(frac) * max(info["max_density"], 1e-30)
     proxy = fit_in_process(vol, kwargs, progress, cancel)
-    from .proxy.model import density_fingerprint
-    proxy.meta["density_fingerprint"] = density_fingerprint(vol.density)
     return {"model": model_to_text(proxy), "summary": model_summary(proxy), "source": info}
 
 

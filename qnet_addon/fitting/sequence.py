@@ -111,7 +111,6 @@ def fit_frames(source, frames, fit_kwargs, progress=None, cancel=None, warm=None
     cancel and progress.
     """
     from ..proxy import ProxySequence
-    from ..proxy.model import density_fingerprint
     from ..render import check_renderable
 
     frames = [int(f) for f in frames]
@@ -185,8 +184,7 @@ def fit_frames(source, frames, fit_kwargs, progress=None, cancel=None, warm=None
         t_fit = time.perf_counter()
         proxy = fit(vol, frame_kwargs, frame_progress, cancel, warm_start)
         fit_s = time.perf_counter() - t_fit
-        proxy.meta.update({**extra, "frame": f, "warm_started": warm_start is not None,
-                           "density_fingerprint": density_fingerprint(vol.density)})
+        proxy.meta.update({**extra, "frame": f, "warm_started": warm_start is not None})
         if vol.meta.get("domain") is not None:
             proxy.meta.setdefault("domain", vol.meta["domain"])
         proxies[f] = last = proxy

@@ -270,24 +270,17 @@ class _Problem:
             bad = int(np.count_nonzero(~np.isfinite(d)))
             raise FitError(f"The density grid has {bad} NaN or infinite voxels; clean the grid "
                            "(e.g. numpy.nan_to_num) or re-bake the simulation before fitting.")
-        mask = d != 0
-        if not mask.any():
+        if not np.any(d):
             raise FitError("The density grid is all zero; there is nothing to fit (pick a frame with smoke).")
         self.source_shape = tuple(int(v) for v in d.shape)
-        lo, hi = [], []
-        for axis in range(3):
-            other = tuple(a for a in range(3) if a != axis)
-            nz = np.flatnonzero(mask.any(axis=other))
-            lo.append(int(nz[0]))
-            hi.append(int(nz[-1]) + 1)
-        self.offset = np.array(lo)
+        self.offset, tmask = _tight(d)
+        lo, hi = self.offset, self.offset + np.array(tmask.shape)
         t = np.ascontiguousarray(d[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], dtype=np.float64)
         self.tight = t
         self.shape = t.shape
         self.n_total = int(t.size)
         self.y_scale = float(np.max(np.abs(t)))
         self.y_shift = 0.0
-        tmask = t != 0
         near = _dilate(tmask, DILATION)
         grads = np.gradient(t / self.y_scale) if min(t.shape) > 1 else [np.zeros_like(t)] * 3
         if edges is not None:      # explicit brick boundaries per axis, tight-array voxels 0..n
@@ -917,6 +910,7 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
 def _build_proxy(volume, prob, params, info, extra_meta):
     from .._version import __version__
     from ..proxy import Net, Proxy
+    from ..proxy.model import density_fingerprint
     nets = []
     for b, p in zip(prob.bricks, params):
         if p is None:
@@ -932,6 +926,7 @@ def _build_proxy(volume, prob, params, info, extra_meta):
     meta = dict(volume.meta) if getattr(volume, "meta", None) else {}
     meta.update(extra_meta)
     meta.update(dict(
+        density_fingerprint=density_fingerprint(volume.density),    # what it was fitted to (check_matches)
         training=dict(mse=info["mse"], rmse=info["rmse"], max_abs=info["max_abs"], rmse_rel=info["rmse_rel"],
                       max_density=prob.y_scale, evaluated_on="every voxel centre of the tight bounds"),
         neurons=info["neurons"], bricks=list(prob.grid), bricks_nonempty=len(nets),
@@ -990,22 +985,14 @@ def _check_fit_size(volume, neurons, bricks, max_samples, max_floats):
     voxels = int(d.size)
     if voxels == 0 or not np.any(d):
         return                                   # _Problem says it in words
-    mask = d != 0
-    tight = []
-    for axis in range(3):
-        nz = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
-        tight.append(slice(int(nz[0]), int(nz[-1]) + 1))
-    mask = mask[tuple(tight)]
+    _, mask = _tight(d)
     grid = (1, 1, 1) if bricks in (None, "auto") else _normalise_bricks(bricks, mask.shape)
     auto_n = neurons == "auto"
     units = AUTO_UNITS[0] if auto_n else int(neurons or (DEFAULT_NEURONS_SINGLE if grid == (1, 1, 1)
                                                           else DEFAULT_NEURONS_BRICK))
     if grid != (1, 1, 1):
         # non-empty bricks, counted without building them (each axis split as _Problem splits it)
-        occ = mask
-        for axis, b in enumerate(grid):
-            occ = np.logical_or.reduceat(occ, _edges(mask.shape[axis], b)[:-1], axis=axis)
-        nets = int(np.count_nonzero(occ))
+        nets = _count_bricks(mask, [_edges(n, b) for n, b in zip(mask.shape, grid)])
         floats = nets * _net_floats(units)
         if auto_n:
             cap = int(max_floats) if max_floats is not None else max(1, voxels // AUTO_FLOAT_RATIO)

@@ -269,8 +269,8 @@ class Proxy(_NpzWritable):
         model's voxel to within ``PLACEMENT_TOLERANCE`` of a voxel), and the
         same frame wherever both the model's meta and the caller know one
         (``frame``, else ``volume.meta["frame"]``), and the same densities where the
-        model recorded them (``meta["density_fingerprint"]``, set by the CLI's and the
-        operators' fits, since a volume ``.npz`` carries no frame).  The domain's *name* is not
+        model recorded them (``meta["density_fingerprint"]``, set by every fit,
+        since a volume ``.npz`` carries no frame).  The domain's *name* is not
         compared: a renamed or duplicated domain keeps its model; the message
         names both so the user sees which is which.
         """
