@@ -218,7 +218,7 @@ def _reap(proc):
 
 
 def run(module, request, what, advice, progress=None, cancel=None, timeout=None, grace=CANCEL_GRACE_S,
-        job=None, env=None):
+        job=None, env=None, python=None):
     """Run ``python -m module`` on ``request`` (JSON-able) and return the result it sends.
 
     what : the child in words, the subject of its sentences ("The fit worker").
@@ -231,6 +231,8 @@ def run(module, request, what, advice, progress=None, cancel=None, timeout=None,
     job : a folder from :func:`job_dir`: the child shares its lock and removes it
         if this process goes away.
     env : extra environment variables.
+    python : the interpreter to run the child with (None: :func:`python_executable`), such as a
+        Python environment that has PyTorch for the fit worker.
 
     Raises the error the child reported, as the same :class:`QNetError` subclass
     (:func:`errors.from_name`); a :class:`Cancelled` when cancelled before a result;
@@ -238,7 +240,7 @@ def run(module, request, what, advice, progress=None, cancel=None, timeout=None,
     """
     is_cancelled = cancel_test(cancel)
     flags = ["-P"] if sys.version_info >= (3, 11) else []     # no working folder on the child's path
-    proc = subprocess.Popen([python_executable(), *flags, "-m", module], stdin=subprocess.PIPE,
+    proc = subprocess.Popen([python or python_executable(), *flags, "-m", module], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=child_env(env), text=True,
                             encoding="utf-8", errors="replace", bufsize=1,
                             pass_fds=(_LOCKS[job],) if job in _LOCKS else ())

@@ -157,8 +157,9 @@ def model_for_volume(model_text, vol, frame):
 
 
 # -------------------------------------------------------------------- fit
-def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
-    """Read the frame and fit a proxy in a worker process; returns model text + summary + source info."""
+def fit_task(spec_dict, frame, fit_kwargs, progress, cancel, python=None):
+    """Read the frame and fit a proxy in a worker process (run by ``python``, None: the default
+    interpreter); returns model text + summary + source info."""
     progress({"stage": "reading"})      # no "fraction": the bar follows the fit's elapsed / eta
     vol = load_volume(spec_dict, frame)
     info = source_info(vol)
@@ -171,11 +172,11 @@ def fit_task(spec_dict, frame, fit_kwargs, progress, cancel):
     frac = kwargs.pop("target_fraction", None)
     if frac:
         kwargs["target_rmse"] = float(frac) * max(info["max_density"], 1e-30)
-    proxy = fit_in_process(vol, kwargs, progress, cancel)
+    proxy = fit_in_process(vol, kwargs, progress, cancel, python=python)
     return {"model": model_to_text(proxy), "summary": model_summary(proxy), "source": info}
 
 
-def fit_frames_task(spec_dict, frames, fit_kwargs, progress, cancel):
+def fit_frames_task(spec_dict, frames, fit_kwargs, progress, cancel, python=None):
     """Fit a frame range (:func:`fitting.sequence.fit_frames`) in one worker process, which reads
     each frame from the cache; returns the model text (a ProxySequence), its summary and the
     per-frame rows (a frame that could not be read has ``error``, its sentence)."""
@@ -190,7 +191,7 @@ def fit_frames_task(spec_dict, frames, fit_kwargs, progress, cancel):
         request = {"job_dir": job, "spec": dict(spec_dict), "frames": frames, "kwargs": dict(fit_kwargs),
                    "threads": _fit_threads()}
         out = procs.run("qnet_addon.fitting.worker", request, worker.WHAT, worker.ADVICE, progress=progress,
-                        cancel=cancel, job=job)
+                        cancel=cancel, job=job, python=python)
         seq = load_model(out["path"])
     return {"model": model_to_text(seq), "summary": model_summary(seq), "rows": out["rows"]}
 
@@ -230,7 +231,7 @@ def _fit_threads():
     return max(1, (os.cpu_count() or 2) - 1)     # leave Blender's UI a core
 
 
-def fit_in_process(vol, kwargs, progress, cancel):
+def fit_in_process(vol, kwargs, progress, cancel, python=None):
     """``fitting.train.fit(vol, **kwargs)`` in a child process (``python -m qnet_addon.fitting.worker``,
     through :func:`procs.run`: cancel, reaping and "worker died" are the launcher's)."""
     from . import procs
@@ -242,7 +243,7 @@ def fit_in_process(vol, kwargs, progress, cancel):
         request = {"job_dir": job, "kwargs": kwargs, "meta": json.loads(json.dumps(vol.meta, default=str)),
                    "threads": _fit_threads()}
         out = procs.run("qnet_addon.fitting.worker", request, worker.WHAT, worker.ADVICE, progress=progress,
-                        cancel=cancel, job=job)
+                        cancel=cancel, job=job, python=python)
         return load_proxy(out)
 
 
