@@ -12,6 +12,15 @@ from ..qnet_addon import tasks as work
 from .common import NeedsDomain, poll_ok, sentence
 
 
+def _path_ok(op, path):
+    """False after one report for a ``//`` path in a file never saved."""
+    problem = state.relative_path_problem(path, "file path")
+    if problem:
+        op.report({'ERROR'}, problem + ".")
+        return False
+    return True
+
+
 class _ModelFile:
     """The file browser of the model operators: Q-Net models are .npz files."""
 
@@ -31,6 +40,8 @@ class QNET_OT_export_model(_ModelFile, Operator, ExportHelper):
 
     def execute(self, context):
         obj = state.resolve_domain(context)
+        if not _path_ok(self, self.filepath):
+            return {'CANCELLED'}
         try:
             proxy = work.model_from_text(obj.qnet.data)
             proxy.save(bpy.path.abspath(self.filepath))
@@ -51,6 +62,8 @@ class QNET_OT_import_model(NeedsDomain, _ModelFile, Operator, ImportHelper):
         from ..qnet_addon.proxy import load_model
 
         obj = state.resolve_domain(context)
+        if not _path_ok(self, self.filepath):
+            return {'CANCELLED'}
         try:
             proxy = load_model(bpy.path.abspath(self.filepath))   # a proxy or a proxy sequence
             text = work.model_to_text(proxy)
@@ -78,7 +91,7 @@ class QNET_OT_save_results(Operator, ExportHelper):
     filename_ext = ".exr"
     filter_glob: StringProperty(default="*.exr", options={'HIDDEN'})
     which: EnumProperty(
-        name="Images", default='ALL',
+        name="Images", default='ALL', description="Which result images to save",
         items=[('ALL', "All", "Every result image as channels of one file"),
                ('QNET', "Q-Net", "Only the Q-Net image (channel Y)"),
                ('DDA', "DDA", "Only the DDA image (channel Y)"),
@@ -86,12 +99,15 @@ class QNET_OT_save_results(Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        return poll_ok(cls, None if any(bpy.data.images.get(n) for n in state.IMAGE_NAMES.values())
+        # an image that reopened black (a file saved before results were packed) is no result
+        return poll_ok(cls, None if any(state.result_image(n) for n in state.IMAGE_NAMES.values())
                        else "No results yet; render first")
 
     def execute(self, context):
         from ..qnet_addon.io.imageio import write_exr
 
+        if not _path_ok(self, self.filepath):
+            return {'CANCELLED'}
         ch = {}
         keys = {'ALL': ("qnet", "dda", "error"), 'QNET': ("qnet",), 'DDA': ("dda",), 'ERROR': ("error",)}[self.which]
         for key in keys:

@@ -8,10 +8,10 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 from bpy.types import Operator
 
-from ..qnet_addon import jobs
 from . import state
 from ..qnet_addon import tasks as work
-from .common import ImageSizeProps, JobOperatorMixin, NeedsDomain, job_inputs, no_job_running, poll_ok, sentence
+from .common import (ImageSizeProps, JobOperatorMixin, NeedsDomain, job_inputs, no_job_running, poll_ok, running_job,
+                     sentence)
 
 
 def _fmt_s(v):
@@ -45,21 +45,21 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
     bl_label = "Fit Model"
     bl_description = ("Train a Q-Net model of the smoke domain's density at the current frame, or of every frame "
                       "of a range, in the background")
-    bl_options = {'REGISTER', 'UNDO'}
+    bl_options = {'UNDO'}        # no REGISTER: the redo panel and Repeat Last would re-run the fit (JobOperatorMixin)
     job_kind = "fit"
 
     # soft_min, not min: Blender would turn a typed -1 into 0 (the panel's setting) without a word.
     seconds: bpy.props.FloatProperty(
-        name="Time Budget", default=0.0, soft_min=0.0, options={'SKIP_SAVE'},
+        name="Time Budget", default=0.0, soft_min=0.0, unit='TIME_ABSOLUTE', options={'SKIP_SAVE'},
         description="Seconds for the fit of each frame (0: the panel's setting)")
     frames: EnumProperty(
         name="Frames", default='SETTINGS', options={'SKIP_SAVE'},
+        description="Which frames to fit: the panel's choice, the Source frame, or a frame range",
         items=[('SETTINGS', "Panel Setting", "Fit the frames chosen in the panel")] + state.FIT_RANGE_ITEMS)
 
     @classmethod
     def poll(cls, context):
-        no_torch = None if state.torch_available() else "Fitting needs PyTorch; install it from the Q-Net panel"
-        return poll_ok(cls, state.domain_problem(context), no_torch) and no_job_running(cls)
+        return poll_ok(cls, state.domain_problem(context), state.torch_problem(context)) and no_job_running(cls)
 
     def prepare(self, context):
         inputs = job_inputs(self, context)
@@ -72,24 +72,25 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
             self.report({'ERROR'}, sentence(exc))
             return None
         frame = state.current_frame(context)
-        kwargs = state.fit_kwargs(state.settings(context))
+        kwargs = state.fit_kwargs(context)
+        python = state.fit_python(context)       # the preferences' PyTorch environment, or None
         if not (self.seconds >= 0 and math.isfinite(self.seconds)):
             self.report({'ERROR'}, f"The time budget is {self.seconds:g} s; give a positive number of seconds "
                                    "(0: the panel's setting).")
             return None
         if self.seconds > 0:
             kwargs["seconds"] = float(self.seconds)
-        self._target = obj.name
+        self._target, self._uid = obj.name, state.object_uid(obj)
         self._budget = kwargs["seconds"]
         self._frames = frames
 
         if frames is not None:
             def task(progress, cancel):
-                return work.fit_frames_task(spec, frames, kwargs, progress, cancel)
+                return work.fit_frames_task(spec, frames, kwargs, progress, cancel, python=python)
             return task
 
         def task(progress, cancel):
-            return work.fit_task(spec, frame, kwargs, progress, cancel)
+            return work.fit_task(spec, frame, kwargs, progress, cancel, python=python)
         return task
 
     def describe(self, job):
@@ -111,7 +112,7 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
                 f"iteration {p.get('iteration', 0)}{err} (Esc to cancel)")
 
     def finish(self, context, result):
-        obj = bpy.data.objects.get(self._target)
+        obj = state.object_by_uid(self._uid)      # renamed during the fit: still the same object
         if obj is None:
             self.report({'ERROR'}, f"The domain '{self._target}' was deleted during the fit; nothing was stored.")
             return {'CANCELLED'}
@@ -154,11 +155,12 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
     bl_idname = "qnet.render"
     bl_label = "Render Optical Depth"
     bl_description = "Render optical depth from the active camera with Q-Net, DDA or both, in the background"
-    bl_options = {'REGISTER', 'UNDO'}
+    bl_options = {'UNDO'}        # no REGISTER: see QNET_OT_fit
     job_kind = "render"
 
     method: EnumProperty(
         name="Method", default='SETTINGS', options={'SKIP_SAVE'},
+        description="How to render the optical depth (the panel's method unless set)",
         items=[('SETTINGS', "Panel Setting", "Use the method chosen in the panel")] + state.METHOD_ITEMS)
     filepath: StringProperty(
         name="File Path", default="", subtype='FILE_PATH', options=_PATH_OPTIONS,
@@ -172,6 +174,10 @@ class QNET_OT_render(ImageSizeProps, JobOperatorMixin, Operator):
         s = state.settings(context)
         method = s.method if self.method == 'SETTINGS' else self.method
         methods = state.methods_of(method)
+        problem = state.relative_path_problem(self.filepath, "file path")
+        if problem:
+            self.report({'ERROR'}, problem + ".")
+            return None
         inputs = job_inputs(self, context, camera=True, model=state.needs_model(method), otherwise=", or render with DDA")
         if inputs is None:
             return None
@@ -240,10 +246,10 @@ class QNET_OT_cancel(Operator):
 
     @classmethod
     def poll(cls, context):
-        return poll_ok(cls, None if jobs.active() else "No Q-Net job is running")
+        return poll_ok(cls, None if running_job() else "No Q-Net job is running")
 
     def execute(self, context):
-        job = jobs.active()
+        job = running_job()
         if job is not None:
             job.cancel()
             self.report({'INFO'}, f"Cancelling the {job.kind}.")

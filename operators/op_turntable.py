@@ -8,6 +8,7 @@ as image datablocks.
 """
 
 import json
+import math
 import os
 import time
 
@@ -95,6 +96,40 @@ def _run(turntable, base, centre, distance, axis, render_view, out_dir, step, se
     return out
 
 
+def _degrees(radians):
+    """An ANGLE property's value (radians, float32) as the degrees the user typed: 120, not 119.99999."""
+    return float(f"{math.degrees(float(radians)):.6g}")
+
+
+def _same_file(a, b):
+    return os.path.normcase(os.path.normpath(os.path.abspath(a))) == os.path.normcase(os.path.normpath(os.path.abspath(b)))
+
+
+def _show_plot(path):
+    """The image datablock of the plot file ``path``, named after the file: the one image of that
+    name is pointed at the file and reloaded, so runs (in any folder) never pile up ``.001`` copies."""
+    name = os.path.basename(path)
+    img = next((i for i in bpy.data.images if i.source == 'FILE' and i.filepath
+                and _same_file(bpy.path.abspath(i.filepath), path)), None)
+    if img is None:
+        img = bpy.data.images.get(name)
+        if img is not None and img.source == 'FILE' and img.packed_file is None:
+            img.filepath = path
+    if img is None:
+        return bpy.data.images.load(path, check_existing=False)
+    img.reload()
+    return img
+
+
+def _camera_restorer(uid, pose):
+    """Put the camera (by its session id: a rename does not lose it) back to ``pose``."""
+    def restore():
+        cam_obj = state.object_by_uid(uid) if uid is not None else None
+        if cam_obj is not None and pose is not None and _pose(cam_obj) != pose:
+            _set_pose(cam_obj, pose)
+    return restore
+
+
 _POSE = ("location", "rotation_mode", "rotation_euler", "rotation_quaternion", "rotation_axis_angle", "scale")
 
 
@@ -113,43 +148,48 @@ class QNET_OT_turntable(ImageSizeProps, JobOperatorMixin, Operator):
     bl_label = "Run Turntable"
     bl_description = ("Orbit the camera round the smoke, render Q-Net and DDA at every step and write images, "
                       "a CSV and plots of error and time against angle")
-    bl_options = {'REGISTER', 'UNDO'}
+    bl_options = {'UNDO'}        # no REGISTER: the redo panel and Repeat Last would re-run it (JobOperatorMixin)
     job_kind = "turntable"
 
     axis: EnumProperty(
         name="Axis", default='SETTINGS', options={'SKIP_SAVE'},
+        description="The axis the camera orbits (the panel's unless set)",
         items=[('SETTINGS', "Panel Setting", "Use the axis chosen in the panel"),
                ('X', "X", "Orbit about the X axis"), ('Y', "Y", "Orbit about the Y axis"),
                ('Z', "Z", "Orbit about the Z axis"),
                ('ZSIN', "Z Wobble", "Orbit about Z with a sinusoidal elevation")])
-    distance: FloatProperty(name="Distance", default=-1.0, options={'SKIP_SAVE'},
+    distance: FloatProperty(name="Distance", default=-1.0, unit='LENGTH', options={'SKIP_SAVE'},
                             description="Camera distance from the smoke's centre (0: frame the whole smoke; -1: the panel's)")
-    step: FloatProperty(name="Step", default=0.0, min=0.0, max=360.0, options={'SKIP_SAVE'},
-                        description="Degrees between views (0: the panel's setting, 2.5 by default)")
+    step: FloatProperty(name="Step", default=0.0, min=0.0, max=2 * math.pi, subtype='ANGLE', options={'SKIP_SAVE'},
+                        description="Angle between views, in radians from Python (0: the panel's setting, "
+                                    "2.5 degrees by default)")
     directory: StringProperty(name="Output", default="", subtype='DIR_PATH', options={'SKIP_SAVE'},
                               description="Output folder (empty: the panel's setting)")
 
     @classmethod
     def poll(cls, context):
-        return (poll_ok(cls, state.domain_problem(context), state.camera_problem(context), state.model_problem(context))
+        return (poll_ok(cls, state.domain_problem(context), state.camera_problem(context), state.model_problem(context),
+                        state.relative_path_problem(state.settings(context).turntable_dir, "turntable output folder"))
                 and no_job_running(cls))
 
     def prepare(self, context):
         s = state.settings(context)
         cam_obj = context.scene.camera
-        self._camera_name = cam_obj.name if cam_obj else ""
+        self._camera_uid = state.object_uid(cam_obj) if cam_obj else None
         self._camera_pose = _pose(cam_obj) if cam_obj else None
+        where = self.directory or s.turntable_dir or "//turntable/"
+        problem = state.relative_path_problem(where, "turntable output folder")
+        if problem:
+            self.report({'ERROR'}, problem + ".")
+            return None
         inputs = job_inputs(self, context, camera=True, model=True)
         if inputs is None:
             return None
         obj, spec, cam = inputs
         axis = s.turntable_axis if self.axis == 'SETTINGS' else self.axis
         distance = s.turntable_distance if self.distance < 0 else self.distance
-        step = self.step if self.step > 0 else s.turntable_step
-        out_dir = bpy.path.abspath(self.directory or s.turntable_dir or "//turntable/")
-        if not bpy.data.filepath and (self.directory or s.turntable_dir or "//").startswith("//"):
-            out_dir = os.path.join(os.getcwd(), (self.directory or s.turntable_dir or "//turntable/")[2:])
-        out_dir = os.path.abspath(out_dir)
+        step = _degrees(self.step if self.step > 0 else s.turntable_step)
+        out_dir = os.path.abspath(bpy.path.abspath(where))
         settings = state.render_settings(context, ("qnet", "dda"), self.width, self.height)
         frame = state.current_frame(context)
         model = obj.qnet.data
@@ -166,32 +206,24 @@ class QNET_OT_turntable(ImageSizeProps, JobOperatorMixin, Operator):
     def describe(self, job):
         # Interactive runs: show the last finished view in the viewport (the camera is restored at the end).
         idx = job.progress.get("view")
-        cam_obj = bpy.data.objects.get(self._camera_name)
+        cam_obj = state.object_by_uid(self._camera_uid)
         if idx is not None and idx != self._shown and cam_obj is not None and idx < len(self._views):
             cam_obj.matrix_world = Matrix(self._views[idx][1].matrix_world.tolist())
             self._shown = idx
         return f"Q-Net turntable of '{self._target}': {job.progress.get('stage', 'starting')} (Esc to cancel)"
 
+    def restorer(self):
+        return _camera_restorer(getattr(self, "_camera_uid", None), getattr(self, "_camera_pose", None))
+
     def cleanup(self, context):
-        cam_obj = bpy.data.objects.get(getattr(self, "_camera_name", "") or "")
-        pose = getattr(self, "_camera_pose", None)
-        if cam_obj is not None and pose is not None and _pose(cam_obj) != pose:
-            _set_pose(cam_obj, pose)
+        self.restorer()()
 
     def finish(self, context, result):
         opened = []
         for key in ("error_vs_angle", "time_vs_angle"):
             path = result["plots"].get(key)
-            if not path or not os.path.exists(path):
-                continue
-            name = os.path.basename(path)
-            img = bpy.data.images.get(name)
-            if img is not None and bpy.path.abspath(img.filepath) == path:
-                img.reload()
-            else:
-                img = bpy.data.images.load(path, check_existing=False)
-                img.name = name
-            opened.append(img.name)
+            if path and os.path.exists(path):
+                opened.append(_show_plot(path).name)
         recs = result["records"]
         mean = {}
         if recs:

@@ -1,7 +1,8 @@
 """Bad settings and Ctrl-C at the operators (issue 11), on the bpy module: one report, nothing changed.
 
 Blender clamps a typed value to a property's hard min/max without a word, so the operators' sizes
-and budgets have soft limits only and the core refuses what is out of range in a sentence."""
+and budgets have no hard minimum and the core refuses a negative one in a sentence; the image sides'
+hard maximum is the core's own limit, so the field itself shows what is allowed."""
 import glob
 import os
 import signal
@@ -20,8 +21,10 @@ def test_settings_blender_would_clamp_are_refused_in_words(ext, tmp_path):
     last = sc.qnet.last_render
     assert "time budget is -1 s" in run_error(bpy.ops.qnet.fit, seconds=-1)
     assert "image width is -5" in run_error(bpy.ops.qnet.render, method='DDA', width=-5, height=10)
-    assert "larger than 16384 pixels a side" in run_error(bpy.ops.qnet.render, method='DDA', width=100000,
-                                                          height=100000)
+    # the fields stop at the core's limit (16384, shown as the field's maximum): a typed 100000 shows as
+    # 16384, and the core's words for larger sizes are the API's (test_bad_input_api)
+    for side in ("width", "height"):
+        assert bpy.ops.qnet.render.get_rna_type().properties[side].hard_max == 16384
     msg = run_error(bpy.ops.qnet.render, method='DDA', filepath="//od_####.png")
     assert "must end in .exr" in msg
     assert glob.glob(str(tmp_path / "plume" / "od_*")) == []

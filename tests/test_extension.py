@@ -5,6 +5,7 @@ uninstalled, and checked to leave nothing behind."""
 import ast
 import glob
 import json
+import math
 import multiprocessing
 import os
 import shutil
@@ -126,7 +127,6 @@ def test_install_use_uninstall_leaves_nothing(blender, built_zip, tmp_path):
                    "install_torch", "read_source"):
             assert hasattr(bpy.ops.qnet, op)
         assert "QNET_PT_main" in _qnet_types(bpy) and hasattr(bpy.types.Scene, "qnet")
-        assert hasattr(bpy.types.WindowManager, "qnet_legend")
 
         # Use it on a copy of the plume sample.
         dst = tmp_path / "plume"
@@ -144,7 +144,7 @@ def test_install_use_uninstall_leaves_nothing(blender, built_zip, tmp_path):
         for name in ("OD Q-Net", "OD DDA", "OD Error"):
             assert tuple(bpy.data.images[name].size) == (32, 24)
         out = tmp_path / "tt"
-        assert bpy.ops.qnet.turntable(step=180.0, axis='Y', directory=str(out), width=32, height=24) == {'FINISHED'}
+        assert bpy.ops.qnet.turntable(step=math.pi, axis='Y', directory=str(out), width=32, height=24) == {'FINISHED'}
         assert (out / "turntable_Y.csv").exists() and (out / "error_vs_angle_Y.png").exists()
         tt = json.loads(sc.qnet.last_turntable)
         assert tt["views"] == 2
@@ -164,7 +164,6 @@ def test_install_use_uninstall_leaves_nothing(blender, built_zip, tmp_path):
     assert _qnet_types(bpy) == []
     for owner in (bpy.types.Scene, bpy.types.Object):
         assert not hasattr(owner, "qnet")
-    assert not hasattr(bpy.types.WindowManager, "qnet_legend")
     with pytest.raises(KeyError):
         bpy.ops.qnet.fit.get_rna_type()
     assert _handler_counts(bpy) == handlers_before

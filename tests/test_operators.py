@@ -7,6 +7,7 @@ One fit (3 s budget) is shared by the tests that need a model.
 """
 import glob
 import importlib.util
+import math
 import multiprocessing
 import os
 import shutil
@@ -423,7 +424,7 @@ def test_turntable_writes_outputs_restores_camera_and_keeps_views_on_cancel(ext,
     cam = bpy.context.scene.camera
     before = [list(r) for r in cam.matrix_world]
     out = tmp_path / "tt"
-    assert bpy.ops.qnet.turntable(step=120.0, directory=str(out), axis='Z', width=W, height=H) == {'FINISHED'}
+    assert bpy.ops.qnet.turntable(step=math.radians(120), directory=str(out), axis='Z', width=W, height=H) == {'FINISHED'}
     assert [list(r) for r in cam.matrix_world] == before
     assert (out / "turntable_Z.csv").exists()
     for name in ("error_vs_angle_Z.png", "time_vs_angle_Z.png"):
@@ -464,7 +465,7 @@ def test_turntable_writes_outputs_restores_camera_and_keeps_views_on_cancel(ext,
 
     work.render_images = failing
     try:
-        msg = run_error(bpy.ops.qnet.turntable, step=120.0, directory=str(tmp_path / "tt3"), width=W, height=H)
+        msg = run_error(bpy.ops.qnet.turntable, step=math.radians(120), directory=str(tmp_path / "tt3"), width=W, height=H)
     finally:
         work.render_images = real
     assert "Boom in view two." in msg
@@ -609,11 +610,12 @@ def test_modal_flow_progress_finish_and_escape(ext, tmp_path, monkeypatch):
     ctx = _Context(bpy)
     assert op.invoke(ctx, _Event('LEFTMOUSE')) == {'RUNNING_MODAL'}
     names = [c[0] for c in ctx.window_manager.calls]
-    assert names[:3] == ["event_timer_add", "modal_handler_add", "progress_begin"]
+    assert names[:2] == ["event_timer_add", "modal_handler_add"]
     assert _drive(op, ctx, escape_after=20) == {'CANCELLED'}
     assert reports and reports[-1][0] == {'WARNING'} and "cancelled" in reports[-1][1]
     names = [c[0] for c in ctx.window_manager.calls]
-    assert "progress_update" in names and names[-2:] == ["event_timer_remove", "progress_end"]
+    assert names[-1] == "event_timer_remove"
+    assert not [n for n in names if n.startswith("progress_")]     # no cursor taken over for the whole job
     assert any(t and "Q-Net fit of 'Domain'" in t for t in ctx.workspace.status) and ctx.workspace.status[-1] is None
     assert dom.qnet.data == before
     # A render to completion: images written on the main thread by finish().
@@ -629,7 +631,7 @@ def test_modal_flow_progress_finish_and_escape(ext, tmp_path, monkeypatch):
     pose = (tuple(cam.location), tuple(cam.rotation_euler), tuple(cam.scale))
     seen = []
     op, reports = _modal_operator("QNET_OT_turntable", bpy, module="op_turntable", axis='Z', distance=0.0,
-                                  step=10.0, directory=str(tmp_path / "tt_modal"), width=W, height=H)
+                                  step=math.radians(10), directory=str(tmp_path / "tt_modal"), width=W, height=H)
     real_describe = op.describe
     op.describe = lambda job: (real_describe(job), seen.append(tuple(cam.location)))[0]
     ctx = _Context(bpy)
@@ -798,11 +800,11 @@ def test_range_fit_stores_a_sequence_and_renders_each_frame_with_its_own_proxy(e
     labels, _ = _draw_all(bpy)
     assert any("Frame 37 is not fitted" in t for t in labels)
     # The turntable likewise: refused at frame 37, that frame's proxy at frame 40.
-    msg = run_error(bpy.ops.qnet.turntable, step=180.0, directory=str(tmp_path / "tt37"), width=W, height=H)
+    msg = run_error(bpy.ops.qnet.turntable, step=math.pi, directory=str(tmp_path / "tt37"), width=W, height=H)
     assert "Frame 37 was not fitted; this proxy sequence holds frames 38-40" in msg
     assert not (tmp_path / "tt37").exists()
     sc.frame_set(40)
-    assert bpy.ops.qnet.turntable(step=180.0, directory=str(tmp_path / "tt40"), width=W, height=H) == {'FINISHED'}
+    assert bpy.ops.qnet.turntable(step=math.pi, directory=str(tmp_path / "tt40"), width=W, height=H) == {'FINISHED'}
     from qnet_addon.turntable import read_csv
     assert len(read_csv(str(tmp_path / "tt40" / "turntable_Z.csv"))) == 2
     # The scene's range, with its step; a range that ends before it starts: one sentence, the model kept.

@@ -9,8 +9,10 @@ CLASSES = (*panel.CLASSES,)
 def register():
     for cls in CLASSES:
         bpy.utils.register_class(cls)
+    panel.register_icons()
 
 
 def unregister():
+    panel.unregister_icons()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -3,9 +3,40 @@
 import bpy
 from bpy.types import Panel
 
-from ..operators import jobs, state
+from ..operators import common, state
 from ..qnet_addon.io.blender_domain import find_fluid_domain_modifier
 from ..qnet_addon.io.mantaflow import frames_text
+
+# The error overlay's legend: one small icon per stop, filled with the overlay's colour there (icons,
+# not colour properties: a colour field would look editable and change nothing).
+_LEGEND = {}
+_SWATCH = 16
+
+
+def register_icons():
+    try:
+        import bpy.utils.previews
+    except ImportError:
+        return
+    pcoll = bpy.utils.previews.new()
+    for i, (r, g, b) in enumerate(state.legend_colours()):
+        icon = pcoll.new(f"qnet_legend_{i}")
+        icon.icon_size = (_SWATCH, _SWATCH)
+        icon.icon_pixels_float = [r, g, b, 1.0] * (_SWATCH * _SWATCH)
+    _LEGEND["icons"] = pcoll
+
+
+def unregister_icons():
+    pcoll = _LEGEND.pop("icons", None)
+    if pcoll is not None:
+        import bpy.utils.previews
+        bpy.utils.previews.remove(pcoll)
+
+
+def legend_icon(i):
+    """The icon id of legend swatch ``i`` (0: none, e.g. without a GPU)."""
+    pcoll = _LEGEND.get("icons")
+    return pcoll[f"qnet_legend_{i}"].icon_id if pcoll is not None else 0
 
 
 
@@ -23,7 +54,7 @@ def _why(layout, *messages):
 
 
 def _busy():
-    job = jobs.active()
+    job = common.running_job()             # cheap: draw runs many times a second during a job
     return f"A {job.kind} is running" if job else None
 
 
@@ -41,7 +72,7 @@ class QNET_PT_main(_QNetPanel):
 
     def draw(self, context):
         layout = self.layout
-        job = jobs.active()
+        job = common.running_job()
         if job is None:
             obj = state.resolve_domain(context)
             layout.label(text=f"Domain: {obj.name}" if obj else "No smoke domain",
@@ -146,8 +177,10 @@ class QNET_PT_fit(_Sub):
         row = layout.row()
         row.enabled = s.stop == 'TARGET' or s.neurons_auto or s.bricks_auto
         row.prop(s, "target_error")
-        layout.prop(s, "device")
-        if not state.torch_available():
+        python_problem = state.fit_python_problem(context)
+        if python_problem:
+            layout.label(text=python_problem, icon='ERROR')
+        elif not state.torch_available():
             box = layout.box()
             box.label(text="Fitting needs PyTorch (not installed).", icon='ERROR')
             from ..operators.op_deps import TORCH_SIZE
@@ -155,6 +188,7 @@ class QNET_PT_fit(_Sub):
             if not bpy.app.online_access:
                 box.label(text="Online access is off (Preferences > System > Network).", icon='INTERNET_OFFLINE')
             box.operator("qnet.install_torch", icon='IMPORT')
+            box.label(text="Or set a Python that has it in the extension's preferences.")
         from ..operators import op_deps
         if op_deps.install_message():
             layout.label(text=op_deps.install_message(), icon='INFO')
@@ -177,7 +211,6 @@ class QNET_PT_render(_Sub):
         layout.prop(s, "output")
         layout.prop(s, "density_multiplier")
         col = layout.column(align=True)
-        col.prop(s, "workers")
         col.prop(s, "schedule")
         col.prop(s, "chunk")
         col = layout.column(align=True)
@@ -219,6 +252,9 @@ class QNET_PT_results(_Sub):
         if not last:
             col.label(text="No render yet", icon='INFO')
             return
+        if not state.results_present(last):          # removed, or reopened black from an older file
+            col.label(text="The last render's OD images are gone; render again", icon='INFO')
+            return
         size = last.get("size", [0, 0])
         col.label(text=f"Render of frame {last.get('frame')} at {size[0]}x{size[1]}", icon='RENDER_RESULT')
         for m, t in last.get("timings", {}).items():
@@ -238,14 +274,15 @@ class QNET_PT_results(_Sub):
             vmax = context.scene.qnet.error_max
             col.label(text=f"Colour = |tau_qnet - tau_dda| / (tau_dda + {last.get('slack', 0.1):g})")
             col.label(text=f"over the DDA transmittance (grey), {state.LEGEND_MAP} map:")
-            legend = getattr(context.window_manager, "qnet_legend", None)
-            swatches = box.row(align=True)
             ticks = box.row(align=True)
             for i, x in enumerate(state.LEGEND_STOPS):
-                if legend is not None:
-                    swatches.prop(legend, f"c{i}", text="")
                 last_stop = i == len(state.LEGEND_STOPS) - 1
-                ticks.label(text=f"{'>=' if last_stop else ''}{vmax * x:.3g}")
+                text = f"{'>=' if last_stop else ''}{vmax * x:.3g}"
+                icon = legend_icon(i)
+                if icon:
+                    ticks.label(text=text, icon_value=icon)
+                else:
+                    ticks.label(text=text)
 
 
 def _draw_sequence(context, col, fit):
@@ -278,7 +315,7 @@ class QNET_PT_turntable(_Sub):
         layout.prop(s, "turntable_step")
         layout.prop(s, "turntable_dir")
         _why(layout, state.domain_problem(context), state.camera_problem(context),
-             state.model_problem(context), _busy())
+             state.model_problem(context), state.relative_path_problem(s.turntable_dir, "output folder"), _busy())
         layout.operator("qnet.turntable", icon='FILE_MOVIE')
         last = state.load_json(s.last_turntable)
         if last:
