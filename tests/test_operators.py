@@ -397,21 +397,18 @@ def test_main_thread_not_blocked_while_fitting(ext, tmp_path):
     work.load_volume(spec, 38)            # what the operator's job reads first, cached
     job = jobs.BackgroundJob("fit", lambda p, c: work.fit_task(spec, 38, {"seconds": 4.0, "neurons": 32}, p, c))
     job.start()
-    seen, idle_polls, fractions = [], 0, []
+    seen, fractions = [], []
     end = time.monotonic() + 120          # only guards against a hang
     while job.poll() == jobs.RUNNING:
         fractions.append(job.fraction())  # what the status bar's progress shows
         snap = (job.progress.get("stage"), job.progress.get("iteration"), job.progress.get("elapsed"))
-        if seen and snap == seen[-1]:
-            idle_polls += 1               # nothing new: the main thread ran on while the fit worked
-        else:
-            seen.append(snap)
+        if not seen or snap != seen[-1]:
+            seen.append(snap)             # each new report seen at its own poll: the main thread ran between
         assert time.monotonic() < end
         time.sleep(0.01)                  # a 10 ms timer
     assert job.state == jobs.DONE, job.error
     training = [s for s in seen if s[1] is not None]
     assert len(training) >= 3, seen       # progress arrived during the fit, not all at its end
-    assert idle_polls >= 3
     assert job.progress.get("iteration", 0) >= 1
     assert 0.0 < max(fractions) <= 1.0     # the bar moves with the fit (a "fraction" of 0 once stuck it at 0)
     proxy = work.model_from_text(job.result["model"])

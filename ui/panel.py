@@ -177,6 +177,9 @@ class QNET_PT_fit(_Sub):
         row = layout.row()
         row.enabled = s.stop == 'TARGET' or s.neurons_auto or s.bricks_auto
         row.prop(s, "target_error")
+        prefs = state.preferences(context)
+        layout.label(text=f"Device {prefs.device}, {prefs.workers or 'one per core'} render workers "
+                          "(extension preferences)", icon='PREFERENCES')
         python_problem = state.fit_python_problem(context)
         if python_problem:
             layout.label(text=python_problem, icon='ERROR')
