@@ -13,8 +13,9 @@ whatever the checkout folder is called) has no side effects and cannot fail.
 
 def _modules():
     from . import operators, ui
+    from .operators import session_pool   # the kernels' cache folder and the render pool: first in, last out
 
-    return (operators, ui)
+    return (session_pool, operators, ui)
 
 
 def register():

@@ -67,7 +67,7 @@ from .errors import (QNetError, RenderCancelled, WorkerDied, cancel_test, descri
                      worker_died)
 from .procs import CORE_PARENT, python_executable
 
-__all__ = ["render", "RenderPool", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
+__all__ = ["render", "RenderPool", "SessionPool", "SESSION", "qnet_reference", "RenderResult", "RenderCancelled", "WorkerDied",
            "METHODS", "SHM_PREFIX"]
 
 
@@ -676,6 +676,91 @@ class RenderPool:
                                   "backends": {m: e.backend for m, e in job.entries.items()},
                                   "density_multiplier": job.density_multiplier,
                                   "pool_pids": self.pids()})
+
+
+# --------------------------------------------------------------------------
+# One pool for an application session (Blender's)
+# --------------------------------------------------------------------------
+
+class SessionPool:
+    """At most one :class:`RenderPool` kept between renders while :attr:`enabled`, so that a
+    single render (the panel's Render button) does not pay for process start-up, imports and
+    kernel loading each time.
+
+    ::
+
+        SESSION.enable()                          # the extension's register()
+        with SESSION.use(workers=2) as rp:        # rp: a running RenderPool, or None when disabled
+            ...
+        SESSION.close()                           # a new file: the workers stop (started again on use)
+        SESSION.disable()                         # unregister(): close, and no pool from now on
+
+    The pool is started afresh when the workers asked for, the pool options or the import
+    path differ from those it was started with (the workers copied the import path when they
+    started, e.g. before PyTorch was installed).  :meth:`use` holds a lock for the render, so
+    :meth:`close` from another thread waits for a running render to end (it is cancelled
+    first by whoever closes) before it stops the workers; after ``timeout`` it stops them anyway.
+    """
+
+    def __init__(self):
+        import threading
+
+        self._lock = threading.RLock()
+        self._pool = None
+        self._key = None
+        self.enabled = False
+
+    @property
+    def running(self) -> bool:
+        return self._pool is not None and self._pool.running
+
+    def pids(self):
+        pool = self._pool
+        return pool.pids() if pool is not None else []
+
+    def enable(self):
+        self.enabled = True
+
+    def disable(self, timeout=30.0):
+        self.enabled = False
+        self.close(timeout)
+
+    @contextlib.contextmanager
+    def use(self, workers=None, **pool_args):
+        """The session's pool for ``workers`` and the :data:`POOL_ARGS` ``pool_args`` (started if
+        need be), held for the ``with`` block; None when the session pool is disabled."""
+        if not self.enabled:
+            yield None
+            return
+        workers, start_method, _ = _check_workers(workers, pool_args.pop("start_method", None))
+        init = pool_args.get("worker_init")
+        key = (workers, start_method, init if isinstance(init, str) else id(init),
+               repr(pool_args.get("worker_init_args", ())), tuple(sys.path))
+        with self._lock:
+            if self._pool is not None and self._key != key:
+                self._close_locked()
+            if self._pool is None:
+                self._pool = RenderPool(workers, start_method, **pool_args)
+                self._key = key
+            yield self._pool
+
+    def close(self, timeout=30.0):
+        """Stop the workers (no-op when none run); the next :meth:`use` starts new ones."""
+        got = self._lock.acquire(timeout=timeout)
+        try:
+            self._close_locked()
+        finally:
+            if got:
+                self._lock.release()
+
+    def _close_locked(self):
+        pool, self._pool, self._key = self._pool, None, None
+        if pool is not None:
+            pool.close()
+
+
+#: The session pool of this process (enabled by the Blender extension's register()).
+SESSION = SessionPool()
 
 
 # --------------------------------------------------------------------------

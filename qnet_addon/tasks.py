@@ -278,7 +278,9 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation=None, 
         timings = {m: float(per_method.get(m, t.get("render_s", 0.0))) for m in methods}
         stats = dict(r.stats or {})
         stats.update(renderer="pool", workers=r.workers, schedule=r.schedule, chunk=r.chunk,
-                     wall_s=t.get("wall_s"), setup_s=t.get("setup_s"), render_s=t.get("render_s"))
+                     wall_s=t.get("wall_s"), setup_s=t.get("setup_s"), render_s=t.get("render_s"),
+                     backends=dict(r.meta.get("backends", {})), threads=r.workers,
+                     fallback=_fallbacks(r.meta.get("backends", {})))
         return dict(r.images), timings, stats
     from . import integrators
     from .render import render_method
@@ -298,7 +300,48 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation=None, 
                                backend=chosen[m].backend)
         timings[m] = time.perf_counter() - t0
         images[m] = np.asarray(tau, dtype=np.float64)
-    return images, timings, {"renderer": "single-process"}
+    from .jit import numba_threads
+
+    backends_run = {m: e.backend for m, e in chosen.items()}
+    return images, timings, {"renderer": "single-process", "backends": backends_run,
+                             "threads": numba_threads() or 1, "fallback": _fallbacks(backends_run)}
+
+
+def _fallbacks(backends_run):
+    """``{method: why}`` for each method that ran on a backend other than its best one (e.g. the
+    NumPy DDA because numba does not import here: "numba not importable: ...")."""
+    from . import integrators
+
+    out = {}
+    for m, b in backends_run.items():
+        best = integrators.entries(m)[0]
+        if best.backend != b:
+            out[m] = best.unavailable() or f"the {b} backend was asked for"
+    return out
+
+
+def backend_lines(summary):
+    """What the panel says about the backends of a render (:func:`render_summary`), one line each:
+    "DDA: numba (2 worker processes)", "DDA: NumPy fallback: numba not importable: ..."."""
+    names = {"numba": "numba", "numpy": "NumPy", "torch": "PyTorch"}
+    lines = []
+    threads = summary.get("threads")
+    pooled = summary.get("renderer") == "pool"
+    for m, b in (summary.get("backends") or {}).items():
+        try:
+            label = method_label(m)
+        except QNetError:
+            label = m
+        why = (summary.get("fallback") or {}).get(m)
+        if why:
+            lines.append(f"{label}: {names.get(b, b)} fallback: {why}")
+        elif isinstance(threads, int) and threads > 0:
+            unit = ("worker process" if pooled else "thread") + ("es" if pooled and threads != 1 else
+                                                                  "s" if threads != 1 else "")
+            lines.append(f"{label}: {names.get(b, b)} ({threads} {unit})")
+        else:
+            lines.append(f"{label}: {names.get(b, b)}")
+    return lines
 
 
 def error_overlay(tau, tau_ref, slack=0.1, vmax=0.1, alpha=0.65, colormap="magma"):  # legend: state.LEGEND_MAP
@@ -322,11 +365,18 @@ def render_task(spec_dict, frame, camera_dict, model_text, settings, progress, c
     proxy = None
     if any(integrators.get(m).source == "proxy" for m in methods):
         proxy = model_for_volume(model_text, vol, frame)
-    images, timings, stats = render_images(
-        camera, methods, volume=vol, proxy=proxy, interpolation=settings.get("interpolation"),
-        density_multiplier=settings.get("density_multiplier", 1.0), resolution=settings.get("resolution"),
-        workers=settings.get("workers"), schedule=settings.get("schedule", "dynamic"),
-        chunk=settings.get("chunk", 4096), cancel=cancel, progress=progress, backend=settings.get("backend"))
+    from . import pool
+
+    # The session's pool when the application keeps one (Blender: operators/session_pool.py), so a
+    # single render skips the workers' start-up; otherwise workers for this render only.
+    pool_args = {k: v for k, v in POOL_OPTIONS.items() if k in pool.POOL_ARGS and k != "workers"}
+    with pool.SESSION.use(settings.get("workers"), **pool_args) as session_pool:
+        images, timings, stats = render_images(
+            camera, methods, volume=vol, proxy=proxy, interpolation=settings.get("interpolation"),
+            density_multiplier=settings.get("density_multiplier", 1.0), resolution=settings.get("resolution"),
+            workers=settings.get("workers"), schedule=settings.get("schedule", "dynamic"),
+            chunk=settings.get("chunk", 4096), cancel=cancel, progress=progress, backend=settings.get("backend"),
+            render_pool=session_pool)
     out = {"images": images, "timings": timings, "stats": stats, "source": source_info(vol),
            "frame": int(frame), "domain": spec_dict.get("name")}
     ref, approx = integrators.COMPARE
@@ -345,7 +395,9 @@ def render_summary(result):
     s = {"timings": {k: float(v) for k, v in result["timings"].items()},
          "wall_s": st.get("wall_s"), "renderer": st.get("renderer"), "workers": st.get("workers"),
          "frame": result.get("frame"), "domain": result.get("domain"),
-         "size": list(next(iter(result["images"].values())).shape[::-1])}
+         "size": list(next(iter(result["images"].values())).shape[::-1]),
+         "backends": dict(st.get("backends") or {}), "threads": st.get("threads"),
+         "fallback": dict(st.get("fallback") or {})}
     if "summary" in result:
         s["metrics"] = result["summary"]
         s["slack"] = result.get("slack", 0.1)

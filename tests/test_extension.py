@@ -34,12 +34,9 @@ def _run_tool(*args):
 
 @pytest.fixture(scope="module")
 def built_zip(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ext_build")
-    r = _run_tool("build", "--source-dir", ROOT, "--output-dir", str(out))
-    assert r.returncode == 0, r.stdout + r.stderr
-    zips = glob.glob(str(out / "*.zip"))
-    assert len(zips) == 1
-    return zips[0]
+    # This platform's zip, with its numba and llvmlite wheels (tools/build_extension.py --here).
+    from tests import extension_build
+    return extension_build.here_zip(tmp_path_factory)
 
 
 def test_build_and_validate(built_zip):
@@ -55,6 +52,7 @@ def test_build_and_validate(built_zip):
         # The speed-against-error report and its bench drivers are not shipped (they need samples/).
         assert "report" not in os.path.basename(name) and "bench" not in name
         assert "__pycache__" not in name and not name.endswith((".pyc", ".blend", ".bin", ".zip"))
+        assert not name.startswith("wheels/") or name.endswith(".whl")
     # Nor does any shipped module import them (or the repository's samples and tests).
     for name in names:
         if name.endswith(".py"):

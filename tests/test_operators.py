@@ -110,6 +110,7 @@ def ext_mod(name):
 
 
 def no_leaks():
+    sys.modules[f"{PKG}.qnet_addon.pool"].SESSION.close()   # the session pool stays up by design
     assert multiprocessing.active_children() == []
     assert glob.glob(f"/dev/shm/qnet_{os.getpid():x}_*") == []
     assert ext_mod("jobs").all_jobs() == []

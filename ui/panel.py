@@ -223,6 +223,9 @@ class QNET_PT_results(_Sub):
         col.label(text=f"Render of frame {last.get('frame')} at {size[0]}x{size[1]}", icon='RENDER_RESULT')
         for m, t in last.get("timings", {}).items():
             col.label(text=f"{'Q-Net' if m == 'qnet' else 'DDA'}: {t:.3f} s")
+        from ..qnet_addon.tasks import backend_lines
+        for line in backend_lines(last):         # which kernel ran, and why when it is a fallback
+            col.label(text=line, icon='ERROR' if "fallback" in line else 'NONE')
         met = last.get("metrics")
         if met:
             from ..qnet_addon.metrics import SLACKS

@@ -414,7 +414,8 @@ def import_modules(names) -> None:
 
 def _needs_numba():
     from . import dda
-    return None if dda._numba is not None else "numba is not installed or does not match this NumPy"
+    from ..jit import numba_problem
+    return None if dda._numba is not None else (numba_problem() or "numba did not import with the DDA")
 
 
 def _needs_torch():
@@ -462,7 +463,8 @@ _QNET = dict(method="qnet", label="Q-Net", description="Closed-form optical dept
              source="proxy", fields=("proxy",), exact=True)
 def _needs_qnet_numba():
     from ..proxy import kernel_numba
-    return None if kernel_numba.available() else "numba is not installed or does not match this NumPy"
+    from ..jit import numba_problem
+    return None if kernel_numba.available() else (numba_problem() or "numba did not import with the Q-Net kernel")
 
 
 # The compiled kernel is the default where numba imports; NumPy stays the reference and the fallback.
