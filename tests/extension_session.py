@@ -3,8 +3,8 @@ without numba (tests/extension_build.py), its user folders under ``BLENDER_USER_
 
     python tests/extension_session.py REQUEST.json RESULT.json
 
-REQUEST: ``{"step": "install" | "reuse", "zip", "repo_dir", "blend", "frame", "renders", "size",
-"methods", "fit_seconds"}``.
+REQUEST: ``{"step": "install" | "reuse", "zip", "repo_dir", "blend", "frame", "renders", "size"
+(0, 0: the scene's), "methods", "fit_seconds" (0: no fit)}``.
 
 ``install``: numba does not import; the zip is installed (Blender installs its wheels, offline),
 the repository and the enabled extension are saved in the user preferences, the domain is fitted
@@ -95,10 +95,11 @@ def main(request_path, result_path):
         bpy.ops.wm.open_mainfile(filepath=req["blend"])
         sc = bpy.context.scene
         sc.frame_set(req["frame"])
-        sc.qnet.neurons = 16
-        t = time.perf_counter()
-        res["fit"] = sorted(bpy.ops.qnet.fit(seconds=req["fit_seconds"]))
-        res["fit_s"] = time.perf_counter() - t
+        if req["fit_seconds"]:
+            sc.qnet.neurons = 16
+            t = time.perf_counter()
+            res["fit"] = sorted(bpy.ops.qnet.fit(seconds=req["fit_seconds"]))
+            res["fit_s"] = time.perf_counter() - t
         bpy.ops.wm.save_mainfile(filepath=req["blend"])
     else:
         bpy.ops.wm.open_mainfile(filepath=req["blend"])
