@@ -103,6 +103,14 @@ def _qnet_types(bpy):
 
 def test_install_use_uninstall_leaves_nothing(blender, built_zip, tmp_path):
     bpy = blender
+    # The zip carries numba's wheels, which Blender installs into the user folder and removes on
+    # uninstall. Numba loads parts of itself lazily (at its first compile); had this process first
+    # imported it from the installed wheels, those parts would be gone for the tests after this one.
+    # Here numba is the venv's, loaded in full before the install (tests/test_extension_wheels.py
+    # checks, in child sessions without the venv's numba, that the installed wheels are what runs).
+    import numba
+
+    numba.njit(lambda x: x + 1)(1)
     repo_dir = tmp_path / "repo"
     repo_dir.mkdir()
     handlers_before = _handler_counts(bpy)
