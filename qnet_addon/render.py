@@ -52,19 +52,31 @@ def camera_rays(camera: CameraSpec, resolution=None):
 
 
 def render_method(method, source, camera: CameraSpec, interpolation=None, density_multiplier=1.0,
-                  resolution=None, allow_inside=False, backend=None, **options):
+                  resolution=None, allow_inside=False, backend=None, warm=False, **options):
     """Optical depth image (H, W) of ``camera`` by the registered integrator ``method``
     (:mod:`.integrators`; ``backend`` None: the best available), plus timings and counts.
 
     ``source`` is what the method integrates from: a Volume (checked with
     :func:`check_renderable` for the entry's field) or a proxy.  The camera's clip
-    range limits every method alike."""
+    range limits every method alike.
+
+    ``warm``: first integrate one image row, timed as ``warmup_s``, so that
+    ``integrate_s`` is the frame time of loaded kernels (a compiled kernel's first
+    call loads or compiles it and starts its threads: 0.26 s against 0.013 s for the
+    sample's DDA at 160x120)."""
     entry = integrators.get(method, backend)
     field = entry.field(interpolation)
     if entry.source == "volume":
         check_renderable(source, allow_inside, camera, field)
     t0 = time.perf_counter()
     o, d, t_near, t_far = camera_rays(camera, resolution)
+    warmup_s = None
+    if warm:
+        r = o.shape[0] // 2
+        tw = time.perf_counter()
+        entry.integrate(source, o[r:r + 1], d[r:r + 1], interpolation=field, density_multiplier=density_multiplier,
+                        t_min=_row(t_near, r), t_max=_row(t_far, r), return_steps=entry.steps, **options)
+        warmup_s = time.perf_counter() - tw
     t1 = time.perf_counter()
     out = entry.integrate(source, o, d, interpolation=field, density_multiplier=density_multiplier,
                           t_min=t_near, t_max=t_far, return_steps=entry.steps, **options)
@@ -75,6 +87,8 @@ def render_method(method, source, camera: CameraSpec, interpolation=None, densit
             "rays": int(h * w), "ray_setup_s": t1 - t0, "integrate_s": t2 - t1,
             "tau_max": float(tau.max()), "tau_mean": float(tau.mean()),
             "density_multiplier": float(density_multiplier)}
+    if warmup_s is not None:
+        info["warmup_s"] = warmup_s
     if steps is not None:
         info.update(rays_hit=int(np.count_nonzero(steps)), voxel_steps=int(steps.sum()))
     if entry.source == "proxy":
@@ -82,20 +96,25 @@ def render_method(method, source, camera: CameraSpec, interpolation=None, densit
     return tau, info
 
 
+def _row(clip, r):
+    return clip if clip is None or np.ndim(clip) == 0 else clip[r:r + 1]
+
+
 def render_dda(volume, camera: CameraSpec, interpolation=None, density_multiplier=1.0,
-               resolution=None, allow_inside=False, backend=None):
+               resolution=None, allow_inside=False, backend=None, warm=False):
     """Optical depth image (H, W) by exact DDA, plus timings and counts (``march_s``)."""
     tau, info = render_method("dda", volume, camera, interpolation, density_multiplier, resolution,
-                              allow_inside, backend)
+                              allow_inside, backend, warm=warm)
     info["march_s"] = info["integrate_s"]
     return tau, info
 
 
-def render_qnet(proxy, camera: CameraSpec, density_multiplier=1.0, resolution=None, backend=None, device=None):
+def render_qnet(proxy, camera: CameraSpec, density_multiplier=1.0, resolution=None, backend=None, device=None,
+                warm=False):
     """Optical depth image (H, W) from the proxy's closed form, plus timings (``qnet_s``)."""
     options = {} if device is None else {"device": device}
     tau, info = render_method("qnet", proxy, camera, None, density_multiplier, resolution, backend=backend,
-                              **options)
+                              warm=warm, **options)
     info["qnet_s"] = info["integrate_s"]
     return tau, info
 
@@ -104,16 +123,19 @@ def render_both(volume, proxy, camera: CameraSpec, interpolation=None, density_m
                 resolution=None, allow_inside=False, slack=0.1, backend=None):
     """Q-Net and exact DDA images of the same view, with the error maps and figures.
 
-    ``backend``: None, one name for both, or ``{"dda": ..., "qnet": ...}``."""
+    ``backend``: None, one name for both, or ``{"dda": ..., "qnet": ...}``.  Both
+    methods are timed with loaded kernels (``warm``), so ``speedup_qnet_vs_dda``
+    compares frame times; each one's first-call cost is ``kernel_load_s``."""
     from . import metrics
 
     proxy.check_matches(volume)
     chosen = integrators.resolve(integrators.COMPARE, backend)
     tau_dda, dinfo = render_dda(volume, camera, interpolation, density_multiplier, resolution, allow_inside,
-                                chosen["dda"].backend)
-    tau_q, qinfo = render_qnet(proxy, camera, density_multiplier, resolution, chosen["qnet"].backend)
+                                chosen["dda"].backend, warm=True)
+    tau_q, qinfo = render_qnet(proxy, camera, density_multiplier, resolution, chosen["qnet"].backend, warm=True)
     info = {"method": "both", "dda": dinfo, "qnet": qinfo,
             "speedup_qnet_vs_dda": dinfo["march_s"] / max(qinfo["qnet_s"], 1e-12),
+            "kernel_load_s": {"dda": dinfo["warmup_s"], "qnet": qinfo["warmup_s"]},
             "metrics": metrics.summary(tau_q, tau_dda)}
     maps = metrics.error_maps(tau_q, tau_dda, slack=slack)
     return {"dda": tau_dda, "qnet": tau_q}, maps, info
