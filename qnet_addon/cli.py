@@ -143,8 +143,10 @@ def cmd_export_camera(args):
         raise QNetError(f"export-camera reads a .blend's camera, not {args.input!r}; give a .blend file.")
     scene = extract(args.input, frame=args.frame, camera=args.camera)
     cam = CameraSpec.from_dict(scene["camera"])
+    # the source lets `render x.vdb --camera-json` warn that a .vdb lacks the .blend's domain placement
+    data = {**cam.to_dict(), "source": {"blend": os.path.abspath(args.input), "frame": scene.get("frame")}}
     with out:
-        out.stage(args.output, (json.dumps(cam.to_dict(), indent=1) + "\n").encode("utf-8"))
+        out.stage(args.output, (json.dumps(data, indent=1) + "\n").encode("utf-8"))
         out.commit()
     return {"output": args.output, "camera": cam.to_dict()}
 
@@ -387,6 +389,33 @@ def _render_size(args, camera, both):
     return resolution
 
 
+def _blend_of_camera(path):
+    """The .blend a camera JSON was exported from (its ``source``), or None."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            src = json.load(fh).get("source")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return src.get("blend") if isinstance(src, dict) else None
+
+
+def vdb_placement_warning(input_path, camera_json):
+    """The warning for a .vdb rendered through a camera exported from a .blend, or None.
+
+    A .vdb holds a grid in its own index space (a Mantaflow cache file: the domain's
+    local space), not the domain object's world matrix, which only the .blend knows;
+    through that .blend's camera the smoke is drawn off its place (the sample's plume:
+    about 200 px off and smaller) with nothing else to show it."""
+    if os.path.splitext(input_path)[1].lower() != ".vdb" or not camera_json:
+        return None
+    blend = _blend_of_camera(camera_json)
+    if blend is None:
+        return None
+    return (f"{input_path} has no smoke domain's placement, but the camera comes from {blend}: the smoke is "
+            "likely drawn away from where Blender shows it; render the .blend itself (or `export-volume` the "
+            ".blend) to place the smoke as Blender does.")
+
+
 def cmd_render(args):
     from .io.camera import CameraSpec
     from .io.imageio import png_bytes, transmittance_preview
@@ -408,6 +437,9 @@ def cmd_render(args):
         raise QNetError(f"--model is only used with a method that renders a fitted model, not --method {args.method}.")
     camera = CameraSpec.from_json(args.camera_json) if args.camera_json else None
     vol, cam_dict, info = load_input(args.input, args.frame, args.domain, args.grid, args.camera)
+    warning = vdb_placement_warning(args.input, args.camera_json)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr, flush=True)
     if camera is None:
         if cam_dict is None:
             raise QNetError("No camera: give --camera-json CAMERA.json (see `export-camera`) or render a .blend "
@@ -460,6 +492,7 @@ def cmd_render(args):
     outputs = [*images, *previews]
     t3 = time.perf_counter()
     return {"input": args.input, **info, "volume": volume_summary(vol), "render": rinfo, "outputs": outputs,
+            **({"warnings": [warning]} if warning else {}),
             "timings": {"load_s": t1 - t0, "render_s": t2 - t1, "write_s": t3 - t2, "total_s": t3 - t0}}
 
 

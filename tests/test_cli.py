@@ -88,7 +88,36 @@ def test_resolution_override_and_vdb_input(tmp_path):
                "--interpolation", "nearest", "-o", tmp_path / "t.npy", "--json")
     assert proc.returncode == 0, proc.stderr
     assert np.load(tmp_path / "t.npy").shape == (30, 40)
-    assert json.loads(proc.stdout)["render"]["interpolation"] == "nearest"
+    summary = json.loads(proc.stdout)
+    assert summary["render"]["interpolation"] == "nearest"
+    # The .vdb holds no domain placement and the camera came from the .blend: said on stderr and in the JSON.
+    (warning,) = summary["warnings"]
+    assert "has no smoke domain's placement" in warning and "plume.blend" in warning
+    assert proc.stderr.count("warning: ") == 1 and "render the .blend itself" in proc.stderr
+    # A camera that names no .blend (hand-written, or from an older export) and a .blend input: no warning.
+    cam = json.loads((tmp_path / "cam.json").read_text())
+    assert cam.pop("source")["blend"] == os.path.abspath(PLUME)
+    (tmp_path / "plain.json").write_text(json.dumps(cam))
+    proc = cli("render", vdb, "--camera-json", tmp_path / "plain.json", "--resolution", "40x30", "-o", tmp_path / "t.npy")
+    assert proc.returncode == 0 and "warning" not in proc.stderr, proc.stderr
+    proc = cli("render", PLUME, "--frame", FRAME, "--camera-json", tmp_path / "cam.json", "--resolution", "40x30",
+               "-o", tmp_path / "t.npy")
+    assert proc.returncode == 0 and "warning" not in proc.stderr, proc.stderr
+
+
+def test_method_both_times_loaded_kernels(tmp_path):
+    """speedup_qnet_vs_dda compares frame times: each method's first call (kernel load) is reported apart."""
+    assert cli("fit", PLUME, "--frame", FRAME, "--neurons", 4, "--bricks", 2, "--seconds", 2, "--quiet",
+               "-o", tmp_path / "m.npz").returncode == 0
+    proc = cli("render", PLUME, "--frame", FRAME, "--method", "both", "--model", tmp_path / "m.npz",
+               "--resolution", "64x48", "-o", tmp_path / "tau.exr", "--json")
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(proc.stdout)["render"]
+    assert set(r["kernel_load_s"]) == {"dda", "qnet"}
+    for m in ("dda", "qnet"):
+        assert r["kernel_load_s"][m] == r[m]["warmup_s"] > 0 and r[m]["integrate_s"] > 0
+    assert r["speedup_qnet_vs_dda"] == pytest.approx(r["dda"]["integrate_s"] / r["qnet"]["integrate_s"])
+    assert sorted(os.listdir(tmp_path)) == ["m.npz", "tau_Terr.exr", "tau_dda.exr", "tau_qnet.exr", "tau_relerr.exr"]
 
 
 @pytest.mark.parametrize("args,pattern", [

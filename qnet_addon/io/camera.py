@@ -233,6 +233,9 @@ class CameraSpec:
                 f"Camera description version {version!r} is not supported; this build reads "
                 f"version {CAMERA_VERSION}.")
         fov = d.pop("fov", None)
+        # Where the camera came from (``export-camera`` writes {"blend": path, "camera": name}): read by the
+        # CLI to warn about a .vdb drawn through a .blend's camera, and no part of the spec.
+        d.pop("source", None)
         known = {f.name for f in fields(cls)}
         unknown = sorted(k for k in d if k not in known)
         if unknown:
