@@ -194,6 +194,29 @@ def test_png_round_trip_and_top_left_origin(tmp_path):
     assert px[0, 0, 0] == 1.0 and px[..., 0].sum() == 1.0
 
 
+def test_png_rows_are_filtered_and_read_back_exactly(tmp_path):
+    """Each scanline takes the PNG filter that suits it (smooth images shrink); an independent reader
+    gets every byte back."""
+    import zlib
+    rng = np.random.default_rng(3)
+    y, x = np.mgrid[0:60, 0:80]
+    smooth = np.stack([x / 79, y / 59, (x + y) / 138], axis=-1)
+    noisy = rng.random((60, 80, 3))
+    img = np.where((y < 30)[..., None], smooth, noisy)
+    img[40:45, :, :] = 0.5                                        # flat rows
+    data = png_bytes(img)
+    idat = data[data.index(b"IDAT") + 4:data.index(b"IEND") - 8]
+    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(60, 1 + 80 * 3)
+    assert len(set(rows[:, 0].tolist())) >= 3 and rows[:, 0].max() <= 4     # several of the five filters
+    (tmp_path / "x.png").write_bytes(data)
+    _, px = read_image(tmp_path / "x.png")
+    want = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    np.testing.assert_array_equal(np.rint(px * 255).astype(np.uint8), want)
+    unfiltered = zlib.compress(np.concatenate([np.zeros((60, 1), np.uint8), (smooth * 255 + 0.5).astype(np.uint8)
+                                               .reshape(60, -1)], axis=1).tobytes(), 6)
+    assert len(png_bytes(smooth)) < len(unfiltered) / 2
+
+
 def test_image_writers_reject_bad_shapes():
     from qnet_addon.errors import QNetError
     with pytest.raises(QNetError):

@@ -74,13 +74,34 @@ def png_bytes(image):
     h, w = a.shape[:2]
     if h < 1 or w < 1:
         raise QNetError("A PNG needs at least 1x1 pixels.")
-    raw = np.concatenate([np.zeros((h, 1), np.uint8), a.reshape(h, w * ch)], axis=1).tobytes()
+    raw = _filtered_rows(a.reshape(h, w * ch), ch).tobytes()
 
     def chunk(kind, payload):
         return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload) & 0xFFFFFFFF)
 
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0))
             + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def _filtered_rows(rows, bpp):
+    """PNG scanlines (H, 1 + W*bpp), each with the filter (None, Sub, Up, Average, Paeth) that
+    makes it smallest by the usual heuristic (least sum of |signed bytes|): smooth images such as
+    colour-mapped optical depth shrink several times over unfiltered rows."""
+    x = rows.astype(np.int16)
+    left = np.zeros_like(x)
+    left[:, bpp:] = x[:, :-bpp]
+    up = np.zeros_like(x)
+    up[1:] = x[:-1]
+    upleft = np.zeros_like(x)
+    upleft[1:, bpp:] = x[:-1, :-bpp]
+    p = left + up - upleft
+    pa, pb, pc = np.abs(p - left), np.abs(p - up), np.abs(p - upleft)
+    paeth = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, upleft))
+    cand = np.stack([x, x - left, x - up, x - (left + up) // 2, x - paeth]) & 0xFF     # (5, H, W*bpp)
+    cost = np.abs(cand.astype(np.uint8).view(np.int8).astype(np.int32)).sum(axis=2)   # (5, H)
+    kind = np.argmin(cost, axis=0)
+    best = cand[kind, np.arange(x.shape[0])].astype(np.uint8)
+    return np.concatenate([kind.astype(np.uint8)[:, None], best], axis=1)
 
 
 def write_png(path, image):
