@@ -7,6 +7,7 @@ Sub-commands::
     render         INPUT -o tau.exr|tau.npy  (camera from the .blend or --camera-json)
                    --method dda|qnet|both|... [--model model.npz] [--backend NAME|METHOD=NAME]
     fit            INPUT -o model.npz [--neurons N|auto] [--bricks B|auto] [--seconds S] [--frames A-B]
+    demo           [FILE.blend] [--out out/]  (fit, render DDA and Q-Net, one side-by-side PNG, a table)
 
 Errors are reported as one sentence on stderr with exit status 2; nothing is
 written unless the command succeeds.
@@ -562,6 +563,9 @@ def build_parser():
     sp.add_argument("--seed", type=_number("--seed", positive=False, whole=True), default=0)
     sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     sp.set_defaults(func=cmd_fit)
+
+    from . import demo
+    demo.add_parser(sub, _number, _resolution, lambda a: demo.run(a, load_input, volume_summary, _fit_closing))
     return p
 
 

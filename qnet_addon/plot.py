@@ -36,7 +36,7 @@ import numpy as np
 
 from .errors import QNetError
 
-__all__ = ["line_chart", "scatter_chart", "colorbar", "text_mask", "Axes", "PALETTE", "MARKERS",
+__all__ = ["line_chart", "scatter_chart", "colorbar", "image_row", "text_mask", "Axes", "PALETTE", "MARKERS",
            "FONT", "parse_color", "nice_ticks", "log_ticks"]
 
 #: Okabe & Ito (2008) colour-blind-safe palette, as RGB in [0, 1].  Yellow last:
@@ -818,4 +818,32 @@ def colorbar(height, vmin, vmax, label="", cmap="viridis", width=None, ticks=5):
         c.text(pad + bar_w + 4 * fs, y, lab, _FG, fs, "lm")
     if label:
         c.text(w - pad - _GH * fs, h / 2, _fit(label, h - 2 * pad, fs), _FG, fs, "lm", rotate=True)
+    return c.img
+
+
+def image_row(images, captions=(), title="", footer="", gap=8, scale=2):
+    """Images side by side on white, one caption above each, a title above all and a footer below:
+    an (H, W, 3) image in [0, 1] (e.g. DDA | Q-Net | error map, with their colour bars).
+
+    ``images``: (h, w, 3) arrays in [0, 1] of any heights (top-aligned); ``captions``: one text per
+    image ("" for none), centred over it and cut to its width; text in the built-in font at ``scale``."""
+    imgs = [np.clip(np.asarray(a, dtype=np.float64), 0.0, 1.0) for a in images]
+    if not imgs or any(a.ndim != 3 or a.shape[2] != 3 or min(a.shape[:2]) < 1 for a in imgs):
+        raise QNetError("image_row needs one or more (H, W, 3) images.")
+    caps = list(captions) + [""] * (len(imgs) - len(captions))
+    line = _GH * scale + 2 * gap
+    w = gap + sum(a.shape[1] + gap for a in imgs)
+    top = (line if title else gap) + (line if any(caps) else 0)
+    h = top + max(a.shape[0] for a in imgs) + (line if footer else gap)
+    c = _Canvas(w, h)
+    if title:
+        c.text(gap, gap, _fit(title, w - 2 * gap, scale), _FG, scale, "lt")
+    x = gap
+    for a, cap in zip(imgs, caps):
+        c.img[top:top + a.shape[0], x:x + a.shape[1]] = a
+        if cap:
+            c.text(x + a.shape[1] / 2, top - gap, _fit(cap, a.shape[1], scale), _FG, scale, "cb")
+        x += a.shape[1] + gap
+    if footer:
+        c.text(gap, h - gap, _fit(footer, w - 2 * gap, scale), _FG, scale, "lb")
     return c.img

@@ -272,3 +272,61 @@ def test_fit_frames_writes_one_sequence_and_render_picks_the_frame(tmp_path):
     assert_one_sentence_error(r, r"Frame 38 was not fitted; this proxy sequence holds frames 39-40")
     r = cli("fit", PLUME, "--frames", "40-39", "-o", tmp_path / "x.npz")
     assert_one_sentence_error(r, r"--frames takes FIRST-LAST")
+
+
+def test_demo_size_is_the_cameras_aspect_at_least_640x480():
+    from qnet_addon.demo import demo_size
+    assert demo_size((160, 120)) == (640, 480)
+    assert demo_size((1920, 1080)) == (1920, 1080)
+    assert demo_size((100, 50)) == (1000, 500)
+
+
+def test_demo_fits_renders_both_and_reuses_the_model(tmp_path):
+    out = tmp_path / "out"
+    args = ["demo", "--out", out, "--resolution", "96x72", "--repeats", 1, "--json", "--seconds", 20]
+    first = cli(*args)
+    assert first.returncode == 0, first.stderr
+    r = json.loads(first.stdout)
+    names = ["plume_f0040_demo.png", "plume_f0040_model.npz", "plume_f0040_tau_dda.exr", "plume_f0040_tau_qnet.exr"]
+    assert sorted(os.listdir(out)) == names and r["frame"] == FRAME and r["resolution"] == [96, 72]
+    assert not r["model"]["reused"] and "fitting a proxy in auto mode" in first.stderr
+    for m in ("dda", "qnet"):
+        spec, px = read_image(out / f"plume_f0040_tau_{m}.exr")
+        assert (spec.width, spec.height) == (96, 72) and px.max() > 0
+        assert r["render_ms"][m] > 0 and r["kernel_load_ms"][m] > 0
+    _, dda = read_image(out / "plume_f0040_tau_dda.exr")
+    _, q = read_image(out / "plume_f0040_tau_qnet.exr")
+    from qnet_addon import metrics
+    assert r["metrics"]["mre_0.1"] == pytest.approx(metrics.summary(q[..., 0], dda[..., 0])["mre_0.1"], rel=1e-5)
+    spec, png = read_image(out / "plume_f0040_demo.png")
+    assert spec.width > 3 * 96 and spec.height > 72 and spec.nchannels == 3
+    for head in ("fit s", "render ms", "MRE(0.1)", "T err p99", "floats", "vs voxels"):
+        assert head in r["table"]
+    assert r["model"]["floats"] < r["model"]["voxels"]
+    # Unchanged input and settings: the model is reused, not rewritten.
+    stamp = os.stat(out / "plume_f0040_model.npz").st_mtime_ns
+    again = cli(*args)
+    assert again.returncode == 0, again.stderr
+    r2 = json.loads(again.stdout)
+    assert r2["model"]["reused"] and r2["model"]["key"] == r["model"]["key"] and "reusing" in again.stderr
+    assert r2["model"]["fit_seconds"] == r["model"]["fit_seconds"] and r2["metrics"] == r["metrics"]
+    assert os.stat(out / "plume_f0040_model.npz").st_mtime_ns == stamp
+    # Another fit setting: fitted again.
+    other = cli(*args[:-1], 21)
+    assert other.returncode == 0 and not json.loads(other.stdout)["model"]["reused"], other.stderr
+    assert "fit settings changed" in other.stderr
+
+
+def test_demo_table_and_refusals(tmp_path):
+    assert_one_sentence_error(cli("demo", "--out", tmp_path, "--resolution", "48x36"),
+                              r"at least 40 pixels high .* give a larger --resolution")
+    assert os.listdir(tmp_path) == []                 # refused before the fit
+    proc = cli("demo", "--out", tmp_path, "--resolution", "64x48", "--repeats", 1, "--seconds", 20)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.startswith("method"))
+    assert lines[head + 2].startswith("exact trilinear DDA") and lines[head + 3].startswith("Q-Net (auto)")
+    assert_one_sentence_error(cli("demo", tmp_path / "nope.blend", "--out", tmp_path / "o"), r"does not exist")
+    np.savez(tmp_path / "v.npz", density=np.ones((2, 2, 2), np.float32), index_to_world=np.eye(4))
+    assert_one_sentence_error(cli("demo", tmp_path / "v.npz", "--out", tmp_path / "o"), r"give a \.blend")
+    assert not (tmp_path / "o").exists()

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One entry point for a fresh machine (Debian 12, Python 3.11):
-#   bash tools/bootstrap.sh demo   -> set up .venv, render the bundled sample's optical depth
+#   bash tools/bootstrap.sh demo   -> set up .venv, fit and render the bundled sample (DDA | Q-Net | error, a table)
 #   bash tools/bootstrap.sh test   -> set up .venv, run the whole test suite
 #   bash tools/bootstrap.sh setup  -> only set up .venv
 # Safe to run again: the virtual environment is reused and pip only runs when
@@ -43,10 +43,8 @@ case "$cmd" in
   setup)
     ;;
   demo)
-    mkdir -p out
-    "$VENV/bin/python" -m qnet_addon render samples/plume/plume.blend --frame 40 \
-      -o out/plume_tau.exr --preview out/plume_tau.png --json "$@"
-    echo "optical depth written to out/plume_tau.exr (preview: out/plume_tau.png)"
+    # the demo itself is `python -m qnet_addon demo` (qnet_addon/demo.py): fit, render, picture, table
+    "$VENV/bin/python" -m qnet_addon demo "$@"
     ;;
   test)
     "$VENV/bin/python" -m pytest -q -p no:cacheprovider tests "$@"
