@@ -691,18 +691,31 @@ def run(mode="full", out="bench/results/production.json", report_dir="report/pro
     return fig
 
 
+def default_outputs(mode):
+    """(figures JSON, report folder) a mode writes without --out/--report: only the full run replaces the
+    committed ones; --quick and --tiny go to git-ignored out/."""
+    if mode == "full":
+        return os.path.join(ROOT, "bench", "results", "production.json"), os.path.join(ROOT, "report", "production")
+    return os.path.join(ROOT, "out", f"production_{mode}.json"), os.path.join(ROOT, "out", f"production_{mode}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="fewer and shorter fits, 3 rounds (a few minutes)")
     g.add_argument("--tiny", action="store_true", help="toy sizes on smoke64 (the test suite's end-to-end run)")
-    ap.add_argument("--out", default=os.path.join("bench", "results", "production.json"))
-    ap.add_argument("--report", default=os.path.join("report", "production"), help="folder for the PNGs and summary.md")
+    ap.add_argument("--out", default=None, help="figures JSON (default: the committed bench/results/production.json "
+                                               "for the full run, out/production_MODE.json for --quick and --tiny)")
+    ap.add_argument("--report", default=None, help="folder for the PNGs and summary.md (default: the committed "
+                                                  "report/production/ for the full run, out/production_MODE/ else)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--resummarise", action="store_true",
                     help="recompute the costs, findings, plots and summary from --out's figures (no timing)")
     args = ap.parse_args(argv)
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
+    out, rep = default_outputs(mode)
+    args.out = args.out or out
+    args.report = args.report or rep
 
     def job():
         if args.resummarise:

@@ -1034,7 +1034,9 @@ def build_parser():
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="smaller sizes and budgets (a few minutes)")
     g.add_argument("--tiny", action="store_true", help="toy sizes for the test suite (well under a minute)")
-    ap.add_argument("--out", default="report", help="output folder (default report/)")
+    ap.add_argument("--out", default=None,
+                    help="output folder (default: the committed report/ for the full run; out/report_quick/ or "
+                         "out/report_tiny/, which git ignores, for --quick and --tiny, so they never overwrite it)")
     ap.add_argument("--sample", default="plume", help="bundled sample (default plume)")
     ap.add_argument("--frame", type=int, default=40)
     ap.add_argument("--no-blender", action="store_true", help="skip the Cycles section")
@@ -1129,9 +1131,16 @@ def write_docs_copy(out_dir, path):
         fh.write(text)
 
 
+def default_out(mode):
+    """Where a mode writes without --out: only the full run replaces the committed report/."""
+    return os.path.join(ROOT, "report") if mode == "full" else os.path.join(ROOT, "out", f"report_{mode}")
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     mode = "tiny" if args.tiny else "quick" if args.quick else "full"
+    if args.out is None:
+        args.out = default_out(mode)
 
     def job():
         if args.resummarise:

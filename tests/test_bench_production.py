@@ -93,3 +93,14 @@ def test_resummarise_rebuilds_the_report_from_the_figures(tiny):
     with open(out / "production.json", encoding="utf-8") as fh:
         again = json.load(fh)
     assert again["pareto"] == fig["pareto"] and again["costs"]["qnet"] == fig["costs"]["qnet"]
+
+
+def test_quick_and_tiny_never_default_to_the_committed_results():
+    import os
+    import subprocess
+    assert bp.default_outputs("full") == (os.path.join(bp.ROOT, "bench", "results", "production.json"),
+                                          os.path.join(bp.ROOT, "report", "production"))
+    for mode in ("quick", "tiny"):
+        for path in bp.default_outputs(mode):
+            assert path.startswith(os.path.join(bp.ROOT, "out") + os.sep)
+            assert subprocess.run(["git", "check-ignore", "-q", path], cwd=bp.ROOT).returncode == 0, path

@@ -2,6 +2,7 @@
 import json
 import os
 import struct
+import subprocess
 import zlib
 
 import numpy as np
@@ -154,3 +155,13 @@ def test_front_staircase_stops_at_the_exact_method():
     assert t_exact == pytest.approx(3.0)
     assert xs == pytest.approx([1.0, 2.0, 2.0, 3.0]) and ys == pytest.approx([0.5, 0.5, 0.1, 0.1])
     assert max(xs) <= t_exact             # d (slower than the exact DDA) is off the front
+
+
+def test_quick_and_tiny_never_default_to_the_committed_report():
+    """Only the full run replaces report/ (committed); --quick and --tiny go to git-ignored out/."""
+    assert report.default_out("full") == os.path.join(report.ROOT, "report")
+    for mode in ("quick", "tiny"):
+        path = report.default_out(mode)
+        assert os.path.dirname(path) == os.path.join(report.ROOT, "out")
+        ignored = subprocess.run(["git", "check-ignore", "-q", os.path.join(path, "summary.md")], cwd=report.ROOT)
+        assert ignored.returncode == 0, path
