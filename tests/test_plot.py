@@ -277,3 +277,22 @@ def test_png_reads_back_as_written(tmp_path, channels, names):
     raw = rng.integers(0, 256, shape, dtype=np.uint8)
     write_png(tmp_path / "u.png", raw)
     assert np.array_equal(read_png(tmp_path / "u.png")[1], raw.reshape(got.shape))
+
+
+def test_image_row_places_images_and_text():
+    """Images side by side, top-aligned, each caption over its own image; title above, footer below."""
+    from qnet_addon.plot import image_row
+    a = np.zeros((40, 50, 3))
+    b = np.ones((30, 20, 3)) * [1.0, 0.0, 0.0]
+    img = image_row([a, b], ["left", ""], title="T", footer="F", gap=8, scale=2)
+    line = 7 * 2 + 2 * 8
+    top = 2 * line                                   # the title's line and the captions' line
+    assert img.shape == (top + 40 + line, 8 + 50 + 8 + 20 + 8, 3)
+    assert np.array_equal(img[top:top + 40, 8:58], a)
+    assert np.array_equal(img[top:top + 30, 66:86], b)
+    assert np.all(img[top + 30:top + 40, 66:86] == 1.0)          # below the shorter image: background
+    caption = img[line:top, 8:58].min(axis=2) < 0.5
+    assert caption.any() and not (img[line:top, 66:86].min(axis=2) < 0.5).any()   # "" draws nothing
+    assert (img[:line].min(axis=2) < 0.5).any() and (img[top + 40:].min(axis=2) < 0.5).any()
+    with pytest.raises(QNetError):
+        image_row([np.zeros((4, 4))])
