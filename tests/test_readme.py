@@ -169,5 +169,6 @@ def test_the_commands_wrote_only_into_out(clone):
     if len(clone["ran"]) != len(bash_blocks()):
         pytest.skip("not every README block ran (or was skipped for a missing file)")
     new = sorted(_files(clone["root"]) - clone["before"])
-    stray = [p for p in new if not p.startswith("out" + os.sep)]
-    assert new and not stray, f"README commands wrote outside out/: {stray}"
+    # the extension build writes its zips to dist/ and the wheels it downloads to wheels/ (both ignored)
+    stray = [p for p in new if not p.startswith(("out" + os.sep, "dist" + os.sep, "wheels" + os.sep))]
+    assert new and not stray, f"README commands wrote outside out/, dist/ and wheels/: {stray}"
