@@ -7,6 +7,8 @@ Sub-commands::
     render         INPUT -o tau.exr|tau.npy  (camera from the .blend or --camera-json)
                    --method dda|qnet|both|... [--model model.npz] [--backend NAME|METHOD=NAME]
     fit            INPUT -o model.npz [--neurons N|auto] [--bricks B|auto] [--seconds S] [--frames A-B]
+    sequence       FILE.blend|CACHE_DIR --frames A-B -o DIR [fit and render options] [--scheduler ADDR]
+                   (fit and render a frame range on Dask: a local cluster unless given an address)
 
 Errors are reported as one sentence on stderr with exit status 2; nothing is
 written unless the command succeeds.
@@ -529,6 +531,7 @@ def build_parser():
     sp.add_argument("--seed", type=_number("--seed", positive=False, whole=True), default=0)
     sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     sp.set_defaults(func=cmd_fit)
+    _sequence_parser(sub)
     return p
 
 
@@ -561,6 +564,7 @@ def main(argv=None):
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
         print(f"error: {exc.strerror or describe(exc)}{where}; nothing was written.", file=sys.stderr)
         return 2
+    status = result.pop("exit_status", 0) if isinstance(result, dict) else 0
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -570,4 +574,124 @@ def main(argv=None):
         for out in result.get("outputs", [result.get("output")]):
             if out:
                 print(f"wrote {out}{read}")
-    return 0
+    return status
+
+
+# --------------------------------------------------------------------------- sequence
+def _sequence_parser(sub):
+    sp = sub.add_parser("sequence", help="fit and render a frame range on Dask (a local cluster unless "
+                                         "--scheduler names one): per-frame models, tau EXRs, error maps")
+    sp.add_argument("input", help=".blend (smoke domain and camera) or a baked cache folder (then give "
+                                  "--camera-json to render)")
+    sp.add_argument("--frames", required=True, help="FIRST-LAST, e.g. 1-250")
+    sp.add_argument("-o", "--output", required=True, help="output folder (made if missing)")
+    sp.add_argument("--domain", help="smoke domain object name (.blend; default: the active or first domain)")
+    sp.add_argument("--camera", help="camera object name in the .blend (default: the scene camera)")
+    sp.add_argument("--camera-json", help="camera spec JSON (see export-camera)")
+    g = sp.add_argument_group("fit (per frame; as `fit`)")
+    g.add_argument("--neurons", type=_neurons, default=None, help="hidden units per net, or auto (default auto)")
+    g.add_argument("--bricks", type=_bricks, default=None, help="N, NxNxN or auto (default auto)")
+    g.add_argument("--seconds", type=_number("--seconds"), default=60.0,
+                   help="time budget per frame (default 60)")
+    g.add_argument("--target-rmse", type=_number("--target-rmse"), default=None,
+                   help="density RMSE to reach, the same for every frame")
+    g.add_argument("--target-fraction", type=_number("--target-fraction"), default=None,
+                   help="or: each frame's target as this fraction of its own peak (auto mode's default 0.03)")
+    g.add_argument("--max-floats", type=_number("--max-floats", whole=True), default=None)
+    g.add_argument("--max-iter", type=_number("--max-iter", whole=True), default=None,
+                   help="cap on optimiser iterations (with fixed --neurons/--bricks and no target: bit-for-bit "
+                        "reproducible fits)")
+    g.add_argument("--seed", type=_number("--seed", positive=False, whole=True), default=0)
+    g = sp.add_argument_group("render (per frame: Q-Net and the exact DDA, with error maps)")
+    g.add_argument("--no-render", action="store_true", help="fit only")
+    g.add_argument("--resolution", type=_resolution, help="image size, e.g. 640x360 (default: the camera's)")
+    g.add_argument("--percentage", type=_number("--percentage"), help="or: the camera's size scaled by this")
+    g.add_argument("--interpolation", default=None, choices=integrators.fields_of("volume"))
+    g.add_argument("--density-multiplier", type=_number("--density-multiplier"), default=1.0)
+    g.add_argument("--backend", action="append", metavar="NAME|METHOD=NAME")
+    g.add_argument("--slack", type=_number("--slack"), default=0.1)
+    g = sp.add_argument_group("where it runs")
+    g.add_argument("--scheduler", help="a Dask scheduler address, e.g. tcp://host:8786 (default: "
+                                       "$DASK_SCHEDULER_ADDRESS, else a local cluster)")
+    g.add_argument("--workers", type=_number("--workers", whole=True), default=None,
+                   help="local cluster: worker processes (default: one per core)")
+    g.add_argument("--chunk", type=_number("--chunk", whole=True), default=None,
+                   help="frames per warm-started chain (default: the frames / the workers)")
+    g.add_argument("--send-data", action="store_true",
+                   help="send each frame's cache files to the workers (when they cannot see the cache's path)")
+    g.add_argument("--serial", action="store_true", help="run in this process, without Dask")
+    g.add_argument("--restart", action="store_true",
+                   help="redo every frame (default: skip frames whose outputs match their inputs)")
+    sp.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    sp.add_argument("--json", action="store_true", help="print sequence.json on stdout")
+    sp.set_defaults(func=cmd_sequence)
+
+
+def _sequence_inputs(args, first):
+    """(DomainSpec dict, camera dict or None, source) of a .blend or a cache folder."""
+    from .io.camera import CameraSpec
+    from .io.mantaflow import domain_spec_from_cache
+
+    if not os.path.exists(args.input):
+        raise QNetError(f"The input {args.input!r} does not exist; check the path.")
+    camera = CameraSpec.from_json(args.camera_json).to_dict() if args.camera_json else None
+    if os.path.isdir(args.input):
+        if args.domain or args.camera:
+            raise QNetError("--domain and --camera name objects of a .blend; a cache folder has none.")
+        return domain_spec_from_cache(args.input, first).to_dict(), camera, os.path.abspath(args.input)
+    if os.path.splitext(args.input)[1].lower() != ".blend":
+        raise QNetError(f"sequence reads a .blend or a baked cache folder, not {args.input!r}.")
+    from .io.blend import extract
+
+    scene = extract(args.input, frame=first, domain=args.domain, camera=args.camera)
+    return scene["domain"], camera or scene.get("camera"), os.path.abspath(args.input)
+
+
+def cmd_sequence(args):
+    from .distributed import make_job, run_sequence, write_proxy_sequence
+    from .io.camera import CameraSpec
+
+    frames = _frame_range(args.frames)
+    if args.target_rmse is not None and args.target_fraction is not None:
+        raise QNetError("Give --target-rmse or --target-fraction, not both.")
+    if os.path.exists(args.output) and not os.path.isdir(args.output):
+        raise QNetError(f"The output {args.output!r} is a file; give a folder for the sequence.")
+    domain, camera, source = _sequence_inputs(args, frames[0])
+    fit_kwargs = _fit_kwargs(argparse.Namespace(**{**vars(args), "device": "cpu"}))
+    fit_kwargs["max_iter"] = args.max_iter
+    auto = "auto" in (fit_kwargs["neurons"], fit_kwargs["bricks"])
+    if args.target_fraction is not None or (auto and args.target_rmse is None):
+        fit_kwargs.pop("target_rmse")
+        fit_kwargs["target_fraction"] = args.target_fraction or 0.03
+    render = None
+    if not args.no_render:
+        if camera is None:
+            raise QNetError("No camera: give --camera-json CAMERA.json, a .blend with an active camera, or "
+                            "--no-render to fit only.")
+        resolution = args.resolution
+        if resolution is None and args.percentage is not None:
+            w, h = CameraSpec.from_dict(camera).image_size()
+            resolution = (max(1, round(w * args.percentage / 100)), max(1, round(h * args.percentage / 100)))
+        w, h = resolution or CameraSpec.from_dict(camera).image_size()
+        from .limits import check_image_size
+
+        check_image_size(w, h, RENDER_BYTES_PER_PIXEL["both"], "render at a lower --resolution or --percentage")
+        integrators.density_multiplier_value(args.density_multiplier)
+        render = {"resolution": None if resolution is None else list(resolution),
+                  "interpolation": args.interpolation, "density_multiplier": args.density_multiplier,
+                  "backend": _backend(args.backend), "slack": args.slack}
+    job = make_job(domain, camera, fit_kwargs, render, threads=1, meta={"source": source})
+    doc = run_sequence(job, frames, args.output, chunk=args.chunk, scheduler=args.scheduler, workers=args.workers,
+                       send_data=args.send_data, resume=not args.restart, serial=args.serial, quiet=args.quiet,
+                       source=source)
+    seq = write_proxy_sequence(args.output, doc)
+    failed = doc["failed"]
+    if failed:
+        print(f"error: {len(failed)} of {len(frames)} frames failed ("
+              + "; ".join(f"frame {r['frame']}: {r['error']}" for r in failed[:3])
+              + ("; ..." if len(failed) > 3 else "") + f"); see {os.path.join(args.output, 'sequence.json')}. "
+              "Fix them and run again: finished frames are skipped.", file=sys.stderr)
+    result = dict(doc)
+    result["outputs"] = [os.path.join(args.output, "sequence.json")] + ([seq] if seq else [])
+    result["exit_status"] = 1 if failed else 0
+    return result

@@ -288,3 +288,37 @@ def load_domain_volume(spec: DomainSpec, frame: int, crop=True):
         bad = int(np.count_nonzero(~np.isfinite(arr)))
         raise VolumeError(f"Frame {frame} of {spec.name!r} has {bad} NaN or infinite voxels in {grid!r}; re-bake the simulation.")
     return vol.cropped() if crop else vol
+
+
+def domain_spec_from_cache(directory, frame=None):
+    """A DomainSpec for a bare cache folder (no .blend): the domain as it was baked, read off the
+    folder and its config (the bake's world matrix, noise when ``noise/`` has frames, adaptive
+    when the cached resolution differs from the base).  The domain's own mesh is not in the
+    cache: the box is the config's p0..p1, which is Blender's default for a cube domain."""
+    root = os.path.normpath(os.path.abspath(os.fspath(directory)))
+    if not os.path.isdir(root):
+        raise CacheError(f"The cache folder {root!r} does not exist; give a baked domain's cache directory "
+                         "(the folder holding config/ and data/).")
+    data = cached_frames(os.path.join(root, "data"), "fluid_data_", ".vdb")
+    noise = cached_frames(os.path.join(root, "noise"), "fluid_noise_", ".vdb")
+    configs = cached_frames(os.path.join(root, "config"), "config_", ".uni")
+    if not (data or noise) or not configs:
+        raise CacheError(f"{root!r} is not a baked Mantaflow cache (no data/*.vdb or config/*.uni); give the "
+                         "domain's cache directory, or the .blend.")
+    pick = frame if frame is not None and frame in configs else configs[0]
+    cfg = MantaConfig.read(os.path.join(root, "config", f"config_{pick:04d}.uni"))
+    noise_scale = 2
+    if noise:   # the noise factor: the noise grid's resolution over the cached one
+        from .vdb import openvdb_module
+
+        path = os.path.join(root, "noise", f"fluid_noise_{(pick if pick in noise else noise[0]):04d}.vdb")
+        try:
+            metas = {m.name: dict(m.metadata) for m in openvdb_module().readAllGridMetadata(path)}
+            hi = metas["density_noise"]["file_base_resolution"]
+            noise_scale = max(1, int(round(hi[0] / max(cfg.res[0], 1))))
+        except Exception as exc:
+            raise CacheError(f"The noise grid {path!r} is unreadable ({exc}); re-bake the simulation.") from None
+    adaptive = tuple(cfg.res) != tuple(cfg.base_res)
+    return DomainSpec(name=os.path.basename(os.path.dirname(root)) or "Smoke Domain", cache_directory=root,
+                      use_noise=bool(noise), noise_scale=noise_scale, use_adaptive_domain=adaptive,
+                      matrix_world=np.asarray(cfg.obmat, dtype=float).tolist())
