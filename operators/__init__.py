@@ -14,6 +14,7 @@ from ..qnet_addon import jobs
 from . import op_deps
 from . import op_files
 from . import op_jobs
+from . import op_sequence
 from . import op_turntable
 from . import state
 from ..qnet_addon import tasks as work
@@ -23,6 +24,7 @@ CLASSES = (
     *op_jobs.CLASSES,
     *op_files.CLASSES,
     *op_turntable.CLASSES,
+    *op_sequence.CLASSES,
     *op_deps.CLASSES,
 )
 

@@ -581,8 +581,8 @@ def main(argv=None):
 def _sequence_parser(sub):
     sp = sub.add_parser("sequence", help="fit and render a frame range on Dask (a local cluster unless "
                                          "--scheduler names one): per-frame models, tau EXRs, error maps")
-    sp.add_argument("input", help=".blend (smoke domain and camera) or a baked cache folder (then give "
-                                  "--camera-json to render)")
+    sp.add_argument("input", help=".blend (smoke domain and camera), a baked cache folder (then give "
+                                  "--camera-json to render), or a scene .json {domain, camera}")
     sp.add_argument("--frames", required=True, help="FIRST-LAST, e.g. 1-250")
     sp.add_argument("-o", "--output", required=True, help="output folder (made if missing)")
     sp.add_argument("--domain", help="smoke domain object name (.blend; default: the active or first domain)")
@@ -639,8 +639,22 @@ def _sequence_inputs(args, first):
         if args.domain or args.camera:
             raise QNetError("--domain and --camera name objects of a .blend; a cache folder has none.")
         return domain_spec_from_cache(args.input, first).to_dict(), camera, os.path.abspath(args.input)
-    if os.path.splitext(args.input)[1].lower() != ".blend":
-        raise QNetError(f"sequence reads a .blend or a baked cache folder, not {args.input!r}.")
+    ext = os.path.splitext(args.input)[1].lower()
+    if ext == ".json":                # a scene file: {"domain": DomainSpec dict, "camera": camera dict or null}
+        from .io.mantaflow import DomainSpec
+
+        try:
+            with open(args.input, encoding="utf-8") as f:
+                scene = json.load(f)
+            domain = DomainSpec.from_dict(scene["domain"]).to_dict()
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise QNetError(f"{args.input!r} is not a scene file of a domain and a camera ({type(exc).__name__}: "
+                            f"{exc}); give a .blend, a cache folder or such a .json.") from None
+        cam = scene.get("camera")
+        return domain, camera or (CameraSpec.from_dict(cam).to_dict() if cam else None), \
+            scene.get("source") or os.path.abspath(args.input)
+    if ext != ".blend":
+        raise QNetError(f"sequence reads a .blend, a baked cache folder or a scene .json, not {args.input!r}.")
     from .io.blend import extract
 
     scene = extract(args.input, frame=first, domain=args.domain, camera=args.camera)

@@ -48,7 +48,7 @@ def read_frame_files(domain, frame):
     from ..io.mantaflow import DomainSpec, domain_files
 
     vdb_path, cfg_path, _ = domain_files(DomainSpec.from_dict(dict(domain)), int(frame))
-    out = {}
+    out = {"origin": os.path.dirname(os.path.dirname(vdb_path))}
     for role, path in (("vdb", vdb_path), ("config", cfg_path)):
         with open(path, "rb") as f:
             out[role] = (os.path.basename(os.path.dirname(path)), os.path.basename(path), f.read())
@@ -65,13 +65,16 @@ def load_frame(job, frame, data=None):
     if data is None:
         return load_domain_volume(DomainSpec.from_dict(domain), int(frame))
     with tempfile.TemporaryDirectory(prefix="qnet-frame-") as tmp:
-        for sub, name, blob in data.values():
+        for sub, name, blob in (data["vdb"], data["config"]):
             os.makedirs(os.path.join(tmp, sub), exist_ok=True)
             with open(os.path.join(tmp, sub, name), "wb") as f:
                 f.write(blob)
-        vol = load_domain_volume(DomainSpec.from_dict({**domain, "cache_directory": tmp, "blend_dir": ""}),
-                                 int(frame))
-    vol.meta["source"] = f"{data['vdb'][1]} (sent by the client)"
+        try:
+            vol = load_domain_volume(DomainSpec.from_dict({**domain, "cache_directory": tmp, "blend_dir": ""}),
+                                     int(frame))
+        except QNetError as exc:      # name the client's files, not this private copy
+            raise type(exc)(str(exc).replace(tmp, data["origin"])) from None
+    vol.meta["source"] = os.path.join(data["origin"], data["vdb"][0], data["vdb"][1])
     return vol
 
 

@@ -227,8 +227,8 @@ class _OnDask:
             previous = chunk["start"]
             for f in chunk["frames"]:
                 data = data_for(f)
-                if data is not None:
-                    data = client.scatter(data)
+                if data is not None:      # (a list: a scattered dict would be its items, keyed by name)
+                    data = client.scatter([data], hash=False)[0]
                 fitted = client.submit(fit_frame, job_f, f, previous, data, pure=False, retries=RETRIES,
                                        key=f"qnet-fit-{f}-{os.getpid()}-{time.monotonic_ns()}")
                 if job.get("render") is not None:

@@ -1,0 +1,236 @@
+"""Frame sequences on Dask (qnet_addon.distributed): a cluster run equals the serial run bit for bit,
+survives a killed worker, reports a corrupt frame and completes the others, and resumes.
+
+Every fit here has fixed units and bricks, an iteration cap and no target, so it is bit-for-bit
+reproducible whatever the machine load (see fitting.train.fit's ``max_iter``); the chunking is
+the same in the runs compared, so the warm starts are too."""
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT, SAMPLES
+
+distributed = pytest.importorskip("distributed")
+psutil = pytest.importorskip("psutil")
+
+from qnet_addon.distributed import make_job, run_sequence, write_proxy_sequence  # noqa: E402
+from qnet_addon.distributed.frame_task import IMAGES  # noqa: E402
+from qnet_addon.distributed.plan import output_paths  # noqa: E402
+from qnet_addon.io.mantaflow import domain_spec_from_cache  # noqa: E402
+
+BLEND = os.path.join(SAMPLES, "seq32", "seq32.blend")
+CACHE = os.path.join(SAMPLES, "seq32", "cache")
+FRAMES = list(range(13, 19))                # a 6-frame sequence of the sample
+FIT = dict(neurons=6, bricks=2, max_iter=8, seconds=120, seed=0)
+RENDER = dict(resolution=[40, 30])
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from qnet_addon.io.blend import extract
+
+    return extract(BLEND, frame=FRAMES[0])
+
+
+@pytest.fixture(scope="module")
+def job(scene):
+    return make_job(scene["domain"], scene["camera"], FIT, RENDER)
+
+
+@pytest.fixture(scope="module")
+def serial(job, tmp_path_factory):
+    """The reference: the same tasks and chunks, in this process."""
+    out = str(tmp_path_factory.mktemp("serial"))
+    doc = run_sequence(job, FRAMES, out, chunk=3, serial=True, quiet=True)
+    return out, doc
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                  scheduler_port=0, silence_logs=50) as c:
+        yield c
+
+
+def _children():
+    return {p.pid for p in psutil.Process().children(recursive=True)}
+
+
+def _same_frame(a_dir, b_dir, frame, render=True):
+    """Two runs' files of one frame: the same EXR bytes, the same model weights (a model's metadata
+    holds its fit's wall times, which differ)."""
+    from qnet_addon.proxy import load_model
+
+    pa, pb = output_paths(a_dir, frame, render), output_paths(b_dir, frame, render)
+    for name in IMAGES if render else ():
+        with open(pa[name], "rb") as fa, open(pb[name], "rb") as fb:
+            assert fa.read() == fb.read(), f"frame {frame}: {name} differs"
+    ma, mb = load_model(pa["model"]), load_model(pb["model"])
+    assert len(ma.nets) == len(mb.nets)
+    for x, y in zip(ma.nets, mb.nets):
+        for k in ("W1", "b1", "w2", "b2", "lo", "hi"):
+            assert np.array_equal(getattr(x, k), getattr(y, k)), f"frame {frame}: net {k} differs"
+
+
+def test_a_local_cluster_run_equals_the_serial_run_bit_for_bit(job, serial, cluster, tmp_path):
+    ref_dir, ref = serial
+    out = str(tmp_path / "seq")
+    with distributed.Client(cluster) as client:
+        doc = run_sequence(job, FRAMES, out, chunk=3, client=client, quiet=True)
+    assert [r["frame"] for r in doc["frames"]] == FRAMES
+    assert all(r["status"] == "fitted" for r in doc["frames"]) and doc["complete"]
+    assert doc["chunks"] == [[13, 14, 15], [16, 17, 18]] and doc["workers"] == 2
+    # the chunks' first frames start cold, the others from the frame before
+    assert [r["warm_started"] for r in doc["frames"]] == [False, True, True, False, True, True]
+    for f in FRAMES:
+        _same_frame(ref_dir, out, f)
+    with open(os.path.join(out, "sequence.json"), encoding="utf-8") as fh:
+        on_disk = json.load(fh)
+    assert on_disk["frames"][0]["render"]["size"] == RENDER["resolution"]
+    assert on_disk["frames"][0]["render"]["tau_mre_0.1"] == ref["frames"][0]["render"]["tau_mre_0.1"]
+    # the frames' models as one proxy sequence, which `render --model` and Blender read
+    from qnet_addon.proxy import ProxySequence, load_model
+
+    seq = load_model(write_proxy_sequence(out, doc))
+    assert isinstance(seq, ProxySequence) and seq.frames == FRAMES
+
+
+def test_a_worker_killed_mid_run_has_its_tasks_rerun_and_every_frame_comes_out_right(job, serial, cluster,
+                                                                                        tmp_path):
+    ref_dir, _ = serial
+    out = str(tmp_path / "seq")
+    killed = []
+    with distributed.Client(cluster) as client:
+        def kill_one(row):
+            if killed:
+                return
+            # the worker busy with a task right now (the chains go on on both workers)
+            busy = [w for w, tasks in client.processing().items() if tasks] or list(client.processing())
+            pid = client.run(os.getpid, workers=[busy[0]])[busy[0]]
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+        doc = run_sequence(job, FRAMES, out, chunk=3, client=client, quiet=True, on_result=kill_one)
+        client.wait_for_workers(2, timeout=60)     # the nanny has started a new worker
+    assert killed and not psutil.pid_exists(killed[0]) or psutil.Process(killed[0]).status() == psutil.STATUS_ZOMBIE
+    assert [r["status"] for r in doc["frames"]] == ["fitted"] * len(FRAMES)
+    for f in FRAMES:
+        _same_frame(ref_dir, out, f)
+
+
+def test_no_worker_process_outlives_the_embedded_local_cluster(job, tmp_path):
+    before = _children()
+    doc = run_sequence(job, FRAMES[:2], str(tmp_path / "seq"), workers=2, quiet=True)
+    assert doc["workers"] == 2 and doc["chunks"] == [[13], [14]] and doc["complete"]
+    left = _children() - before
+    gone, alive = psutil.wait_procs([psutil.Process(p) for p in left if psutil.pid_exists(p)], timeout=10)
+    assert not alive, f"processes left behind: {[p.cmdline() for p in alive]}"
+
+
+@pytest.fixture
+def broken_cache(tmp_path):
+    """The sample's cache with frame 15's VDB overwritten by junk."""
+    cache = tmp_path / "cache"
+    shutil.copytree(CACHE, cache)
+    with open(cache / "data" / "fluid_data_0015.vdb", "r+b") as f:
+        f.seek(0)
+        f.write(b"\x00junk" * 200)
+    return str(cache)
+
+
+def test_a_corrupt_frame_is_reported_and_the_good_frames_complete(scene, broken_cache, cluster, tmp_path, capsys):
+    spec = domain_spec_from_cache(broken_cache).to_dict()
+    job = make_job(spec, scene["camera"], FIT, RENDER)
+    out = str(tmp_path / "seq")
+    with distributed.Client(cluster) as client:
+        doc = run_sequence(job, FRAMES, out, chunk=6, client=client, send_data=True)
+    status = {r["frame"]: r["status"] for r in doc["frames"]}
+    assert status == {13: "fitted", 14: "fitted", 15: "failed", 16: "fitted", 17: "fitted", 18: "fitted"}
+    (bad,) = doc["failed"]
+    assert bad["frame"] == 15 and "fluid_data_0015.vdb" in bad["error"] and "re-bake" in bad["error"]
+    assert "frame 15 FAILED" in capsys.readouterr().err
+    for f in (13, 14, 16, 17, 18):
+        assert all(os.path.isfile(p) for p in output_paths(out, f).values())
+    assert not any(os.path.exists(p) for p in output_paths(out, 15).values())
+    # one chain: frame 16 starts from frame 14's model, the last one fitted
+    assert [r.get("warm_started") for r in doc["frames"]] == [False, True, None, True, True, True]
+
+
+def test_a_run_again_skips_the_frames_whose_outputs_match_their_inputs(job, serial, tmp_path):
+    ref_dir, _ = serial
+    out = str(tmp_path / "seq")
+    shutil.copytree(ref_dir, out)
+    runs = []
+    doc = run_sequence(job, FRAMES, out, chunk=3, serial=True, quiet=True, on_result=runs.append)
+    assert runs == [] and doc["skipped"] == FRAMES and doc["complete"]
+    # one damaged output and one changed setting: only those frames are done again
+    os.remove(output_paths(out, 14)["tau_dda"])
+    with open(output_paths(out, 17)["relerr"], "r+b") as f:
+        f.write(b"x")
+    doc = run_sequence(job, FRAMES, out, chunk=3, serial=True, quiet=True, on_result=runs.append)
+    assert sorted(r["frame"] for r in runs) == [14, 17] and doc["skipped"] == [13, 15, 16, 18]
+    for f in FRAMES:                 # resumed from frame 13's and 16's models: the same as the reference
+        _same_frame(ref_dir, out, f)
+    other = make_job(job["domain"], job["camera"], {**FIT, "seed": 1}, RENDER)
+    runs.clear()
+    doc = run_sequence(other, FRAMES[:2], out, chunk=3, serial=True, quiet=True, on_result=runs.append)
+    assert [r["frame"] for r in runs] == [13, 14] and doc["skipped"] == []
+
+
+def _cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "qnet_addon", "sequence", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600, env={**os.environ, **(env or {})})
+
+
+def test_cli_runs_on_a_cluster_by_address_and_by_environment(cluster, serial, tmp_path):
+    ref_dir, _ = serial
+    common = ["--frames", "13-15", "--neurons", "6", "--bricks", "2", "--max-iter", "8", "--seconds", "120",
+              "--resolution", "40x30", "--chunk", "3"]
+    out = str(tmp_path / "a")
+    r = _cli(BLEND, *common, "-o", out, "--scheduler", cluster.scheduler_address, "--send-data", "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["executor"] == cluster.scheduler_address and doc["send_data"] and doc["complete"]
+    assert "3/3 frames" in r.stderr
+    for f in (13, 14, 15):
+        _same_frame(ref_dir, out, f)
+    out2 = str(tmp_path / "b")
+    r = _cli(BLEND, *common, "-o", out2, env={"DASK_SCHEDULER_ADDRESS": cluster.scheduler_address})
+    assert r.returncode == 0, r.stderr
+    with open(os.path.join(out2, "sequence.json"), encoding="utf-8") as fh:
+        assert json.load(fh)["executor"] == cluster.scheduler_address
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--frames", "20-10"], "--frames takes FIRST-LAST"),
+    (["--frames", "13-14", "--scheduler", "tcp://127.0.0.1:9"], "No Dask scheduler answers at 'tcp://127.0.0.1:9'"),
+    (["--frames", "13-14", "--chunk", "0"], "--chunk must be a positive number"),
+    (["--frames", "13-14", "--target-rmse", "0.1", "--target-fraction", "0.1"], "not both"),
+])
+def test_cli_refuses_bad_settings_in_one_sentence(args, says, tmp_path):
+    r = _cli(BLEND, *args, "-o", str(tmp_path / "o"))
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and says in lines[0], r.stderr
+    assert not os.path.exists(tmp_path / "o" / "sequence.json")
+
+
+def test_cli_cache_folder_needs_a_camera_to_render(tmp_path):
+    r = _cli(CACHE, "--frames", "13-14", "-o", str(tmp_path / "o"))
+    assert r.returncode == 2 and "No camera" in r.stderr
+
+
+def test_cli_exit_status_says_a_frame_failed(scene, broken_cache, tmp_path):
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps(scene["camera"]))
+    r = _cli(broken_cache, "--frames", "14-16", "--camera-json", str(cam), "--neurons", "6", "--bricks", "2",
+             "--max-iter", "8", "--resolution", "40x30", "--serial", "-o", str(tmp_path / "o"))
+    assert r.returncode == 1
+    assert "error: 1 of 3 frames failed (frame 15:" in r.stderr and "finished frames are skipped" in r.stderr
