@@ -106,12 +106,13 @@ def test_a_worker_killed_mid_run_has_its_tasks_rerun_and_every_frame_comes_out_r
                                                                                         tmp_path):
     ref_dir, _ = serial
     out = str(tmp_path / "seq")
-    killed = []
+    killed, after = [], []
     with distributed.Client(cluster) as client:
         def kill_one(row):
             if killed:
+                after.append(row)
                 return
-            # the worker busy with a task right now (the chains go on on both workers)
+            # a worker busy with a task right now (the two chains run on both workers)
             busy = [w for w, tasks in client.processing().items() if tasks] or list(client.processing())
             pid = client.run(os.getpid, workers=[busy[0]])[busy[0]]
             os.kill(pid, signal.SIGKILL)
@@ -119,7 +120,9 @@ def test_a_worker_killed_mid_run_has_its_tasks_rerun_and_every_frame_comes_out_r
 
         doc = run_sequence(job, FRAMES, out, chunk=3, client=client, quiet=True, on_result=kill_one)
         client.wait_for_workers(2, timeout=60)     # the nanny has started a new worker
-    assert killed and not psutil.pid_exists(killed[0]) or psutil.Process(killed[0]).status() == psutil.STATUS_ZOMBIE
+    assert killed and len(after) == len(FRAMES) - 1
+    # nothing after the kill came from the dead worker: its tasks ran again elsewhere
+    assert all(not w.endswith(f":{killed[0]}") for r in after for w in (r["worker"], r["render"]["worker"]))
     assert [r["status"] for r in doc["frames"]] == ["fitted"] * len(FRAMES)
     for f in FRAMES:
         _same_frame(ref_dir, out, f)

@@ -127,6 +127,8 @@ def _row(result, marker_outputs=None):
     fit.pop("frame", None)
     row.update(fit)
     row["fit_seconds"] = row.pop("seconds")
+    row["fit_task_s"] = result.get("seconds")          # read + fit, on the worker
+    row["bytes"] = {"model": len(result["model"])}
     r = result.get("render")
     if r:
         m = r["metrics"]
@@ -134,7 +136,9 @@ def _row(result, marker_outputs=None):
                          "speedup_qnet_vs_dda": r["speedup_qnet_vs_dda"], "size": r["size"],
                          "tau_mre_0.1": m.get("mre_0.1"), "T_err_p99": m.get("T_err_p99"),
                          "T_err_max": m.get("T_err_max"), "kernel_load_s": r.get("kernel_load_s"),
+                         "task_s": r.get("seconds"),
                          "worker": r.get("worker")}
+        row["bytes"]["images"] = sum(len(b) for b in result["images"].values())
     if marker_outputs is not None:
         row["outputs"] = sorted(marker_outputs)
     return row
