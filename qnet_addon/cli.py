@@ -695,9 +695,14 @@ def cmd_sequence(args):
                   "interpolation": args.interpolation, "density_multiplier": args.density_multiplier,
                   "backend": _backend(args.backend), "slack": args.slack}
     job = make_job(domain, camera, fit_kwargs, render, threads=1, meta={"source": source})
-    doc = run_sequence(job, frames, args.output, chunk=args.chunk, scheduler=args.scheduler, workers=args.workers,
-                       send_data=args.send_data, resume=not args.restart, serial=args.serial, quiet=args.quiet,
-                       source=source)
+    try:
+        doc = run_sequence(job, frames, args.output, chunk=args.chunk, scheduler=args.scheduler,
+                           workers=args.workers, send_data=args.send_data, resume=not args.restart,
+                           serial=args.serial, quiet=args.quiet, source=source)
+    except KeyboardInterrupt:
+        print(f"error: interrupted; the frames finished so far are in {args.output!r} — run the same command "
+              "again to go on from there.", file=sys.stderr)
+        return {"exit_status": 130, "outputs": []}
     seq = write_proxy_sequence(args.output, doc)
     failed = doc["failed"]
     if failed:

@@ -60,7 +60,16 @@ def cluster():
 
 
 def _children():
-    return {p.pid for p in psutil.Process().children(recursive=True)}
+    """This process's descendants, less Python's own resource tracker (one per process, started by the
+    first spawned child and living until this process ends: not a leftover of a run)."""
+    out = set()
+    for p in psutil.Process().children(recursive=True):
+        try:
+            if "multiprocessing.resource_tracker" not in " ".join(p.cmdline()):
+                out.add(p.pid)
+        except psutil.Error:
+            pass
+    return out
 
 
 def _same_frame(a_dir, b_dir, frame, render=True):
@@ -102,12 +111,13 @@ def test_a_local_cluster_run_equals_the_serial_run_bit_for_bit(job, serial, clus
     assert isinstance(seq, ProxySequence) and seq.frames == FRAMES
 
 
-def test_a_worker_killed_mid_run_has_its_tasks_rerun_and_every_frame_comes_out_right(job, serial, cluster,
-                                                                                        tmp_path):
+def test_a_worker_killed_mid_run_has_its_tasks_rerun_and_every_frame_comes_out_right(job, serial, tmp_path):
     ref_dir, _ = serial
     out = str(tmp_path / "seq")
     killed, after = [], []
-    with distributed.Client(cluster) as client:
+    before = _children()
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                  scheduler_port=0, silence_logs=50) as cluster, distributed.Client(cluster) as client:
         def kill_one(row):
             if killed:
                 after.append(row)
@@ -126,6 +136,10 @@ def test_a_worker_killed_mid_run_has_its_tasks_rerun_and_every_frame_comes_out_r
     assert [r["status"] for r in doc["frames"]] == ["fitted"] * len(FRAMES)
     for f in FRAMES:
         _same_frame(ref_dir, out, f)
+    # the cluster closed: no worker, nanny or replacement worker is left
+    left = [psutil.Process(p) for p in _children() - before if psutil.pid_exists(p)]
+    gone, alive = psutil.wait_procs(left, timeout=10)
+    assert not alive, f"processes left behind: {[p.cmdline() for p in alive]}"
 
 
 def test_no_worker_process_outlives_the_embedded_local_cluster(job, tmp_path):
