@@ -214,7 +214,7 @@ class _OnDask:
         self.owned = owned
         self.name = client.scheduler.address if hasattr(client, "scheduler") and client.scheduler else "?"
         info = client.scheduler_info()
-        self.workers = max(1, sum(client.nthreads().values())) if client.nthreads() else 1
+        self.workers = max(1, sum(client.nthreads().values()))
         services = info.get("services") or {}
         import importlib.util
 
@@ -225,7 +225,9 @@ class _OnDask:
     def run(self, job, todo_chunks, data_for, on_result):
         distributed = _dask()
         client = self.client
-        job_f = client.scatter(job, broadcast=True) if self.workers > 1 else job
+        # one copy per worker, not one per task (a list: a scattered dict would become its items, each
+        # under its own name as the key, shared with any other run on the cluster)
+        job_f = client.scatter([job], broadcast=True, hash=False)[0]
         final = {}                           # future -> frame
         for chunk in todo_chunks:
             previous = chunk["start"]
@@ -244,7 +246,7 @@ class _OnDask:
                 previous = fitted
         try:
             for fut in distributed.as_completed(list(final)):
-                f = final[fut]
+                f = final.pop(fut)
                 try:
                     result = fut.result()
                 except Exception as exc:
@@ -252,6 +254,7 @@ class _OnDask:
                     result = {"frame": f, "status": "failed", "stage": "worker", "error_type": type(exc).__name__,
                               "error": f"the task failed on a worker after {RETRIES} retries ({type(exc).__name__}: "
                                        f"{cause})"}
+                fut.release()            # written: the cluster may forget its images now
                 on_result(result)
         finally:
             client.cancel(list(final))
@@ -269,6 +272,12 @@ def _connect(client, scheduler, workers, stack):
         except (OSError, TimeoutError) as exc:
             raise SequenceError(f"No Dask scheduler answers at {address!r} ({type(exc).__name__}: {exc}); start "
                                 "one (`dask scheduler`) or drop --scheduler to run on this machine.") from None
+        if not c.nthreads():
+            try:
+                c.wait_for_workers(1, timeout=60)
+            except (TimeoutError, OSError):
+                raise SequenceError(f"The Dask scheduler at {address!r} has no workers; start some "
+                                    f"(`dask worker {address}`) and run again.") from None
         return _OnDask(c, owned=False)
     import logging
 
