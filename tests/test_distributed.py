@@ -251,3 +251,37 @@ def test_cli_exit_status_says_a_frame_failed(scene, broken_cache, tmp_path):
              "--max-iter", "8", "--resolution", "40x30", "--serial", "-o", str(tmp_path / "o"))
     assert r.returncode == 1
     assert "error: 1 of 3 frames failed (frame 15:" in r.stderr and "finished frames are skipped" in r.stderr
+
+
+def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goes_on(serial, tmp_path):
+    ref_dir, _ = serial
+    out = tmp_path / "o"
+    args = [sys.executable, "-m", "qnet_addon", "sequence", BLEND, "--frames", "13-18", "--neurons", "6",
+            "--bricks", "2", "--max-iter", "8", "--seconds", "120", "--resolution", "40x30", "--chunk", "3",
+            "--workers", "2", "-o", str(out)]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        marker = output_paths(str(out), 13)["frame"]
+        while not os.path.exists(marker):              # the event: a first frame is finished
+            assert proc.poll() is None, proc.stderr.read()
+            psutil.wait_procs([psutil.Process(proc.pid)], timeout=0.05)
+        kids = psutil.Process(proc.pid).children(recursive=True)
+        proc.send_signal(signal.SIGINT)
+        err = proc.communicate(timeout=120)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted; the frames finished so far are in" in err
+    gone, alive = psutil.wait_procs(kids, timeout=30)
+    assert not alive, f"left behind: {[p.pid for p in alive]}"
+    with open(out / "sequence.json", encoding="utf-8") as fh:
+        done = [r["frame"] for r in json.load(fh)["frames"] if r["status"] == "fitted"]
+    assert 13 in done and len(done) < 6
+    r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    with open(out / "sequence.json", encoding="utf-8") as fh:
+        doc = json.load(fh)
+    assert doc["complete"] and set(done) <= set(doc["skipped"])
+    for f in FRAMES:
+        _same_frame(ref_dir, str(out), f)
