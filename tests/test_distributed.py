@@ -230,6 +230,7 @@ def test_cli_runs_on_a_cluster_by_address_and_by_environment(cluster, serial, tm
     (["--frames", "13-14", "--scheduler", "tcp://127.0.0.1:9"], "No Dask scheduler answers at 'tcp://127.0.0.1:9'"),
     (["--frames", "13-14", "--chunk", "0"], "--chunk must be a positive number"),
     (["--frames", "13-14", "--target-rmse", "0.1", "--target-fraction", "0.1"], "not both"),
+    (["--frames", "13-14", "--scheduler", " "], "--scheduler is empty"),
 ])
 def test_cli_refuses_bad_settings_in_one_sentence(args, says, tmp_path):
     r = _cli(BLEND, *args, "-o", str(tmp_path / "o"))
@@ -285,3 +286,31 @@ def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goe
     assert doc["complete"] and set(done) <= set(doc["skipped"])
     for f in FRAMES:
         _same_frame(ref_dir, str(out), f)
+
+
+def test_a_scheduler_with_no_workers_is_said_in_one_sentence(job, tmp_path, monkeypatch):
+    from qnet_addon.distributed import SequenceError, runner
+
+    monkeypatch.setattr(runner, "WAIT_FOR_WORKERS_S", 1.0)
+    with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=":0", scheduler_port=0,
+                                  silence_logs=50) as empty:
+        with pytest.raises(SequenceError, match="has no workers; start some"):
+            run_sequence(job, FRAMES[:1], str(tmp_path / "o"), scheduler=empty.scheduler_address, quiet=True)
+    assert not os.path.exists(output_paths(str(tmp_path / "o"), FRAMES[0])["frame"])
+
+
+def test_a_cluster_that_cannot_import_the_tasks_stops_the_run_in_one_sentence(job, cluster, tmp_path, monkeypatch):
+    """The workers started before this module existed on the client's path, as a farm's nodes without
+    the core installed would: every task fails to load, which is said once, not per frame."""
+    from qnet_addon.distributed import SequenceError, runner
+
+    folder = tmp_path / "only_here"
+    folder.mkdir()
+    (folder / "qnet_tasks_only_here.py").write_text("def fit_frame(*args):\n    raise AssertionError\n")
+    monkeypatch.syspath_prepend(str(folder))
+    import qnet_tasks_only_here
+
+    monkeypatch.setattr(runner, "fit_frame", qnet_tasks_only_here.fit_frame)
+    with distributed.Client(cluster) as client:
+        with pytest.raises(SequenceError, match="cannot load the sequence's tasks .*need this core importable"):
+            run_sequence(job, FRAMES[:2], str(tmp_path / "o"), client=client, quiet=True)

@@ -41,6 +41,8 @@ from .plan import (RUN_FORMAT, RUN_VERSION, blob_digest, chunks, default_chunk, 
                    output_paths)
 
 RETRIES = 2
+#: How long a run waits for a scheduler with no workers to get one.
+WAIT_FOR_WORKERS_S = 60.0
 
 
 class SequenceError(QNetError):
@@ -251,7 +253,10 @@ class _OnDask:
                     result = fut.result()
                 except Exception as exc:
                     cause = " ".join(str(exc).split()) or type(exc).__name__
-                    if isinstance(exc, ImportError) or "deserializ" in cause.lower():
+                    # a graph the scheduler cannot unpickle comes back as that error, or as every task
+                    # cancelled ("already forgotten"): this run never cancels a task before its end
+                    if (isinstance(exc, ImportError) or "deserializ" in cause.lower()
+                            or type(exc).__name__ == "FutureCancelledError"):
                         # no frame can run there: say so once, not once per frame
                         raise SequenceError(
                             f"The Dask cluster at {self.name} cannot load the sequence's tasks ({cause[:160]}); "
@@ -280,7 +285,7 @@ def _connect(client, scheduler, workers, stack):
                                 "one (`dask scheduler`) or drop --scheduler to run on this machine.") from None
         if not c.nthreads():
             try:
-                c.wait_for_workers(1, timeout=60)
+                c.wait_for_workers(1, timeout=WAIT_FOR_WORKERS_S)
             except (TimeoutError, OSError):
                 raise SequenceError(f"The Dask scheduler at {address!r} has no workers; start some "
                                     f"(`dask worker {address}`) and run again.") from None
