@@ -36,7 +36,7 @@ def command(op, context, scene_json):
     """The core's command line for this operator's settings (a list of arguments)."""
     s = state.settings(context)
     first, last = _frames(op, context)
-    fit = state.fit_kwargs(s)
+    fit = state.fit_kwargs(context)
     w, h = state.render_size(context)
     out = bpy.path.abspath(op.directory)
     cmd = [procs.python_executable(), "-m", "qnet_addon", "sequence", scene_json, "--frames", f"{first}-{last}",

@@ -1,38 +1,16 @@
 """The batch operator ``qnet.sequence`` (operators/op_sequence.py) in the bpy module: the open file's
 domain, camera and panel settings go to the core's Dask sequence, whose outputs land beside the file."""
-import importlib.util
 import json
 import os
 import shutil
-import sys
 
 import pytest
 
-from tests.conftest import ROOT, SAMPLES
+from tests.conftest import SAMPLES
 
 pytest.importorskip("distributed")
-PKG = "qnet_optical_depth"
 
-
-def _extension():
-    if PKG in sys.modules:
-        return sys.modules[PKG]
-    spec = importlib.util.spec_from_file_location(PKG, os.path.join(ROOT, "__init__.py"),
-                                                  submodule_search_locations=[ROOT])
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[PKG] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-@pytest.fixture
-def ext(blender):
-    mod = _extension()
-    mod.register()
-    try:
-        yield blender
-    finally:
-        mod.unregister()
+from tests.test_operators import ext  # noqa: E402,F401  (the extension registered in the bpy module)
 
 
 def _seq32(bpy, tmp_path):
