@@ -1184,6 +1184,43 @@ def _count_bricks(mask, edges):
     return int(np.count_nonzero(occ))
 
 
+def _brick_sums(a, edges):
+    """Per brick of the lattice ``edges`` over the tight array ``a``: the sum of ``a`` (flat)."""
+    for axis, e in enumerate(edges):
+        a = np.add.reduceat(a, np.asarray(e[:-1], dtype=np.intp), axis=axis)
+    return a.reshape(-1)
+
+
+def _drop_plan(mass, zero_sse, budget_sse):
+    """The auto fit's rule for bricks that go without a net, on per-brick ``mass`` (sum of |density|)
+    and ``zero_sse`` (the error of no net: the sum of squared density): (may_drop, drop), boolean
+    masks.  May drop: the faintest by mass, together at most AUTO_DROP_MASS of the mass (a dropped
+    brick's density is missing from every ray through it, always with the same sign, so tau feels
+    its mass, not its squared error).  Dropped at once: the faintest of those, together at most
+    AUTO_DROP_FRACTION of the error budget (exact, no training)."""
+    by_mass = np.argsort(mass, kind="stable")
+    may_drop = np.zeros(len(mass), dtype=bool)
+    may_drop[by_mass[np.cumsum(mass[by_mass]) <= AUTO_DROP_MASS * mass.sum()]] = True
+    drop = np.zeros(len(mass), dtype=bool)
+    acc = 0.0
+    for k in by_mass[may_drop[by_mass]]:
+        if acc + zero_sse[k] > AUTO_DROP_FRACTION * budget_sse:
+            break
+        acc += zero_sse[k]
+        drop[k] = True
+    return may_drop, drop
+
+
+def _nets_needed(d, mask, edges, budget_sse):
+    """How many bricks of the lattice ``edges`` get a net at the start of an auto fit: the occupied
+    ones, less those the drop rule (:func:`_drop_plan`) leaves without one."""
+    occ = _brick_sums(mask.astype(np.int64), edges) > 0
+    mass = _brick_sums(np.abs(d), edges)[occ]
+    sse = _brick_sums(d * d, edges)[occ]
+    _, drop = _drop_plan(mass, sse, budget_sse)
+    return int(np.count_nonzero(occ)) - int(np.count_nonzero(drop))
+
+
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
               warm=None):
     """Adaptive search for the least render cost that meets the target.
@@ -1233,14 +1270,21 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     if bricks == "auto":
         # bricks of `edge` voxels on a lattice anchored in world space, coarsened
         # (counted before anything is built) while even the smallest nets miss the cap
+        # (the bricks the drop rule leaves without a net take no floats: they are not counted)
         offset, mask = _tight(d)
+        tight_d = np.asarray(d[tuple(slice(o, o + n) for o, n in zip(offset, mask.shape))], dtype=np.float64)
         anchor = _lattice_anchor(volume.index_to_world)
         edge = AUTO_BRICK_EDGE
         while True:
             edges = _anchored_edges(offset, mask.shape, edge, anchor)
-            if _count_bricks(mask, edges) * fl[lowest] <= cap or all(len(x) <= 2 for x in edges):
+            if all(len(x) <= 2 for x in edges):
+                break
+            nets = _nets_needed(tight_d, mask, edges, target_rmse ** 2 * mask.size) if lowest else \
+                _count_bricks(mask, edges)
+            if nets * fl[lowest] + _lattice_floats(tuple(len(x) - 1 for x in edges)) <= cap:
                 break
             edge = int(math.ceil(edge * 1.5))
+        del tight_d
         prob = _Problem(volume, None, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed),
                         corners=True, edges=edges)
     else:
@@ -1285,16 +1329,9 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         # mass, not its squared error); the faintest of them, together at most
         # AUTO_DROP_FRACTION of the error budget, go at once: exact, no training.
         mass = np.array([float(np.abs(b["y_full"]).sum()) for b in prob.bricks])
-        by_mass = np.argsort(mass, kind="stable")
-        may_drop = np.zeros(B, dtype=bool)
-        may_drop[by_mass[np.cumsum(mass[by_mass]) <= AUTO_DROP_MASS * mass.sum()]] = True
-        acc = 0.0
-        for k in by_mass[may_drop[by_mass]]:
-            if acc + zero_sse[k] > AUTO_DROP_FRACTION * budget_sse:
-                break
-            acc += zero_sse[k]
-            level[k] = 0
-            dropped += 1
+        may_drop, drop = _drop_plan(mass, zero_sse, budget_sse)
+        level[drop] = 0
+        dropped = int(np.count_nonzero(drop))
         if warm is not None:
             level[no_warm & may_drop] = 0      # empty or dropped in the frame before, and still faint
         for k in np.flatnonzero(may_drop):
