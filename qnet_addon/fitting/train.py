@@ -94,7 +94,11 @@ AUTO_MIN_GAIN = 1e-3          # a round that moves no brick must lower the error
 AUTO_DROP_FRACTION = 0.05     # the faintest bricks, together this share of the error budget, get no net
 AUTO_DROP_MASS = 1e-3         # ... and at most this share of the mass (tau sees the missing mass)
 AUTO_TRADE = 0.7              # at the float cap, steps down may cost at most this share of the step up's gain
-AUTO_MAX_ITER = {"vp-lm": 80, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
+# Iterations per auto round and batch.  LM on 4-voxel bricks makes 78-92 % of an 80-step round's gain
+# in its first 10 steps and 90-95 % in 20 (seq64, warm frame 29, 2-8 units), and a brick left short trains on next round,
+# after the plan has moved floats: 25 against 80 gave s42 f25 2.92 % in 16.8 s against 2.96 % in
+# 47 s, s43 f30 3.63 % against 3.69 % in 120 s, seq64 21-30 6.3 s against 13.5 s (same load).
+AUTO_MAX_ITER = {"vp-lm": 25, "lm": 80, "vp-lbfgs": 400, "lbfgs": 400, "adam": 3000}
 WARM_MARGIN = 2.0             # sigmoid(+-2) = 0.12 / 0.88: still a live unit inside the brick
 # The budget promise: fit() returns within 1.1 x seconds + SETUP_S, counted
 # from the call (torch's first import included).  SETUP_S covers what runs
