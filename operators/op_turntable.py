@@ -39,35 +39,37 @@ def turntable_task(spec, frame, cam_dict, model_text, settings, axis, distance, 
         distance = float(auto_distance)          # the whole smoke in view from every angle
     if views_out is not None:
         views_out.extend(turntable.orbit_cameras(base, centre, distance, axis, step))
-    render_pool = _render_pool(settings["workers"])
-
-    def render_view(camera):
-        images, timings, _ = work.render_images(
-            camera, ("qnet", "dda"), volume=vol, proxy=proxy, interpolation=settings["interpolation"],
-            density_multiplier=settings["density_multiplier"], resolution=None, workers=settings["workers"],
-            schedule=settings["schedule"], chunk=settings["chunk"], cancel=cancel, render_pool=render_pool)
-        return {"dda": images["dda"], "qnet": images["qnet"], "dda_s": timings["dda"], "qnet_s": timings["qnet"]}
+    from ..qnet_addon import pool
 
     def on_view(done, total, rec):
         progress({"stage": f"view {done} of {total}", "fraction": done / max(total, 1), "view": done - 1})
 
-    t0 = time.perf_counter()
-    try:
-        return _run(turntable, base, centre, distance, axis, render_view, out_dir, step, settings, cancel,
-                    on_view, views_out, t0)
-    finally:
-        if render_pool is not None:
-            render_pool.close()
+    # The session's pool when the extension keeps one (a panel render's workers serve the orbit too),
+    # else workers for this run only, stopped at its end.
+    pool_args = {k: v for k, v in work.POOL_OPTIONS.items() if k in pool.POOL_ARGS and k != "workers"}
+    with pool.SESSION.use(settings["workers"], **pool_args) as session_pool:
+        render_pool = session_pool if session_pool is not None else _render_pool(settings["workers"])
+
+        def render_view(camera):
+            images, timings, _ = work.render_images(
+                camera, ("qnet", "dda"), volume=vol, proxy=proxy, interpolation=settings["interpolation"],
+                density_multiplier=settings["density_multiplier"], resolution=None, workers=settings["workers"],
+                schedule=settings["schedule"], chunk=settings["chunk"], cancel=cancel, render_pool=render_pool)
+            return {"dda": images["dda"], "qnet": images["qnet"], "dda_s": timings["dda"], "qnet_s": timings["qnet"]}
+
+        t0 = time.perf_counter()
+        try:
+            return _run(turntable, base, centre, distance, axis, render_view, out_dir, step, settings, cancel,
+                        on_view, views_out, t0)
+        finally:
+            if render_pool is not None and render_pool is not session_pool:
+                render_pool.close()
 
 
 def _render_pool(workers):
     """One set of render workers for all views of a run (None: the core has no pool)."""
-    try:
-        from ..qnet_addon import pool
-    except ImportError:
-        return None
-    if not hasattr(pool, "RenderPool"):
-        return None
+    from ..qnet_addon import pool
+
     opts = {k: v for k, v in work.POOL_OPTIONS.items() if k in pool.POOL_ARGS}
     opts.setdefault("workers", workers or None)
     return pool.RenderPool(**opts)

@@ -416,6 +416,21 @@ def test_main_thread_not_blocked_while_fitting(ext, tmp_path):
     assert proxy.meta["frame"] == 38
 
 
+def test_turntable_renders_on_the_session_pool_the_panel_renders_started(ext, tmp_path, monkeypatch):
+    bpy = ext
+    with_model(bpy, tmp_path)
+    assert bpy.ops.qnet.render(method='BOTH', width=W, height=H) == {'FINISHED'}
+    pool_mod = sys.modules[f"{PKG}.qnet_addon.pool"]
+    pids = pool_mod.SESSION.pids()
+    assert pids
+    started = []
+    init = pool_mod.RenderPool.__init__
+    monkeypatch.setattr(pool_mod.RenderPool, "__init__", lambda self, *a, **k: (started.append(1), init(self, *a, **k)))
+    assert bpy.ops.qnet.turntable(step=math.pi, directory=str(tmp_path / "tt"), width=W, height=H) == {'FINISHED'}
+    assert started == [] and pool_mod.SESSION.pids() == pids    # the same workers: no start-up per orbit
+    no_leaks()
+
+
 def test_turntable_writes_outputs_restores_camera_and_keeps_views_on_cancel(ext, tmp_path):
     bpy = ext
     with_model(bpy, tmp_path)
