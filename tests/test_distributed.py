@@ -52,10 +52,19 @@ def serial(job, tmp_path_factory):
     return out, doc
 
 
+def local_cluster(n):
+    """A LocalCluster of ``n`` worker processes, started as the runner starts its own (with __main__
+    hidden: a bpy test before this one may have left one that a spawned child cannot run)."""
+    from qnet_addon.pool import _start_guard
+
+    with _start_guard("spawn"):
+        return distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                        scheduler_port=0, silence_logs=50)
+
+
 @pytest.fixture(scope="module")
 def cluster():
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                  scheduler_port=0, silence_logs=50) as c:
+    with local_cluster(2) as c:
         yield c
 
 
@@ -111,29 +120,41 @@ def test_a_local_cluster_run_equals_the_serial_run_bit_for_bit(job, serial, clus
     assert isinstance(seq, ProxySequence) and seq.frames == FRAMES
 
 
-def test_a_worker_killed_mid_run_has_its_tasks_rerun_and_every_frame_comes_out_right(job, serial, tmp_path):
+def test_a_worker_killed_mid_task_has_its_task_rerun_and_every_frame_comes_out_right(job, serial, tmp_path,
+                                                                                      monkeypatch):
+    """The worker fitting frame 15 is killed (SIGKILL) in the middle of that task (tests/dask_faults.py holds
+    it there on its first try): Dask reruns the task on the other worker, the run completes, every frame
+    equals the serial run's, and nothing is left running."""
+    import threading
+
+    import tests.dask_faults as faults
+    from qnet_addon.distributed import runner
+
     ref_dir, _ = serial
     out = str(tmp_path / "seq")
-    killed, after = [], []
-    before = _children()
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                  scheduler_port=0, silence_logs=50) as cluster, distributed.Client(cluster) as client:
-        def kill_one(row):
-            if killed:
-                after.append(row)
-                return
-            # a worker busy with a task right now (the two chains run on both workers)
-            busy = [w for w, tasks in client.processing().items() if tasks] or list(client.processing())
-            pid = client.run(os.getpid, workers=[busy[0]])[busy[0]]
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
+    marker = str(tmp_path / "held_by")
+    held = make_job(job["domain"], job["camera"], FIT, RENDER, meta={"hold_frame": 15, "hold_marker": marker})
+    monkeypatch.setattr(runner, "fit_frame", faults.fit_frame_holding)
+    killed = []
 
-        doc = run_sequence(job, FRAMES, out, chunk=3, client=client, quiet=True, on_result=kill_one)
+    def kill_the_holder():
+        while not os.path.exists(marker):           # the event: frame 15's task has started
+            threading.Event().wait(0.05)
+        with open(marker) as f:
+            pid = int(f.read())
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
+
+    before = _children()
+    with local_cluster(2) as cluster, distributed.Client(cluster) as client:
+        killer = threading.Thread(target=kill_the_holder, daemon=True)
+        killer.start()
+        doc = run_sequence(held, FRAMES, out, chunk=3, client=client, quiet=True)
+        killer.join(timeout=60)
         client.wait_for_workers(2, timeout=60)     # the nanny has started a new worker
-    assert killed and len(after) == len(FRAMES) - 1
-    # nothing after the kill came from the dead worker: its tasks ran again elsewhere
-    assert all(not w.endswith(f":{killed[0]}") for r in after for w in (r["worker"], r["render"]["worker"]))
-    assert [r["status"] for r in doc["frames"]] == ["fitted"] * len(FRAMES)
+    assert killed and [r["status"] for r in doc["frames"]] == ["fitted"] * len(FRAMES)
+    row15 = next(r for r in doc["frames"] if r["frame"] == 15)
+    assert not row15["worker"].endswith(f":{killed[0]}")    # fitted again, elsewhere
     for f in FRAMES:
         _same_frame(ref_dir, out, f)
     # the cluster closed: no worker, nanny or replacement worker is left
@@ -142,7 +163,14 @@ def test_a_worker_killed_mid_run_has_its_tasks_rerun_and_every_frame_comes_out_r
     assert not alive, f"processes left behind: {[p.cmdline() for p in alive]}"
 
 
-def test_no_worker_process_outlives_the_embedded_local_cluster(job, tmp_path):
+def test_no_worker_process_outlives_the_embedded_local_cluster(job, tmp_path, monkeypatch):
+    # whatever __main__ is: after a bpy test evaluated Mantaflow it is a module whose __file__ is
+    # '<manta_namespace>', which spawned workers would try to run (and Blender's is no script either)
+    import types
+
+    fake = types.ModuleType("__main__")
+    fake.__file__ = "<manta_namespace>"
+    monkeypatch.setitem(sys.modules, "__main__", fake)
     before = _children()
     doc = run_sequence(job, FRAMES[:2], str(tmp_path / "seq"), workers=2, quiet=True)
     assert doc["workers"] == 2 and doc["chunks"] == [[13], [14]] and doc["complete"]
@@ -292,8 +320,7 @@ def test_a_scheduler_with_no_workers_is_said_in_one_sentence(job, tmp_path, monk
     from qnet_addon.distributed import SequenceError, runner
 
     monkeypatch.setattr(runner, "WAIT_FOR_WORKERS_S", 1.0)
-    with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=":0", scheduler_port=0,
-                                  silence_logs=50) as empty:
+    with local_cluster(0) as empty:
         with pytest.raises(SequenceError, match="has no workers; start some"):
             run_sequence(job, FRAMES[:1], str(tmp_path / "o"), scheduler=empty.scheduler_address, quiet=True)
     assert not os.path.exists(output_paths(str(tmp_path / "o"), FRAMES[0])["frame"])
