@@ -4,6 +4,7 @@ survives a killed worker, reports a corrupt frame and completes the others, and 
 Every fit here has fixed units and bricks, an iteration cap and no target, so it is bit-for-bit
 reproducible whatever the machine load (see fitting.train.fit's ``max_iter``); the chunking is
 the same in the runs compared, so the warm starts are too."""
+import contextlib
 import io
 import json
 import os
@@ -52,14 +53,17 @@ def serial(job, tmp_path_factory):
     return out, doc
 
 
+@contextlib.contextmanager
 def local_cluster(n):
-    """A LocalCluster of ``n`` worker processes, started as the runner starts its own (with __main__
-    hidden: a bpy test before this one may have left one that a spawned child cannot run)."""
+    """A LocalCluster of ``n`` worker processes, kept as the runner keeps its own: with __main__ hidden
+    for its whole life (its nannies, in this process, spawn a worker again after one died, and a bpy
+    test before this one may have left a __main__ that a spawned child cannot run)."""
     from qnet_addon.pool import _start_guard
 
-    with _start_guard("spawn"):
-        return distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                        scheduler_port=0, silence_logs=50)
+    with _start_guard("spawn"), distributed.LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", scheduler_port=0,
+            silence_logs=50) as c:
+        yield c
 
 
 @pytest.fixture(scope="module")
@@ -145,6 +149,11 @@ def test_a_worker_killed_mid_task_has_its_task_rerun_and_every_frame_comes_out_r
         os.kill(pid, signal.SIGKILL)
         killed.append(pid)
 
+    import types
+
+    fake = types.ModuleType("__main__")          # as after a bpy test evaluated Mantaflow
+    fake.__file__ = "<manta_namespace>"
+    monkeypatch.setitem(sys.modules, "__main__", fake)
     before = _children()
     with local_cluster(2) as cluster, distributed.Client(cluster) as client:
         killer = threading.Thread(target=kill_the_holder, daemon=True)

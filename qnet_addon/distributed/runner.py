@@ -296,13 +296,14 @@ def _connect(client, scheduler, workers, stack):
 
     n = int(workers or local_workers())
     # ":0": any free port, for the HTTP server and (when bokeh is installed) the dashboard.  The
-    # nannies and workers are spawned: as for the render pool, __main__ is hidden while they start
-    # (in Blender, or after Mantaflow ran, it is no script a child can run) and they get a Python
+    # workers are spawned by nannies that live in this process, at the start and again whenever a
+    # worker died: as for the render pool, for the cluster's whole life __main__ is hidden (in
+    # Blender, or after Mantaflow ran, it is no script a child can run) and children get a Python
     # interpreter, not the Blender binary, with the core's parent on their path.
-    with _start_guard("spawn"):
-        cluster = stack.enter_context(distributed.LocalCluster(
-            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", scheduler_port=0,
-            silence_logs=logging.ERROR))
+    stack.enter_context(_start_guard("spawn"))
+    cluster = stack.enter_context(distributed.LocalCluster(
+        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", scheduler_port=0,
+        silence_logs=logging.ERROR))
     c = stack.enter_context(distributed.Client(cluster))
     return _OnDask(c, owned=True)
 
