@@ -146,38 +146,27 @@ def _failed(frame, exc, carry, stage, t0):
 
 def fit_frame(job, frame, previous=None, data=None):
     """Read and fit ``frame``; see the module docstring.  Returns ``{"frame", "status": "fitted",
-    "model": bytes, "carry": bytes, "row": {...}, "worker", "seconds"}`` or a "failed" dict."""
-    from ..fitting.sequence import frame_row
-    from ..fitting.train import fit
+    "model": bytes, "carry": bytes, "row": {...}, "worker", "seconds"}`` or a "failed" dict.
+
+    The frame goes through :func:`fitting.sequence.fit_frames` (a range of one frame, warm-started
+    from ``previous``), the loop of ``fit --frames`` and the panel: the same target per frame's
+    peak, the same metadata and the same row."""
+    from ..fitting.sequence import fit_frames
     from ..proxy import load_model
-    from ..render import check_renderable
 
     t0 = time.perf_counter()
     carry = _carry_of(previous)
-    try:
-        vol = load_frame(job, frame, data)
-        check_renderable(vol)
-    except QNetError as exc:
-        return _failed(frame, exc, carry, "reading", t0)
-    load_s = time.perf_counter() - t0
-    kwargs = dict(job["fit"])
-    fraction = kwargs.pop("target_fraction", None)
-    if fraction:
-        kwargs["target_rmse"] = float(fraction) * max(float(vol.density.max()), 1e-30)
     warm = load_model(io.BytesIO(carry)) if carry is not None else None
-    t_fit = time.perf_counter()
     try:
         with _Threads(job.get("threads"), "torch"):
-            proxy = fit(vol, warm_start=warm, **kwargs)
+            done = fit_frames(lambda f: load_frame(job, f, data), [int(frame)], job["fit"], warm=warm,
+                              meta=job.get("meta"))
+    except VolumeError as exc:     # the frame's data (a range of one frame raises its reading error)
+        return _failed(frame, exc, carry, "reading", t0)
     except QNetError as exc:
         return _failed(frame, exc, carry, "fitting", t0)
-    fit_s = time.perf_counter() - t_fit
-    proxy.meta.update({**dict(job.get("meta") or {}), "frame": int(frame), "warm_started": warm is not None})
-    if vol.meta.get("domain") is not None:
-        proxy.meta.setdefault("domain", vol.meta["domain"])
-    model = proxy.to_bytes()
-    row = frame_row(frame, proxy, vol, fit_s, load_s, warm is not None)
-    return {"frame": int(frame), "status": "fitted", "model": model, "carry": model, "row": row,
+    model = done.sequence.proxies[int(frame)].to_bytes()
+    return {"frame": int(frame), "status": "fitted", "model": model, "carry": model, "row": done.rows[0],
             "worker": _where(), "seconds": time.perf_counter() - t0}
 
 
