@@ -36,7 +36,7 @@ import time
 from contextlib import ExitStack
 
 from ..errors import QNetError
-from .frame_task import IMAGES, fit_frame, read_frame_files, render_frame
+from .frame_task import IMAGES, _carry_of, fit_frame, read_frame_files, render_frame
 from .plan import (RUN_FORMAT, RUN_VERSION, blob_digest, chunks, default_chunk, finished, frame_key,
                    output_paths)
 
@@ -201,8 +201,7 @@ class _Serial:
                 except Exception as exc:           # what Dask would retry; here, the frame fails
                     fitted = {"frame": f, "status": "failed", "stage": "worker",
                               "error": f"{type(exc).__name__}: {exc}", "error_type": type(exc).__name__,
-                              "carry": previous if isinstance(previous, bytes) else
-                              (previous or {}).get("carry") if isinstance(previous, dict) else None}
+                              "carry": _carry_of(previous)}
                     result = fitted
                 previous = fitted
                 on_result(result)
