@@ -722,14 +722,7 @@ def cmd_sequence(args):
         if camera is None:
             raise QNetError("No camera: give --camera-json CAMERA.json, a .blend with an active camera, or "
                             "--no-render to fit only.")
-        resolution = args.resolution
-        if resolution is None and args.percentage is not None:
-            w, h = CameraSpec.from_dict(camera).image_size()
-            resolution = (max(1, round(w * args.percentage / 100)), max(1, round(h * args.percentage / 100)))
-        w, h = resolution or CameraSpec.from_dict(camera).image_size()
-        from .limits import check_image_size
-
-        check_image_size(w, h, RENDER_BYTES_PER_PIXEL["both"], "render at a lower --resolution or --percentage")
+        resolution = _render_size(args, CameraSpec.from_dict(camera), True)
         integrators.density_multiplier_value(args.density_multiplier)
         render = {"resolution": None if resolution is None else list(resolution),
                   "interpolation": args.interpolation, "density_multiplier": args.density_multiplier,
