@@ -1181,11 +1181,16 @@ def _anchored_edges(offset, shape, edge, anchor):
     return out
 
 
-def _count_bricks(mask, edges):
+def _brick_occupancy(mask, edges):
+    """Per brick of the lattice ``edges`` over the tight ``mask``: whether it holds smoke (flat)."""
     occ = mask
     for axis, e in enumerate(edges):
         occ = np.logical_or.reduceat(occ, np.asarray(e[:-1], dtype=np.intp), axis=axis)
-    return int(np.count_nonzero(occ))
+    return occ.reshape(-1)
+
+
+def _count_bricks(mask, edges):
+    return int(np.count_nonzero(_brick_occupancy(mask, edges)))
 
 
 def _brick_sums(a, edges):
@@ -1215,12 +1220,13 @@ def _drop_plan(mass, zero_sse, budget_sse):
     return may_drop, drop
 
 
-def _nets_needed(d, mask, edges, budget_sse):
+def _nets_needed(mask, abs_d, sq_d, edges, budget_sse):
     """How many bricks of the lattice ``edges`` get a net at the start of an auto fit: the occupied
-    ones, less those the drop rule (:func:`_drop_plan`) leaves without one."""
-    occ = _brick_sums(mask.astype(np.int64), edges) > 0
-    mass = _brick_sums(np.abs(d), edges)[occ]
-    sse = _brick_sums(d * d, edges)[occ]
+    ones, less those the drop rule (:func:`_drop_plan`) leaves without one.  ``abs_d`` and ``sq_d``:
+    |density| and density² over the tight box (computed once for every lattice tried)."""
+    occ = _brick_occupancy(mask, edges)
+    mass = _brick_sums(abs_d, edges)[occ]
+    sse = _brick_sums(sq_d, edges)[occ]
     _, drop = _drop_plan(mass, sse, budget_sse)
     return int(np.count_nonzero(occ)) - int(np.count_nonzero(drop))
 
@@ -1276,19 +1282,23 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         # (counted before anything is built) while even the smallest nets miss the cap
         # (the bricks the drop rule leaves without a net take no floats: they are not counted)
         offset, mask = _tight(d)
-        tight_d = np.asarray(d[tuple(slice(o, o + n) for o, n in zip(offset, mask.shape))], dtype=np.float64)
+        if lowest:
+            tight_d = np.asarray(d[tuple(slice(o, o + n) for o, n in zip(offset, mask.shape))], dtype=np.float64)
+            abs_d, sq_d = np.abs(tight_d), tight_d * tight_d
+            del tight_d
         anchor = _lattice_anchor(volume.index_to_world)
         edge = AUTO_BRICK_EDGE
         while True:
             edges = _anchored_edges(offset, mask.shape, edge, anchor)
             if all(len(x) <= 2 for x in edges):
                 break
-            nets = _nets_needed(tight_d, mask, edges, target_rmse ** 2 * mask.size) if lowest else \
+            nets = _nets_needed(mask, abs_d, sq_d, edges, target_rmse ** 2 * mask.size) if lowest else \
                 _count_bricks(mask, edges)
             if nets * fl[lowest] + _lattice_floats(tuple(len(x) - 1 for x in edges)) <= cap:
                 break
             edge = int(math.ceil(edge * 1.5))
-        del tight_d
+        if lowest:
+            del abs_d, sq_d
         prob = _Problem(volume, None, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed),
                         corners=True, edges=edges)
     else:
