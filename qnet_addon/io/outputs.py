@@ -42,6 +42,15 @@ def plain_permissions(name):
     os.chmod(name, 0o666 & ~umask)
 
 
+def _remove_quietly(paths):
+    """Remove each file of ``paths`` that can be removed (clean-up: a failure here changes nothing)."""
+    for path in paths:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+
 def _key(path):
     return os.path.normcase(os.path.realpath(os.path.abspath(path)))
 
@@ -163,11 +172,7 @@ class Outputs:
                 os.replace(tmp, path)
                 done.append(path)
         except OSError as exc:
-            for path in done:
-                try:
-                    os.unlink(path)
-                except OSError:
-                    pass
+            _remove_quietly(done)
             for backup, path in moved:
                 try:
                     os.replace(backup, path)
@@ -176,20 +181,12 @@ class Outputs:
             failed = next((p for t, p in self._staged if p not in done), "?")
             self.discard()
             raise OutputError(f"Writing {failed!r} failed ({_reason(exc)}); no output was changed.") from None
-        for backup, _ in moved:
-            try:
-                os.unlink(backup)
-            except OSError:
-                pass
+        _remove_quietly(backup for backup, _ in moved)
         self._staged = []
 
     def discard(self):
         """Remove every staged temp file (the targets are untouched)."""
-        for tmp, _ in self._staged:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+        _remove_quietly(tmp for tmp, _ in self._staged)
         self._staged = []
 
     def __enter__(self):
