@@ -1,6 +1,5 @@
 """The multiprocessing render pool: bit-exact images, schedules, start methods,
 bpy-free spawn, cancel, dead workers, worker errors and no leaks."""
-import glob
 import math
 import os
 import subprocess
@@ -15,6 +14,7 @@ from qnet_addon import pool
 from qnet_addon.io.camera import CameraError, CameraSpec
 from qnet_addon.errors import QNetError, VolumeError
 from qnet_addon.render import render_dda
+from tests.conftest import child_processes
 from tests.proxies import two_brick_proxy
 from qnet_addon.io.volume import Volume
 
@@ -68,27 +68,6 @@ def proxy(volume):
     return two_brick_proxy(volume, hidden=12, seed=3)
 
 
-def _tracker_pid():
-    from multiprocessing import resource_tracker
-    return getattr(resource_tracker._resource_tracker, "_pid", None)
-
-
-def _child_pids():
-    """Live (or zombie) children of this process, except multiprocessing's resource tracker."""
-    me, out = os.getpid(), []
-    for stat in glob.glob("/proc/[0-9]*/stat"):
-        try:
-            with open(stat) as fh:
-                text = fh.read()
-        except OSError:
-            continue
-        ppid = int(text.rsplit(")", 1)[1].split()[1])
-        pid = int(stat.split("/")[2])
-        if ppid == me and pid != _tracker_pid():
-            out.append(pid)
-    return out
-
-
 @pytest.fixture
 def faults(tmp_path):
     """``faults(start_method)``: switches for what the workers' chunks do (see tests/pool_faults.py)."""
@@ -109,10 +88,11 @@ def _our_segments():
 @pytest.fixture(autouse=True)
 def no_leaks():
     """Every test: no worker process and no shared memory segment outlives the render."""
-    before = _our_segments()
+    before, kids = _our_segments(), set(child_processes())
     yield
     assert multiprocessing.active_children() == []
-    assert _child_pids() == []
+    new = {pid: v for pid, v in child_processes().items() if pid not in kids}
+    assert new == {}, f"processes this test started are still there: {new}"
     assert _our_segments() - before == set()
 
 
