@@ -271,6 +271,28 @@ def test_overlapping_boxes_fall_back_to_the_reference_and_new_weights_repack():
     assert not np.array_equal(got, before)
 
 
+def test_caches_follow_the_nets_and_stay_out_of_pickles():
+    """The packed records and the float count are kept on the proxy, keyed by its nets: a new net
+    or a new weight array recomputes them, and a pickled proxy (a render worker's copy) carries
+    neither (they hold this process's object identities, and the pack is as big as the weights)."""
+    import pickle
+    rng = np.random.default_rng(12)
+    q, _ = _bricked_proxy(rng, hidden=(1, 20))
+    o, d = _rays_at(q, rng, 300)
+    before, floats = q.optical_depth(o, d, backend="numba"), q.n_floats()
+    assert hasattr(q, "_kernel_pack") and hasattr(q, "_floats_memo")
+    w = pickle.loads(pickle.dumps(q))
+    assert not hasattr(w, "_kernel_pack") and not hasattr(w, "_floats_memo")
+    assert np.array_equal(w.optical_depth(o, d, backend="numba"), before) and w.n_floats() == floats
+    n = q.nets[0]
+    q.nets[0] = Net(np.vstack([n.W1, n.W1[:1]]), np.append(n.b1, 0.0), np.append(n.w2, 0.5), n.b2, n.lo, n.hi,
+                    n.y_scale, n.y_shift)
+    assert q.n_floats() == floats + 5
+    got, ref = _both(q, o, d)
+    assert_close_to_reference(got, ref)
+    assert not np.array_equal(got, before)
+
+
 def test_backend_none_picks_the_kernel_and_unknown_backends_are_refused():
     rng = np.random.default_rng(10)
     p, _ = _bricked_proxy(rng)

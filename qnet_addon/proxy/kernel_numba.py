@@ -233,8 +233,8 @@ def _pack_key(proxy):
     """The nets (by identity) and the count of attribute assignments on any Net: a new net, a
     reordered list or a new weight array gives a new key.  (Comparing every net's arrays took
     0.4 ms per call on a proxy of 1754 nets.)"""
-    nets = proxy.nets
-    return tuple(map(id, nets)), (type(nets[0])._edits if nets else 0)    # (Net, without importing .model)
+    from .model import _nets_key
+    return _nets_key(proxy.nets)
 
 
 def packed(proxy) -> _Pack:

@@ -175,6 +175,15 @@ class _NpzWritable:
         return buf.getvalue()
 
 
+_CACHES = ("_kernel_pack", "_floats_memo")     # kept on a Proxy, computed from its nets (see _nets_key)
+
+
+def _nets_key(nets):
+    """What a value computed from a proxy's nets depends on: the nets by identity and the count of
+    attribute assignments on any Net (a new net, a reordered list or a new weight array change it)."""
+    return tuple(map(id, nets)), Net._edits
+
+
 @dataclass
 class Proxy(_NpzWritable):
     """A Q-Net proxy of a volume: bricks of sigmoid MLPs in index space."""
@@ -184,6 +193,11 @@ class Proxy(_NpzWritable):
     nets: list
     brick_grid: tuple | None = None
     meta: dict = field(default_factory=dict)
+
+    def __getstate__(self):
+        # pickled (to render workers) without the caches kept on it (_kernel_pack, _floats_memo):
+        # they are keyed by object identities of this process, and the pack is as big as the weights
+        return {k: v for k, v in self.__dict__.items() if k not in _CACHES}
 
     def __post_init__(self):
         m = np.asarray(self.index_to_world, dtype=np.float64)
@@ -255,6 +269,15 @@ class Proxy(_NpzWritable):
         the boxes: in the lattice layout one cell index per net plus the
         lattice planes and the two shared scales; otherwise 6 box bounds and
         2 scales per net."""
+        key = _nets_key(self.nets)
+        memo = getattr(self, "_floats_memo", None)
+        if memo is not None and memo[0] == key:
+            return memo[1]        # every render reports it: 73 ms per frame for 40,905 nets, uncached
+        n = self._count_floats()
+        self._floats_memo = (key, n)
+        return n
+
+    def _count_floats(self) -> int:
         weights = int(sum(5 * n.hidden + 1 for n in self.nets))
         lat = self.lattice()
         if lat is None:
