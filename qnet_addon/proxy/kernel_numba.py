@@ -23,8 +23,9 @@ reference, which stays the fallback), organised for the hardware:
   components below 1e-300 are parallel).
 * **Units queued across rays.**  Per net segment the units' a0, delta and
   y_scale w2 L are written by :func:`_gather_block`, explicit 8-lane LLVM
-  vector code over 64-byte aligned weights (units padded per net to a
-  multiple of 8); the queue collects the units of many rays (_QUEUE) and one
+  vector code over one contiguous record per net (:class:`_Pack`: its box,
+  scale, constant and weight rows on adjacent cache lines; rows of 8 or more
+  units padded to a multiple of 8); the queue collects the units of many rays (_QUEUE) and one
   branch-free loop over all of them evaluates ``y_scale w2 L g``.  LLVM
   vectorises that loop 8 lanes x 4 interleaved, so its vector body needs 32
   lanes: loops over one ray's units (28 on average on the bench proxies,
@@ -116,6 +117,18 @@ loop alone at ~1.3 ns, ~60 vector ops per lane instead of ~100: three
 float64 transcendentals per unit do not fit in that, and float32 ones are
 ruled out by the cancellation above.
 
+On sparse proxies of many tiny nets the per-segment work, not the unit
+loop, is the cost.  smoke256's auto fit at a 6 % target (40,905 nets of 2
+units, 640 x 360 camera rays, one core): 47 ms per frame in the kernel, of
+which 7 ms ray setup, first cells and flushes, 16 ms the lattice walk (103
+cells per ray, 0.66 ns each), 25 ms gathers and units (4.1 segments and 8.2
+units per ray).  One contiguous record per net (:class:`_Pack`) took it to
+41 ms (1.10-1.15x, bit for bit the same tau; the plume's 16-unit bricks and
+smoke128's auto fit within +-2 %).  Tried and dropped: crossing empty 2^S
+blocks of lattice cells in one step, as the DDA does (S = 1, 2, 3: 0.76-0.88x;
+per cell the walk is already cheaper than the per-axis plane loops a jump
+needs).
+
 The packed arrays are built once per :class:`Proxy` and kept on it
 (``_kernel_pack``), keyed by the identity of its nets and the count of
 attribute assignments on any :class:`.model.Net`; assigning new arrays or
@@ -165,7 +178,7 @@ _ICONSTS = np.array([0x4338000000000000,                   # 0: bits of SHIFT
 _LANES = 8              # float64 lanes of one AVX-512 register: the SIMD loops' block
 _QPAD = 32              # the unit loop's vector body (8 lanes x 4 interleaved): the queue is padded to it
 _QUEUE = 1024           # units queued (from many rays) per evaluation of the unit loop
-PAD = _LANES             # units per net are stored padded (zero units) to a multiple of this
+_REC_HEAD = 8            # floats before a net's weights in its record: lo, scale, const, H
 _RAYS_PER_TASK = 256     # rays per parallel task (one scratch accumulator each)
 
 
@@ -178,46 +191,52 @@ def available() -> bool:
 # Packing a proxy into flat arrays
 # --------------------------------------------------------------------------
 class _Pack:
-    """A proxy as the kernel reads it: lattice planes, cell -> net map and SoA weights."""
+    """A proxy as the kernel reads it: lattice planes, cell -> record map and one record per net.
+
+    A net's record is contiguous, so a segment's gather touches one run of cache lines (a
+    2-unit net: 2 lines; with the weights in 5 rows across all nets and the box, scale and
+    constant in 4 more arrays it was 9 lines from 9 places, each a cache miss on a proxy of
+    40,000 nets): ``[lo (3), scale (3), const, H, W1x, W1y, W1z, b1, y_scale w2]``, started on
+    a 64-byte boundary, the five rows of H units at the stride :func:`_row_stride`.  A block load of 8 units reads up to
+    7 floats past its row (into the next row or record, or the array's slack); those lanes are
+    never summed (the queue advances by H)."""
 
     def __init__(self, proxy):
         nets = proxy.nets
         self.planes = [np.unique(np.concatenate([[n.lo[j] for n in nets], [n.hi[j] for n in nets]]))
                        for j in range(3)]
         dims = tuple(len(p) - 1 for p in self.planes)
-        cell_net = np.full(dims, -1, dtype=np.int32)
+        size = [-(-(_REC_HEAD + 5 * _row_stride(n.hidden)) // _LANES) * _LANES for n in nets]
+        start = np.concatenate([[0], np.cumsum(size)]).astype(np.int64)
+        total = int(start[-1])
+        cell_rec = np.full(dims, -1, dtype=np.int32 if total < 2 ** 31 - _LANES else np.int64)
         self.overlap = False
-        n = len(nets)
-        self.lo = np.empty((n, 3))
-        self.scale = np.empty((n, 3))
-        self.const = np.empty(n)
-        self.off = np.empty(n, dtype=np.int64)
-        self.hpad = np.empty(n, dtype=np.int64)
-        self.hidden = np.empty(n, dtype=np.int64)
-        total = 0
+        R = _aligned_zeros((total + _LANES,))
         for b, net in enumerate(nets):
             sl = tuple(slice(int(np.searchsorted(self.planes[j], net.lo[j])),
                              int(np.searchsorted(self.planes[j], net.hi[j]))) for j in range(3))
-            if np.any(cell_net[sl] >= 0):
+            if np.any(cell_rec[sl] >= 0):
                 self.overlap = True
-            cell_net[sl] = b
-            self.lo[b] = net.lo
-            self.scale[b] = 2.0 / (net.hi - net.lo)      # the reference's normalisation
-            self.const[b] = net.y_shift + net.y_scale * net.b2
-            self.off[b] = total
-            self.hpad[b] = -(-net.hidden // PAD) * PAD
-            self.hidden[b] = net.hidden
-            total += int(self.hpad[b])
-        self.cell_net = cell_net
-        # rows: W1x, W1y, W1z, b1, y_scale w2 (padding units: all 0); 64-byte aligned, so each
-        # block of 8 units is one cache line (split loads cost the gather about a third more)
-        self.W = _aligned_zeros((5, total))
-        for b, net in enumerate(nets):
-            s = int(self.off[b])
-            self.W[:3, s:s + net.hidden] = net.W1.T
-            self.W[3, s:s + net.hidden] = net.b1
-            self.W[4, s:s + net.hidden] = net.y_scale * net.w2
-        self.hmax = int(self.hpad.max())
+            k = int(start[b])
+            cell_rec[sl] = k
+            h = net.hidden
+            R[k:k + 3] = net.lo
+            R[k + 3:k + 6] = 2.0 / (net.hi - net.lo)      # the reference's normalisation
+            R[k + 6] = net.y_shift + net.y_scale * net.b2
+            R[k + 7] = h
+            w, st = k + _REC_HEAD, _row_stride(h)
+            for r, row in enumerate((net.W1[:, 0], net.W1[:, 1], net.W1[:, 2], net.b1, net.y_scale * net.w2)):
+                R[w + r * st:w + r * st + h] = row
+        self.cell_rec = cell_rec
+        self.R = R
+        self.hmax = -(-max(n.hidden for n in nets) // _LANES) * _LANES
+
+
+def _row_stride(h):
+    """Floats between a record's weight rows: H below _LANES (a 2-unit net's rows share a cache
+    line), else H padded to a multiple of _LANES (every block load starts on a cache line: split
+    loads cost the gather about a third more)."""
+    return h if h < _LANES else -(-h // _LANES) * _LANES
 
 
 def _aligned_zeros(shape):
@@ -282,8 +301,7 @@ def proxy_optical_depth_numba(proxy, origins, directions, density_multiplier=1.0
     tau = np.empty(n)
     if n:
         _trace(o, d, tmin, tmax, np.ascontiguousarray(proxy.world_to_index[:3]),
-               pack.planes[0], pack.planes[1], pack.planes[2], pack.cell_net,
-               pack.lo, pack.scale, pack.const, pack.off, pack.hpad, pack.hidden, pack.W, pack.hmax, tau,
+               pack.planes[0], pack.planes[1], pack.planes[2], pack.cell_rec, pack.R, pack.hmax, tau,
                _CONSTS, _ICONSTS)
     if density_multiplier != 1.0:
         tau *= float(density_multiplier)
@@ -460,30 +478,31 @@ if _numba is not None:
             out[i] = _mean_sigmoid_ref(a0[i], delta[i]) if bad else v
 
     @_intrinsic
-    def _gather_block(typingctx, W, i, Q, j, u0x, u0y, u0z, udx, udy, udz, L):
-        """Units i..i+7 of W (rows W1x, W1y, W1z, b1, y_scale w2) over one ray segment, as one
-        SIMD register per quantity: Q[0, j:j+8] = a0 (eq 2.14: W1 . u0 + b1), Q[1, j:j+8] = delta
-        (W1 . u_d L), Q[2, j:j+8] = y_scale w2 L.  Written as LLVM vector code because the loop
-        vectoriser leaves loops of 8-32 iterations scalar (its vector body takes 32 lanes)."""
-        sig = _numba.types.none(W, i, Q, j, u0x, u0y, u0z, udx, udy, udz, L)
+    def _gather_block(typingctx, R, i, h, Q, j, u0x, u0y, u0z, udx, udy, udz, L):
+        """Units i..i+7 of a record's weights (rows W1x, W1y, W1z, b1, y_scale w2 at R[i + r h],
+        h the row stride)
+        over one ray segment, as one SIMD register per quantity: Q[0, j:j+8] = a0 (eq 2.14:
+        W1 . u0 + b1), Q[1, j:j+8] = delta (W1 . u_d L), Q[2, j:j+8] = y_scale w2 L.  Written as
+        LLVM vector code because the loop vectoriser leaves loops of 8-32 iterations scalar (its
+        vector body takes 32 lanes)."""
+        sig = _numba.types.none(R, i, h, Q, j, u0x, u0y, u0z, udx, udy, udz, L)
 
         def codegen(context, builder, signature, args):
             set.add(builder.function.attributes, '"prefer-vector-width"="512"')
-            w_arr = context.make_array(signature.args[0])(context, builder, args[0])
-            q_arr = context.make_array(signature.args[2])(context, builder, args[2])
-            wn = builder.extract_value(w_arr.shape, 1)
+            r_arr = context.make_array(signature.args[0])(context, builder, args[0])
+            q_arr = context.make_array(signature.args[3])(context, builder, args[3])
             qn = builder.extract_value(q_arr.shape, 1)
             f64 = _ir.DoubleType()
             vt = _ir.VectorType(f64, _LANES)
-
-            def ptr(arr, n, row, col):
-                return builder.gep(arr.data, [builder.add(builder.mul(n, _ir.Constant(n.type, row)), col)])
+            i, h, j = args[1], args[2], args[4]
 
             def load(row):
-                return builder.load(builder.bitcast(ptr(w_arr, wn, row, args[1]), vt.as_pointer()), align=8)
+                at = builder.add(i, builder.mul(h, _ir.Constant(h.type, row)))
+                return builder.load(builder.bitcast(builder.gep(r_arr.data, [at]), vt.as_pointer()), align=8)
 
             def store(v, row):
-                builder.store(v, builder.bitcast(ptr(q_arr, qn, row, args[3]), vt.as_pointer()), align=8)
+                at = builder.add(builder.mul(qn, _ir.Constant(qn.type, row)), j)
+                builder.store(v, builder.bitcast(builder.gep(q_arr.data, [at]), vt.as_pointer()), align=8)
 
             def splat(x):
                 v = builder.insert_element(_ir.Constant(vt, _ir.Undefined), x, _ir.Constant(_ir.IntType(32), 0))
@@ -497,7 +516,7 @@ if _numba is not None:
                 return builder.call(fma_fn, [a, b, c])
 
             wx, wy, wz, b, w2 = (load(r) for r in range(5))
-            ux, uy, uz, dx, dy, dz, ll = (splat(a) for a in args[4:])
+            ux, uy, uz, dx, dy, dz, ll = (splat(a) for a in args[5:])
             a0 = builder.fadd(fma(uz, wz, fma(uy, wy, builder.fmul(ux, wx))), b)
             delta = builder.fmul(fma(dz, wz, fma(dy, wy, builder.fmul(dx, wx))), ll)
             store(a0, 0)
@@ -530,19 +549,23 @@ if _numba is not None:
         return sig, codegen
 
     @_njit(inline="always")
-    def _gather(W, off, hp, lo, sc, ox, oy, oz, dx, dy, dz, ta, L, Q, j):
-        """Queue the units of one net over the ray segment [ta, ta + L] at Q[:, j:]: rows get each
-        unit's a0, delta and y_scale w2 L.  The net's hp units (padded with zero units to a multiple
-        of _LANES) go in blocks of _LANES; the caller advances j by the net's true unit count, so
-        the next net overwrites the padding."""
-        udx = dx * sc[0]
-        udy = dy * sc[1]
-        udz = dz * sc[2]
-        u0x = ((ox - lo[0]) * sc[0] - 1.0) + ta * udx     # normalised start of the sub-domain
-        u0y = ((oy - lo[1]) * sc[1] - 1.0) + ta * udy
-        u0z = ((oz - lo[2]) * sc[2] - 1.0) + ta * udz
-        for k0 in range(0, hp, _LANES):
-            _gather_block(W, off + k0, Q, j + k0, u0x, u0y, u0z, udx, udy, udz, L)
+    def _gather(R, k, ox, oy, oz, dx, dy, dz, ta, L, Q, j):
+        """Queue the units of the net whose record starts at R[k] over the ray segment [ta, ta + L]
+        at Q[:, j:]: rows get each unit's a0, delta and y_scale w2 L, in blocks of _LANES (the
+        last block's lanes past the net's H units are overwritten by the next net).  Returns H,
+        by which the caller advances j."""
+        h = int(R[k + 7])
+        st = h if h < _LANES else ((h + _LANES - 1) // _LANES) * _LANES      # _row_stride
+        udx = dx * R[k + 3]
+        udy = dy * R[k + 4]
+        udz = dz * R[k + 5]
+        u0x = ((ox - R[k]) * R[k + 3] - 1.0) + ta * udx     # normalised start of the sub-domain
+        u0y = ((oy - R[k + 1]) * R[k + 4] - 1.0) + ta * udy
+        u0z = ((oz - R[k + 2]) * R[k + 5] - 1.0) + ta * udz
+        w = k + _REC_HEAD
+        for k0 in range(0, h, _LANES):
+            _gather_block(R, w + k0, st, Q, j + k0, u0x, u0y, u0z, udx, udy, udz, L)
+        return h
 
     @_njit(fastmath=_FLAGS, error_model="numpy")
     def _units_eval(Q, V, m, C, CI):
@@ -690,8 +713,7 @@ if _numba is not None:
         return c, (P[c] - o) * inv
 
     @_njit(cache=True, fastmath=_FLAGS, error_model="numpy")
-    def _trace_rays(first, last, o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c,
-                    net_off, net_hp, net_h, W, hmax, out, C, CI):
+    def _trace_rays(first, last, o_w, d_w, tmin, tmax, M, px, py, pz, cell_rec, rec, hmax, out, C, CI):
         """Rays first..last-1, one at a time: setup, union slab test, lattice DDA, net segments."""
         nx = px.size - 1
         ny = py.size - 1
@@ -738,18 +760,16 @@ if _numba is not None:
             fy = 1 if dy > 0.0 else 0
             fz = 1 if dz > 0.0 else 0
             s = 0.0
-            cur = -1               # net of the open segment [seg0, t]
+            cur = -1               # record of the net of the open segment [seg0, t]
             seg0 = t0
             t = t0
             while True:
-                b = cell_net[cx, cy, cz]
+                b = cell_rec[cx, cy, cz]
                 if b != cur:
                     if cur >= 0 and t > seg0:
                         L = t - seg0
-                        _gather(W, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
-                                ox, oy, oz, dx, dy, dz, seg0, L, Q, m)
-                        m += net_h[cur]
-                        s += L * net_c[cur]
+                        m += _gather(rec, cur, ox, oy, oz, dx, dy, dz, seg0, L, Q, m)
+                        s += L * rec[cur + 6]
                     cur = b
                     seg0 = t
                 tn, axis = next_crossing(tx, ty, tz)
@@ -774,20 +794,17 @@ if _numba is not None:
                     tz = (pz[cz + fz] - oz) * iz
             if cur >= 0 and t > seg0:
                 L = t - seg0
-                _gather(W, net_off[cur], net_hp[cur], net_lo[cur], net_sc[cur],
-                        ox, oy, oz, dx, dy, dz, seg0, L, Q, m)
-                m += net_h[cur]
-                s += L * net_c[cur]
+                m += _gather(rec, cur, ox, oy, oz, dx, dy, dz, seg0, L, Q, m)
+                s += L * rec[cur + 6]
             const[r - r0] = s
         start[last - r0] = m
         _flush(Q, V, ACC, m, start, const, r0, last, out, C, CI)
 
     @_njit(parallel=True, cache=True)
-    def _trace(o_w, d_w, tmin, tmax, M, px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, net_h,
-               W, hmax, out, C, CI):
+    def _trace(o_w, d_w, tmin, tmax, M, px, py, pz, cell_rec, rec, hmax, out, C, CI):
         """All rays, in parallel tasks of _RAYS_PER_TASK rays."""
         nrays = o_w.shape[0]
         ntask = (nrays + _RAYS_PER_TASK - 1) // _RAYS_PER_TASK
         for task in _prange(ntask):
             _trace_rays(task * _RAYS_PER_TASK, min(nrays, (task + 1) * _RAYS_PER_TASK), o_w, d_w, tmin, tmax, M,
-                        px, py, pz, cell_net, net_lo, net_sc, net_c, net_off, net_hp, net_h, W, hmax, out, C, CI)
+                        px, py, pz, cell_rec, rec, hmax, out, C, CI)
