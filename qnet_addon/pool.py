@@ -220,7 +220,7 @@ class _WorkerMain:
     "qnet_addon.pool"), "_worker_main")``, which only the child evaluates, so the
     parent never imports the core under the top-level name too.  The child finds
     it because the core's parent folder is on ``sys.path`` while workers start
-    (they copy the parent's), see :func:`_start_guard`."""
+    (they copy the parent's), see :func:`start_guard`."""
 
     def __reduce__(self):
         return getattr, (_Import("qnet_addon.pool"), "_worker_main")
@@ -230,11 +230,14 @@ class _WorkerMain:
 
 
 @contextlib.contextmanager
-def _start_guard(start_method):
+def start_guard(start_method):
     """While spawn workers start: hide ``__main__`` (no re-import of a user script),
     put the core's parent directory on ``sys.path`` (workers import the top-level
     ``qnet_addon``), ask BLAS/OpenMP for one thread, and use a Python interpreter
-    rather than the Blender binary.  Everything is restored afterwards."""
+    rather than the Blender binary.  Everything is restored afterwards.
+
+    Public because every process pool the core starts needs it, not only the render
+    pool: the Dask local cluster (:mod:`.distributed.runner`) holds it for its whole life."""
     if start_method != "spawn":
         yield
         return
@@ -466,7 +469,7 @@ class RenderPool:
         done = ctx.RawArray("q", self.workers)
         target = _WorkerMain() if self.start_method == "spawn" else _worker_main
         try:
-            with _start_guard(self.start_method):
+            with start_guard(self.start_method):
                 for i in range(self.workers):
                     mine, theirs = ctx.Pipe(duplex=True)
                     p = ctx.Process(target=target, args=(theirs, counter, stop, done, i, os.getpid(), self._init),

@@ -58,9 +58,9 @@ def local_cluster(n):
     """A LocalCluster of ``n`` worker processes, kept as the runner keeps its own: with __main__ hidden
     for its whole life (its nannies, in this process, spawn a worker again after one died, and a bpy
     test before this one may have left a __main__ that a spawned child cannot run)."""
-    from qnet_addon.pool import _start_guard
+    from qnet_addon.pool import start_guard
 
-    with _start_guard("spawn"), distributed.LocalCluster(
+    with start_guard("spawn"), distributed.LocalCluster(
             n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", scheduler_port=0,
             silence_logs=50) as c:
         yield c

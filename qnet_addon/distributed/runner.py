@@ -291,7 +291,7 @@ def _connect(client, scheduler, workers, stack):
         return _OnDask(c, owned=False)
     import logging
 
-    from ..pool import _start_guard
+    from ..pool import start_guard
 
     n = int(workers or local_workers())
     # ":0": any free port, for the HTTP server and (when bokeh is installed) the dashboard.  The
@@ -299,7 +299,7 @@ def _connect(client, scheduler, workers, stack):
     # worker died: as for the render pool, for the cluster's whole life __main__ is hidden (in
     # Blender, or after Mantaflow ran, it is no script a child can run) and children get a Python
     # interpreter, not the Blender binary, with the core's parent on their path.
-    stack.enter_context(_start_guard("spawn"))
+    stack.enter_context(start_guard("spawn"))
     cluster = stack.enter_context(distributed.LocalCluster(
         n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", scheduler_port=0,
         silence_logs=logging.ERROR))
