@@ -252,8 +252,7 @@ def _pack_key(proxy):
     """The nets (by identity) and the count of attribute assignments on any Net: a new net, a
     reordered list or a new weight array gives a new key.  (Comparing every net's arrays took
     0.4 ms per call on a proxy of 1754 nets.)"""
-    from .model import _nets_key
-    return _nets_key(proxy.nets)
+    return proxy.nets_key()
 
 
 def packed(proxy) -> _Pack:

@@ -194,6 +194,11 @@ class Proxy(_NpzWritable):
     brick_grid: tuple | None = None
     meta: dict = field(default_factory=dict)
 
+    def nets_key(self):
+        """What a value computed from the nets depends on (the kernel's packed arrays, the float
+        count): :func:`_nets_key` of them."""
+        return _nets_key(self.nets)
+
     def __getstate__(self):
         # pickled (to render workers) without the caches kept on it (_kernel_pack, _floats_memo):
         # they are keyed by object identities of this process, and the pack is as big as the weights
@@ -269,7 +274,7 @@ class Proxy(_NpzWritable):
         the boxes: in the lattice layout one cell index per net plus the
         lattice planes and the two shared scales; otherwise 6 box bounds and
         2 scales per net."""
-        key = _nets_key(self.nets)
+        key = self.nets_key()
         memo = getattr(self, "_floats_memo", None)
         if memo is not None and memo[0] == key:
             return memo[1]        # every render reports it: 73 ms per frame for 40,905 nets, uncached
