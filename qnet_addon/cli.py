@@ -461,6 +461,9 @@ def cmd_render(args):
             proxy = proxy.proxy_for(frame)
         proxy.check_matches(vol, frame)
     t1 = time.perf_counter()
+    from .tasks import COMPILING, _compile_pending
+    if _compile_pending(list(chosen), {m: e.backend for m, e in chosen.items()}):
+        print(f"{COMPILING}...", file=sys.stderr, flush=True)
     images = {}
     if not both:
         (entry,) = chosen.values()

@@ -79,6 +79,22 @@ def numba_problem():
     return _NUMBA_PROBLEM[0]
 
 
+def compile_pending(kernels):
+    """The names of those of ``kernels`` (dispatchers made by :func:`cached_njit` with ``cache=True``)
+    that the on-disk cache holds nothing valid for, for the current source: the first call of each,
+    in this process or in a worker that shares the cache folder, compiles it (10-50 s).  A kernel
+    whose cache cannot be read (numba's private layout changed) is left out: nothing is claimed."""
+    out = []
+    for disp in kernels:
+        try:
+            index = disp._cache._cache_file._load_index()      # {} when missing or stale
+        except Exception:  # noqa: BLE001 - numba internals; say nothing rather than guess
+            continue
+        if not index:
+            out.append(disp.py_func.__qualname__)
+    return out
+
+
 def numba_threads():
     """The threads a numba kernel of this process uses (None without numba)."""
     import sys

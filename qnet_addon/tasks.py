@@ -248,6 +248,25 @@ def fit_in_process(vol, kwargs, progress, cancel, python=None):
 
 
 # ----------------------------------------------------------------- render
+#: The stage a render reports first when its compiled kernels are not in the on-disk cache yet.
+COMPILING = "compiling kernels (first render only)"
+
+
+def _compile_pending(methods, backend):
+    """Names of the cached numba kernels the methods will run that must be compiled first."""
+    from . import integrators
+    from .jit import compile_pending
+    try:
+        chosen = integrators.resolve(integrators.expand_methods(methods), backend)
+    except Exception:  # noqa: BLE001 - the render itself says what is wrong with the methods
+        return []
+    kernels = []
+    for entry in chosen.values():
+        if entry.compiled is not None and entry.available:
+            kernels += [k for k in entry.compiled() if k not in kernels]
+    return compile_pending(kernels)
+
+
 def render_images(camera, methods, volume=None, proxy=None, interpolation=None, density_multiplier=1.0,
                   resolution=None, workers=None, schedule="dynamic", chunk=4096, cancel=None, progress=None,
                   render_pool=None, backend=None):
@@ -258,6 +277,11 @@ def render_images(camera, methods, volume=None, proxy=None, interpolation=None, 
     else :func:`render.render_method` in this process.  Both call the same
     registry entries with the camera's clip range, so they give the same image.
     """
+    if progress:
+        pending = _compile_pending(methods, backend)
+        if pending:
+            # the workers' first call compiles them (10-50 s) before any pixel comes back
+            progress({"stage": COMPILING, "fraction": 0.0, "compiling": pending})
     try:
         from . import pool
     except ImportError:

@@ -484,3 +484,54 @@ def test_a_backend_listed_in_plugins_registers_on_first_lookup(plugin, monkeypat
     monkeypatch.setattr(registry, "_plugins_loaded", False)
     assert "qnet_dummy_backend" not in sys.modules
     assert integrators.get("dda", "dummy").module == "qnet_dummy_backend"
+
+
+# ------------------------------------------------------------- first-render compile stage
+@pytest.mark.skipif(not integrators.get("dda", "numba").available, reason="numba does not import here")
+def test_kernels_missing_from_the_cache_folder_are_named_and_the_render_says_it_compiles(volume, proxy, tmp_path,
+                                                                                         monkeypatch):
+    """A render whose compiled kernels are not in the on-disk cache (a new install, a new core version)
+    spends 10-50 s compiling before any pixel: it says so first (the panel's stage line, the status bar,
+    the CLI's stderr), and only then."""
+    from qnet_addon import jit
+
+    saved = jit.cache_dir()
+    try:
+        jit.set_cache_dir(str(tmp_path / "empty_cache"))
+        pending = tasks._compile_pending(["dda", "qnet"], None)
+        assert {"_nb_march", "_trace"} <= set(pending)
+        assert tasks._compile_pending(["dda"], "numpy") == []          # NumPy compiles nothing
+    finally:
+        jit.set_cache_dir(saved)
+    cam = _clipped_camera(volume)
+    seen = []
+    for pending in (["_trace"], []):
+        monkeypatch.setattr(tasks, "_compile_pending", lambda methods, backend, p=pending: list(p))
+        stages = []
+        tasks.render_images(cam, ["qnet"], proxy=proxy, workers=1, progress=lambda p: stages.append(p["stage"]))
+        seen.append(stages)
+    assert seen[0][0] == tasks.COMPILING and seen[0][-1] == "rendering"
+    assert tasks.COMPILING not in seen[1] and seen[1]
+
+
+@pytest.mark.skipif(not integrators.get("dda", "numba").available, reason="numba does not import here")
+def test_the_cli_says_when_its_first_render_compiles(tmp_path):
+    """``render`` in a process whose kernel cache folder is empty notes the compile on stderr, once;
+    the run after it, with the cache filled, does not."""
+    import subprocess
+
+    vol = Volume(np.random.default_rng(0).random((6, 5, 4)).astype(np.float32), np.eye(4))
+    vol.save(str(tmp_path / "v.npz"))
+    cam = CameraSpec(matrix_world=_look_at(np.array([9.0, -7.0, 5.0]), np.array([2.5, 2.0, 1.5])), lens=35.0,
+                     resolution_x=8, resolution_y=6)
+    cam.to_json(str(tmp_path / "cam.json"))
+    env = dict(os.environ, QNET_NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    args = [sys.executable, "-m", "qnet_addon", "render", str(tmp_path / "v.npz"), "--camera-json",
+            str(tmp_path / "cam.json"), "--method", "dda", "-o", str(tmp_path / "t.npy")]
+    first = subprocess.run(args, cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    assert first.stderr.count(tasks.COMPILING) == 1
+    again = subprocess.run(args, cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert tasks.COMPILING not in again.stderr

@@ -93,6 +93,8 @@ class Integrator:
     (:func:`render.check_renderable`) and march it many times, e.g. the pool's
     chunks: the DDA then skips its NaN scan of the grid.
     ``module``: the module whose import registers the entry (default: the kernel's).
+    ``compiled``: ``() -> dispatchers`` of the cached numba kernels the entry runs, so that a
+    render can say when they will be compiled first (:func:`..jit.compile_pending`).
     """
 
     method: str
@@ -111,6 +113,7 @@ class Integrator:
     options: Mapping = field(default_factory=dict)
     checked: Mapping = field(default_factory=dict)
     module: str | None = None
+    compiled: Callable | None = None
 
     @property
     def name(self) -> str:
@@ -456,7 +459,13 @@ def _fixed_kernel(method, backend):
 _DDA = dict(method="dda", label="DDA", description="Exact optical depth through the voxel grid",
             source="volume", fields=("trilinear", "nearest"), exact=True, steps=True,
             checked={"check_finite": False})
-register(Integrator(backend="numba", kernel=_dda_kernel("numba"), priority=20, needs=_needs_numba, **_DDA))
+def _dda_compiled():
+    from . import dda
+    return (dda._nb_march, dda._nb_occupancy)
+
+
+register(Integrator(backend="numba", kernel=_dda_kernel("numba"), priority=20, needs=_needs_numba,
+                    compiled=_dda_compiled, **_DDA))
 register(Integrator(backend="numpy", kernel=_dda_kernel("numpy"), priority=10, **_DDA))
 
 _QNET = dict(method="qnet", label="Q-Net", description="Closed-form optical depth of the fitted model",
@@ -468,7 +477,13 @@ def _needs_qnet_numba():
 
 
 # The compiled kernel is the default where numba imports; NumPy stays the reference and the fallback.
-register(Integrator(backend="numba", kernel=_qnet_kernel("numba"), priority=30, needs=_needs_qnet_numba, **_QNET))
+def _qnet_compiled():
+    from ..proxy import kernel_numba
+    return (kernel_numba._trace,)
+
+
+register(Integrator(backend="numba", kernel=_qnet_kernel("numba"), priority=30, needs=_needs_qnet_numba,
+                    compiled=_qnet_compiled, **_QNET))
 register(Integrator(backend="numpy", kernel=_qnet_kernel("numpy"), priority=20, **_QNET))
 register(Integrator(backend="torch", kernel=_qnet_kernel("torch"), priority=10, needs=_needs_torch, **_QNET))
 
