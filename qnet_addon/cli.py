@@ -17,10 +17,12 @@ written unless the command succeeds.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import sys
+import threading
 import time
 
 import numpy as np
@@ -419,6 +421,25 @@ def vdb_placement_warning(input_path, camera_json):
             ".blend) to place the smoke as Blender does.")
 
 
+@contextlib.contextmanager
+def _compile_note(chosen, after_s=2.0):
+    """While the render runs: if its compiled kernels are not in the cache and it is still running
+    after ``after_s``, say on stderr that the first render compiles them.  Only on a terminal: a
+    log or a caller reading stderr gets the one-sentence errors alone."""
+    from .tasks import COMPILING, _compile_pending
+    timer = None
+    tty = getattr(sys.stderr, "isatty", lambda: False)()
+    if tty and _compile_pending(list(chosen), {m: e.backend for m, e in chosen.items()}):
+        timer = threading.Timer(after_s, lambda: print(f"{COMPILING}...", file=sys.stderr, flush=True))
+        timer.daemon = True
+        timer.start()
+    try:
+        yield
+    finally:
+        if timer is not None:
+            timer.cancel()
+
+
 def cmd_render(args):
     from .io.camera import CameraSpec
     from .io.imageio import png_bytes, transmittance_preview
@@ -461,27 +482,26 @@ def cmd_render(args):
             proxy = proxy.proxy_for(frame)
         proxy.check_matches(vol, frame)
     t1 = time.perf_counter()
-    from .tasks import COMPILING, _compile_pending
-    if _compile_pending(list(chosen), {m: e.backend for m, e in chosen.items()}):
-        print(f"{COMPILING}...", file=sys.stderr, flush=True)
-    images = {}
-    if not both:
-        (entry,) = chosen.values()
-        if entry.source == "proxy":
-            check_renderable(vol, args.allow_inside, camera, entry.field())
-        tau, rinfo = render_method(entry.method, vol if entry.source == "volume" else proxy, camera,
-                                   args.interpolation, args.density_multiplier, resolution,
-                                   allow_inside=args.allow_inside, backend=entry.backend)
-        images[args.output] = tau
-        shown = tau
-    else:
-        taus, maps, rinfo = render_both(vol, proxy, camera, args.interpolation, args.density_multiplier, resolution,
-                                        allow_inside=args.allow_inside, slack=args.slack,
-                                        backend={m: e.backend for m, e in chosen.items()})
-        pick = {"qnet": taus["qnet"], "dda": taus["dda"], "relerr": maps["relative_error"], "Terr": maps["T_error"]}
-        for path, tag in taus_out.items():
-            images[path] = pick[tag]
-        shown = taus["qnet"]
+    with _compile_note(chosen):
+        images = {}
+        if not both:
+            (entry,) = chosen.values()
+            if entry.source == "proxy":
+                check_renderable(vol, args.allow_inside, camera, entry.field())
+            tau, rinfo = render_method(entry.method, vol if entry.source == "volume" else proxy, camera,
+                                       args.interpolation, args.density_multiplier, resolution,
+                                       allow_inside=args.allow_inside, backend=entry.backend)
+            images[args.output] = tau
+            shown = tau
+        else:
+            taus, maps, rinfo = render_both(vol, proxy, camera, args.interpolation, args.density_multiplier,
+                                            resolution, allow_inside=args.allow_inside, slack=args.slack,
+                                            backend={m: e.backend for m, e in chosen.items()})
+            pick = {"qnet": taus["qnet"], "dda": taus["dda"], "relerr": maps["relative_error"],
+                    "Terr": maps["T_error"]}
+            for path, tag in taus_out.items():
+                images[path] = pick[tag]
+            shown = taus["qnet"]
     t2 = time.perf_counter()
     with out:
         for path, img in images.items():

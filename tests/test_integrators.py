@@ -514,24 +514,31 @@ def test_kernels_missing_from_the_cache_folder_are_named_and_the_render_says_it_
     assert tasks.COMPILING not in seen[1] and seen[1]
 
 
-@pytest.mark.skipif(not integrators.get("dda", "numba").available, reason="numba does not import here")
-def test_the_cli_says_when_its_first_render_compiles(tmp_path):
-    """``render`` in a process whose kernel cache folder is empty notes the compile on stderr, once;
-    the run after it, with the cache filled, does not."""
-    import subprocess
+def test_the_cli_notes_a_slow_first_compile_on_a_terminal_only(monkeypatch):
+    """``render`` says "compiling kernels" on stderr when its kernels are not cached, the render is
+    still running after a moment, and stderr is a terminal: a log or a caller reading stderr (the
+    tests, a farm) keeps its one-sentence errors, and a fast refusal prints nothing more."""
+    import io
+    import time as _time
 
-    vol = Volume(np.random.default_rng(0).random((6, 5, 4)).astype(np.float32), np.eye(4))
-    vol.save(str(tmp_path / "v.npz"))
-    cam = CameraSpec(matrix_world=_look_at(np.array([9.0, -7.0, 5.0]), np.array([2.5, 2.0, 1.5])), lens=35.0,
-                     resolution_x=8, resolution_y=6)
-    cam.to_json(str(tmp_path / "cam.json"))
-    env = dict(os.environ, QNET_NUMBA_CACHE_DIR=str(tmp_path / "cache"))
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    args = [sys.executable, "-m", "qnet_addon", "render", str(tmp_path / "v.npz"), "--camera-json",
-            str(tmp_path / "cam.json"), "--method", "dda", "-o", str(tmp_path / "t.npy")]
-    first = subprocess.run(args, cwd=root, env=env, capture_output=True, text=True, timeout=300)
-    assert first.returncode == 0, first.stderr
-    assert first.stderr.count(tasks.COMPILING) == 1
-    again = subprocess.run(args, cwd=root, env=env, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0, again.stderr
-    assert tasks.COMPILING not in again.stderr
+    from qnet_addon import cli
+
+    class Term(io.StringIO):
+        def __init__(self, tty):
+            super().__init__()
+            self.tty = tty
+
+        def isatty(self):
+            return self.tty
+
+    chosen = integrators.resolve(["dda"], "numba")
+    for tty, pending, work_s, said in ((True, ["_nb_march"], 0.3, True), (False, ["_nb_march"], 0.3, False),
+                                       (True, [], 0.3, False), (True, ["_nb_march"], 0.0, False)):
+        monkeypatch.setattr(tasks, "_compile_pending", lambda methods, backend, p=pending: list(p))
+        err = Term(tty)
+        monkeypatch.setattr(sys, "stderr", err)
+        with cli._compile_note(chosen, after_s=0.05):
+            _time.sleep(work_s)
+        _time.sleep(0.1)                 # a timer that was not cancelled would have printed by now
+        monkeypatch.undo()
+        assert (tasks.COMPILING in err.getvalue()) is said, (tty, pending, work_s)
