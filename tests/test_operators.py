@@ -19,7 +19,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.conftest import ROOT, SAMPLES
+from tests.conftest import ROOT, SAMPLES, child_processes
 from tests.images import read_exr
 
 # Top-level (tests/ is on sys.path under pytest), so that spawned render workers import it by name.
@@ -678,20 +678,7 @@ def test_missing_torch_and_offline(ext, tmp_path, monkeypatch):
 
 
 def _children_running(needle):
-    me = str(os.getpid())
-    found = []
-    for stat in glob.glob("/proc/[0-9]*/stat"):
-        try:
-            with open(stat) as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            pid = int(stat.split("/")[2])
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                cmd = f.read()
-        except OSError:
-            continue
-        if fields[1] == me and fields[0] != "Z" and needle.encode() in cmd:
-            found.append(pid)
-    return found
+    return [pid for pid, (state, cmd) in child_processes().items() if state != "Z" and needle in cmd]
 
 
 def test_killed_fit_worker_is_reported(ext, tmp_path):
