@@ -426,10 +426,10 @@ def _compile_note(chosen, after_s=2.0):
     """While the render runs: if its compiled kernels are not in the cache and it is still running
     after ``after_s``, say on stderr that the first render compiles them.  Only on a terminal: a
     log or a caller reading stderr gets the one-sentence errors alone."""
-    from .tasks import COMPILING, _compile_pending
+    from .jit import COMPILING
     timer = None
     tty = getattr(sys.stderr, "isatty", lambda: False)()
-    if tty and _compile_pending(list(chosen), {m: e.backend for m, e in chosen.items()}):
+    if tty and integrators.pending_compiles(chosen.values()):
         timer = threading.Timer(after_s, lambda: print(f"{COMPILING}...", file=sys.stderr, flush=True))
         timer.daemon = True
         timer.start()

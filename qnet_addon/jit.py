@@ -79,6 +79,10 @@ def numba_problem():
     return _NUMBA_PROBLEM[0]
 
 
+#: What a render says while its kernels compile (:func:`compile_pending` named some).
+COMPILING = "compiling kernels (first render only)"
+
+
 def compile_pending(kernels):
     """The names of those of ``kernels`` (dispatchers made by :func:`cached_njit` with ``cache=True``)
     that the on-disk cache holds nothing valid for, for the current source: the first call of each,

@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from .errors import JobCancelled, QNetError, cancel_test
+from .jit import COMPILING      # the stage a render reports first when its kernels compile
 
 # One cached volume: re-reading the same frame for fit, render and turntable is
 # the common case.  Guarded because jobs run in threads.
@@ -248,23 +249,14 @@ def fit_in_process(vol, kwargs, progress, cancel, python=None):
 
 
 # ----------------------------------------------------------------- render
-#: The stage a render reports first when its compiled kernels are not in the on-disk cache yet.
-COMPILING = "compiling kernels (first render only)"
-
-
 def _compile_pending(methods, backend):
     """Names of the cached numba kernels the methods will run that must be compiled first."""
     from . import integrators
-    from .jit import compile_pending
     try:
         chosen = integrators.resolve(integrators.expand_methods(methods), backend)
     except Exception:  # noqa: BLE001 - the render itself says what is wrong with the methods
         return []
-    kernels = []
-    for entry in chosen.values():
-        if entry.compiled is not None and entry.available:
-            kernels += [k for k in entry.compiled() if k not in kernels]
-    return compile_pending(kernels)
+    return integrators.pending_compiles(chosen.values())
 
 
 def render_images(camera, methods, volume=None, proxy=None, interpolation=None, density_multiplier=1.0,

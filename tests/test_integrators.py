@@ -534,7 +534,7 @@ def test_the_cli_notes_a_slow_first_compile_on_a_terminal_only(monkeypatch):
     chosen = integrators.resolve(["dda"], "numba")
     for tty, pending, work_s, said in ((True, ["_nb_march"], 0.3, True), (False, ["_nb_march"], 0.3, False),
                                        (True, [], 0.3, False), (True, ["_nb_march"], 0.0, False)):
-        monkeypatch.setattr(tasks, "_compile_pending", lambda methods, backend, p=pending: list(p))
+        monkeypatch.setattr(integrators, "pending_compiles", lambda entries, p=pending: list(p))
         err = Term(tty)
         monkeypatch.setattr(sys, "stderr", err)
         with cli._compile_note(chosen, after_s=0.05):

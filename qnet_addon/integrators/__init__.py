@@ -9,11 +9,11 @@ Look methods up here rather than naming modules::
 from .fields import DEFAULT_FIELD, Field, field_names, field_pad, get_field, register_field, unregister_field
 from .registry import (ALIASES, COMPARE, PLUGINS, SOURCES, Integrator, backends, density_multiplier_value,
                        entries, expand_methods,
-                       field_items, fields_of, get, import_modules, method_items, methods, register, resolve, unregister,
-                       worker_modules)
+                       field_items, fields_of, get, import_modules, method_items, methods, pending_compiles, register,
+                       resolve, unregister, worker_modules)
 
 __all__ = ["DEFAULT_FIELD", "Field", "field_names", "field_pad", "get_field", "register_field",
            "unregister_field", "ALIASES", "COMPARE", "PLUGINS", "SOURCES", "Integrator", "backends",
            "density_multiplier_value", "entries",
-           "expand_methods", "field_items", "fields_of", "get", "import_modules", "method_items", "methods", "register",
-           "resolve", "unregister", "worker_modules"]
+           "expand_methods", "field_items", "fields_of", "get", "import_modules", "method_items", "methods", "pending_compiles",
+           "register", "resolve", "unregister", "worker_modules"]

@@ -63,6 +63,7 @@ from .fields import DEFAULT_FIELD, get_field
 
 __all__ = ["Integrator", "register", "unregister", "get", "entries", "methods", "backends", "method_items",
            "field_items", "fields_of", "expand_methods", "resolve", "worker_modules", "density_multiplier_value",
+           "pending_compiles",
            "PLUGINS", "COMPARE", "SOURCES"]
 
 #: What an entry integrates from.
@@ -348,6 +349,17 @@ def resolve(method_names, backend=None) -> dict:
         raise QNetError(f"A backend was given for {', '.join(map(repr, extra))}, which is not being rendered; "
                         f"render {' or '.join(map(repr, method_names))}.")
     return {m: get(m, backend.get(m)) for m in method_names}
+
+
+def pending_compiles(entries) -> list:
+    """Names of the cached numba kernels that ``entries`` run and the on-disk cache does not hold
+    yet (:func:`..jit.compile_pending`): their first call compiles them, 10-50 s."""
+    from ..jit import compile_pending
+    kernels = []
+    for entry in entries:
+        if entry.compiled is not None and entry.available:
+            kernels += [k for k in entry.compiled() if k not in kernels]
+    return compile_pending(kernels)
 
 
 def method_items(baselines=False) -> list:

@@ -175,13 +175,7 @@ class _NpzWritable:
         return buf.getvalue()
 
 
-_CACHES = ("_kernel_pack", "_floats_memo")     # kept on a Proxy, computed from its nets (see _nets_key)
-
-
-def _nets_key(nets):
-    """What a value computed from a proxy's nets depends on: the nets by identity and the count of
-    attribute assignments on any Net (a new net, a reordered list or a new weight array change it)."""
-    return tuple(map(id, nets)), Net._edits
+_CACHES = ("_kernel_pack", "_floats_memo")     # kept on a Proxy, computed from its nets (see Proxy.nets_key)
 
 
 @dataclass
@@ -196,8 +190,9 @@ class Proxy(_NpzWritable):
 
     def nets_key(self):
         """What a value computed from the nets depends on (the kernel's packed arrays, the float
-        count): :func:`_nets_key` of them."""
-        return _nets_key(self.nets)
+        count): the nets by identity and the count of attribute assignments on any Net (a new net,
+        a reordered list or a new weight array change it)."""
+        return tuple(map(id, self.nets)), Net._edits
 
     def __getstate__(self):
         # pickled (to render workers) without the caches kept on it (_kernel_pack, _floats_memo):
