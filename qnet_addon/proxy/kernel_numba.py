@@ -197,9 +197,9 @@ class _Pack:
     2-unit net: 2 lines; with the weights in 5 rows across all nets and the box, scale and
     constant in 4 more arrays it was 9 lines from 9 places, each a cache miss on a proxy of
     40,000 nets): ``[lo (3), scale (3), const, H, W1x, W1y, W1z, b1, y_scale w2]``, started on
-    a 64-byte boundary, the five rows of H units at the stride :func:`_row_stride`.  A block load of 8 units reads up to
-    7 floats past its row (into the next row or record, or the array's slack); those lanes are
-    never summed (the queue advances by H)."""
+    a 64-byte boundary, the five rows of H units at the stride :func:`_row_stride`.  A block
+    load of 8 units reads up to 7 floats past its row (into the next row or record, or the
+    array's slack); those lanes are never summed (the queue advances by H)."""
 
     def __init__(self, proxy):
         nets = proxy.nets
@@ -479,11 +479,10 @@ if _numba is not None:
     @_intrinsic
     def _gather_block(typingctx, R, i, h, Q, j, u0x, u0y, u0z, udx, udy, udz, L):
         """Units i..i+7 of a record's weights (rows W1x, W1y, W1z, b1, y_scale w2 at R[i + r h],
-        h the row stride)
-        over one ray segment, as one SIMD register per quantity: Q[0, j:j+8] = a0 (eq 2.14:
-        W1 . u0 + b1), Q[1, j:j+8] = delta (W1 . u_d L), Q[2, j:j+8] = y_scale w2 L.  Written as
-        LLVM vector code because the loop vectoriser leaves loops of 8-32 iterations scalar (its
-        vector body takes 32 lanes)."""
+        h the row stride) over one ray segment, as one SIMD register per quantity: Q[0, j:j+8] =
+        a0 (eq 2.14: W1 . u0 + b1), Q[1, j:j+8] = delta (W1 . u_d L), Q[2, j:j+8] = y_scale w2 L.
+        Written as LLVM vector code because the loop vectoriser leaves loops of 8-32 iterations
+        scalar (its vector body takes 32 lanes)."""
         sig = _numba.types.none(R, i, h, Q, j, u0x, u0y, u0z, udx, udy, udz, L)
 
         def codegen(context, builder, signature, args):
@@ -547,6 +546,8 @@ if _numba is not None:
             return context.get_dummy_value()
         return sig, codegen
 
+    _row_stride_nb = _njit(inline="always")(_row_stride)    # the packer's stride rule, compiled
+
     @_njit(inline="always")
     def _gather(R, k, ox, oy, oz, dx, dy, dz, ta, L, Q, j):
         """Queue the units of the net whose record starts at R[k] over the ray segment [ta, ta + L]
@@ -554,7 +555,7 @@ if _numba is not None:
         last block's lanes past the net's H units are overwritten by the next net).  Returns H,
         by which the caller advances j."""
         h = int(R[k + 7])
-        st = h if h < _LANES else ((h + _LANES - 1) // _LANES) * _LANES      # _row_stride
+        st = _row_stride_nb(h)
         udx = dx * R[k + 3]
         udy = dy * R[k + 4]
         udz = dz * R[k + 5]
