@@ -16,7 +16,7 @@ import zipfile
 
 import pytest
 
-from tests.conftest import ROOT, SAMPLES
+from tests.conftest import ROOT, SAMPLES, child_processes
 
 PKG_ID = "qnet_optical_depth"
 
@@ -70,26 +70,8 @@ def test_build_and_validate(built_zip):
 
 
 def _child_pids():
-    me = str(os.getpid())
-    kids = []
-    for stat in glob.glob("/proc/[0-9]*/stat"):
-        try:
-            with open(stat) as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if fields[1] == me and fields[0] != "Z":
-            pid = int(stat.split("/")[2])
-            try:
-                with open(f"/proc/{pid}/cmdline", "rb") as f:
-                    cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
-            except OSError:
-                continue
-            # Python's own shared-memory resource tracker: one per process, started on first use, exits with us.
-            if "multiprocessing.resource_tracker" in cmd:
-                continue
-            kids.append((pid, cmd))
-    return kids
+    """(pid, command line) of this process's live children (conftest.child_processes, zombies left out)."""
+    return [(pid, cmd) for pid, (state, cmd) in child_processes().items() if state != "Z"]
 
 
 def _handler_counts(bpy):
