@@ -126,6 +126,46 @@ def test_fitted_proxy_output_layer_is_least_squares_for_its_hidden_layer():
     assert got <= best * (1 + 1e-4) + 1e-9     # only the tiny ridge separates them
 
 
+
+def test_kaufman_gauss_newton_matrix_is_the_projected_jacobian_squared():
+    """J^T J - M^T G^-1 M, formed chunk by chunk, is J^T P J with P = I - Phi G^-1 Phi^T the
+    explicit projector off the weighted features' span (G with the output layer's ridge); the
+    gradient is J^T r either way."""
+    vol = _volume(_blob(12, centre=(5.0, 6.0, 5.5), sigma=2.0))
+    prob = train._Problem(vol, None, 1 << 20, np.random.default_rng(0))
+    tr = train._Trainer(torch, prob, 6, torch.float64, torch.device("cpu"), 0, train._Clock(60, None, None))
+    tr.w2, tr.b2, _ = tr.project(tr.W1, tr.b1)
+    JtJ_k, g_k = tr._normal_equations(False, True, chunk=300)      # several chunks
+    JtJ_p, g_p = tr._normal_equations(False, False, chunk=300)
+    S = tr.feats(tr.W1, tr.b1)
+    J = tr._jac(S, slice(None), tr.w2, False)[0].numpy()
+    sw = tr.sw[0].numpy()
+    Phi = np.hstack([S[0].numpy(), np.ones((S.shape[1], 1))]) * sw[:, None]
+    G = Phi.T @ Phi
+    G += tr.ridge * np.mean(np.diag(G)) * np.eye(len(G))
+    PJ = J - Phi @ np.linalg.solve(G, Phi.T @ J)
+    scale = np.abs(J.T @ J).max()
+    np.testing.assert_allclose(JtJ_k[0].numpy(), J.T @ PJ, atol=1e-9 * scale)
+    np.testing.assert_allclose(JtJ_p[0].numpy(), J.T @ J, atol=1e-9 * scale)
+    np.testing.assert_allclose(g_k.numpy(), g_p.numpy())
+    # the projection removes the directions the output layer absorbs: a unit's steepness
+    # against its weight; what is left is positive semi-definite and no larger than J^T J
+    ev = np.linalg.eigvalsh(JtJ_k[0].numpy())
+    assert ev.min() > -1e-9 * scale
+    assert np.trace(JtJ_k[0].numpy()) < np.trace(JtJ_p[0].numpy())
+
+
+def test_kaufman_steps_reach_a_lower_error_in_the_same_iterations(monkeypatch):
+    vol = _volume(_blob(12, centre=(5.0, 6.0, 5.5), sigma=2.0))
+    out = {}
+    for kaufman in (False, True):
+        monkeypatch.setattr(train._Trainer, "kaufman", kaufman)
+        p = fit(vol, neurons=6, seconds=30, max_iter=15, method="vp-lm", dtype="float64", seed=2)
+        assert p.meta["iterations"] >= 15
+        out[kaufman] = p.meta["training"]["rmse"]
+    assert out[True] < out[False]
+
+
 # ------------------------------------------------------------------ bricks
 def _two_blobs():
     d = _blob(16, centre=(3.0, 3.0, 3.0), sigma=1.2, cut=0.02) + _blob(16, centre=(12.0, 12.0, 12.0), sigma=1.2, cut=0.02)
@@ -304,7 +344,9 @@ def _detail_and_smooth(n=24):
 def test_auto_mode_is_adaptive_per_brick_and_within_the_float_cap():
     vol = _volume(_detail_and_smooth())
     peak = float(vol.density.max())
-    target = 0.015 * peak          # (at 3 % two units a brick are enough everywhere)
+    # (at 1.5 % two units a brick are enough everywhere since vp-lm's Kaufman step; at 3 % they were
+    # before it)
+    target = 0.01 * peak
     p = fit(vol, neurons="auto", bricks="auto", seconds=60, target_rmse=target, seed=0)
     assert p.meta["target_met"] is True and _rmse(p, vol) <= target
     # never more floats than voxels / 10

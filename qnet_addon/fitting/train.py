@@ -11,8 +11,13 @@ Training (all full-batch, all bricks of a bricked proxy batched together):
 
 * ``"vp-lm"``    variable projection + Levenberg-Marquardt: the linear output
   layer (w2, b2) is solved exactly by ridge-regularised weighted least squares
-  after every step, and LM steps move only (W1, b1) with the Jacobian taken at
-  the projected output layer;
+  after every step, and LM steps move only (W1, b1) with Kaufman's Jacobian of
+  the projected residual (the Jacobian at the solved output layer, projected
+  off the features' span: :meth:`_Trainer._normal_equations`).  Against the
+  unprojected one, on auto fits of fresh bakes at the float cap (target 3 %,
+  60 s): s43 3.59 against 3.60 %, s41 3.20 against 3.23 %, s42 2.97 against
+  2.98 % at 4 % less render cost, the plume's 3 % at 6.4 instead of 10.1 units
+  per ray; 15 steps on a blob reach 6-25 % lower error;
 * ``"lm"``       plain Levenberg-Marquardt on all parameters;
 * ``"vp-lbfgs"`` variable projection + L-BFGS (torch.optim.LBFGS, strong Wolfe
   line search) on (W1, b1); by the envelope theorem the gradient of the
@@ -364,6 +369,7 @@ class _Trainer:
     edge_fraction = 0.8
     ridge_override = None
     edge_steep = (0.1, 1.0)
+    kaufman = True        # vp-lm takes Kaufman's projected Jacobian (see _normal_equations)
 
     def __init__(self, torch, prob, neurons, dtype, device, seed, clock, bricks=None, init=None):
         """``bricks``: the subset of ``prob.bricks`` to train (default all).
@@ -588,10 +594,54 @@ class _Trainer:
             cols += [S * sw, sw]
         return torch.cat(cols, dim=2)
 
-    def _lm(self, full):
+    def _normal_equations(self, full, kaufman, chunk):
+        """The Gauss-Newton system of one LM step, (J^T J (B, P, P), J^T r (B, P)) in float64,
+        accumulated over sample chunks; None when the time ran out meanwhile.
+
+        With ``kaufman`` (variable projection): the output layer is re-solved after every
+        step, so the residual's Jacobian is Kaufman's P J, P the projector off the span of
+        the weighted features [S, 1]; the matrix is J^T P J = J^T J - M^T G^-1 M with
+        G = Phi^T Phi (+ the output layer's ridge) and M = Phi^T J.  The gradient stays J^T r:
+        at the solved output layer r is orthogonal to the features.  Without the projection,
+        a step moves the hidden layer as if the output layer stayed fixed (it is re-solved
+        anyway): slower where the two are coupled, as a unit's steepness and its weight are."""
         torch = self.torch
         B, H = self.B, self.H
         N = self.U.shape[1]
+        P = 5 * H + 1 if full else 4 * H
+        f64 = torch.float64
+        JtJ = torch.zeros((B, P, P), dtype=f64, device=self.dev)
+        g = torch.zeros((B, P), dtype=f64, device=self.dev)
+        if kaufman:
+            G = torch.zeros((B, H + 1, H + 1), dtype=f64, device=self.dev)
+            M = torch.zeros((B, H + 1, P), dtype=f64, device=self.dev)
+        for s in range(0, N, chunk):
+            self.clock.tick()
+            if self.clock.left() <= 0:
+                return None
+            sl = slice(s, s + chunk)
+            S = self.feats(self.W1, self.b1, self.U[:, sl])
+            r = (self.predict(S, self.w2, self.b2) - self.Y[:, sl]) * self.sw[:, sl]
+            J = self._jac(S, sl, self.w2, full)
+            if kaufman:
+                # float64 products: J^T J - M^T G^-1 M cancels where J lies near the features' span
+                J = J.double()
+                Phi = torch.cat([S, torch.ones_like(S[:, :, :1])], dim=2).double() * self.sw[:, sl, None].double()
+                G += torch.bmm(Phi.transpose(1, 2), Phi)
+                M += torch.bmm(Phi.transpose(1, 2), J)
+            JtJ += torch.bmm(J.transpose(1, 2), J).double()
+            g += torch.bmm(J.transpose(1, 2), r[:, :, None].to(J.dtype))[:, :, 0].double()
+        if kaufman:
+            lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
+            G = G + lam[:, None, None] * torch.eye(H + 1, dtype=f64, device=self.dev)
+            X, _ = _spd_solve(torch, G, M)
+            JtJ = JtJ - torch.bmm(M.transpose(1, 2), X)
+            JtJ = 0.5 * (JtJ + JtJ.transpose(1, 2))
+        return JtJ, g
+
+    def _lm(self, full):
+        torch = self.torch
+        B, H = self.B, self.H
         P = 5 * H + 1 if full else 4 * H
         chunk = max(256, (1 << 20) // max(1, B * P))
         mu = torch.full((B,), 1e-3, dtype=torch.float64, device=self.dev)
@@ -600,23 +650,16 @@ class _Trainer:
         else:
             self.w2, self.b2, loss = self.project(self.W1, self.b1)
         eye = torch.eye(P, dtype=torch.float64, device=self.dev)
+        kaufman = (not full) and self.kaufman
         with torch.no_grad():
             while True:
                 self.report(loss.sum())
                 if self._stop(loss.sum()):
                     return
-                JtJ = torch.zeros((B, P, P), dtype=torch.float64, device=self.dev)
-                g = torch.zeros((B, P), dtype=torch.float64, device=self.dev)
-                for s in range(0, N, chunk):
-                    self.clock.tick()
-                    if self.clock.left() <= 0:
-                        return
-                    sl = slice(s, s + chunk)
-                    S = self.feats(self.W1, self.b1, self.U[:, sl])
-                    r = (self.predict(S, self.w2, self.b2) - self.Y[:, sl]) * self.sw[:, sl]
-                    J = self._jac(S, sl, self.w2, full)
-                    JtJ += torch.bmm(J.transpose(1, 2), J).double()
-                    g += torch.bmm(J.transpose(1, 2), r[:, :, None])[:, :, 0].double()
+                normal = self._normal_equations(full, kaufman, chunk)
+                if normal is None:
+                    return             # out of time while forming them
+                JtJ, g = normal
                 diag = torch.diagonal(JtJ, dim1=1, dim2=2)
                 dmean = diag.mean(dim=1, keepdim=True).clamp_min(1e-30)
                 # Try damping until some brick improves (at most a few solves per J).
