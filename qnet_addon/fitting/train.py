@@ -14,7 +14,7 @@ Training (all full-batch, all bricks of a bricked proxy batched together):
   after every step, and LM steps move only (W1, b1) with Kaufman's Jacobian of
   the projected residual (the Jacobian at the solved output layer, projected
   off the features' span: :meth:`_Trainer._normal_equations`).  Against the
-  unprojected one, on auto fits of fresh bakes at the float cap (target 3 %,
+  unprojected one (both with today's AUTO_UNITS), on auto fits of fresh bakes at the float cap (target 3 %,
   60 s): s43 3.59 against 3.60 %, s41 3.20 against 3.23 %, s42 2.97 against
   2.98 % at 4 % less render cost, the plume's 3 % at 6.4 instead of 10.1 units
   per ray; 15 steps on a blob reach 6-25 % lower error;
@@ -81,7 +81,11 @@ SMALL_WORK = 1_000_000      # samples x neurons below which CPU fits use one thr
 STALL_WINDOW = 25
 STALL_REL = 1e-4
 # Auto search (see _auto_fit).
-AUTO_UNITS = (2, 4, 8, 16, 32, 64, 128, 256, 512)   # the per-brick unit ladder
+# The per-brick unit ladder.  Steps of about 1.5x below 64 (against doubling from 2: at the float
+# cap, on fresh bakes at 3 % and 60 s, s43 3.60 against 3.68 %, s41 3.23 against 3.32 %; where the
+# target is met, the same error at 10-20 % less render cost: s42 35.1 against 41.5 units per ray,
+# seq64 16.0 against 18.0, the plume 10.1 against 12.7), from one unit (a faint brick's slope).
+AUTO_UNITS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128, 256, 512)
 AUTO_START_UNITS = 8
 AUTO_BRICK_EDGE = 4           # voxels per brick side of the auto grid (coarsened to fit the float cap; see _auto_fit)
 AUTO_FLOAT_RATIO = 10         # never more floats than grid voxels / this, unless asked
@@ -1050,7 +1054,7 @@ def _check_fit_size(volume, neurons, bricks, max_samples, max_floats):
         if floats > cap:
             per_axis = max(1, int((cap / _net_floats(units)) ** (1 / 3)))
             raise FitError(f"bricks={bricks!r} splits the smoke into {nets} non-empty bricks whose nets of "
-                           f"{units} units would store {floats} floats, more than {why}; use at most about "
+                           f"{units} unit{'s' if units != 1 else ''} would store {floats} floats, more than {why}; use at most about "
                            f"{per_axis} bricks per axis, fewer units, or bricks='auto'.")
     else:
         nets = 1
