@@ -55,6 +55,7 @@ def measure(proxy, vol, camera, resolution, fit_wall, fit_cpu):
     tau_near, _ = render_dda(vol, camera, "nearest", resolution=resolution)
     tau_q, qinfo = render_qnet(proxy, camera, resolution=resolution)
     m = metrics.summary(tau_q, tau_ref)
+    m_near = metrics.summary(tau_near, tau_ref)   # the nearest DDA's own distance from the exact one
     t = proxy.meta["training"]
     peak = float(t["max_density"])
     return dict(rmse_pct_peak=100 * t["rmse"] / peak, target_pct_peak=100 * proxy.meta["target_rmse"] / peak,
@@ -66,7 +67,7 @@ def measure(proxy, vol, camera, resolution, fit_wall, fit_cpu):
                 qnet_render_s=qinfo["qnet_s"], qnet_backend=qinfo["backend"], frame_s_1core=frame_s,
                 speedup_vs_exact_dda=frame_s["dda_trilinear"] / frame_s["qnet"],
                 speedup_vs_nearest_dda=frame_s["dda_nearest"] / frame_s["qnet"],
-                nearest_mre_0_1=metrics.summary(tau_near, tau_ref)["mre_0.1"], units_hist={str(k): int(v) for k, v in
+                nearest_mre_0_1=m_near["mre_0.1"], nearest_T_err_p99=m_near["T_err_p99"], units_hist={str(k): int(v) for k, v in
                                                            zip(*np.unique(proxy.hidden, return_counts=True))})
 
 

@@ -24,6 +24,9 @@ Q-Net kernel is ``backend="numba"``, its packed arrays kept on the proxy.
    rung, the fastest proxy of a fixed candidate list that reaches the error
    target (MRE(0.1) <= ``target``; otherwise the most accurate, and the
    figure says so), plus one candidate at the same settings on every rung.
+   The candidates include the auto mode (``("auto", target)``: per-brick
+   units and bricks searched by the fitter for that density RMSE, a fraction
+   of the peak, within ``auto_seconds`` of the rung).
 3. **costs**, per core: the Q-Net kernel's ns per ray x unit (frame time /
    units) and the DDA's ns per cell step (without skipping, frame time /
    cells crossed; with skipping for comparison), next to bounds measured on
@@ -74,25 +77,29 @@ MODES = {
         # Sweep on smoke256 (2 loaded cores): 4^3 x 16, 40 s: MRE 1.68 %; 8^3 x 8, 40 s: 1.18 %, 90 s: 1.18 %
         # (the fit had converged on its samples), 8^3 x 16, 40 s: 1.18 %; 8^3 x 8 with 4x the default
         # samples (max_samples 524288), 60 s: 0.94 %.  So every fit gets that sample budget.
-        proxies=[((8, 8, 8), 4, 45), ((4, 4, 4), 16, 60), ((8, 8, 8), 8, 60), ((8, 8, 8), 16, 100)],
+        proxies=[((8, 8, 8), 4, 45), ((4, 4, 4), 16, 60), ((8, 8, 8), 8, 60), ((8, 8, 8), 16, 100),
+                 ("auto", 0.03, 120), ("auto", 0.06, 120)],
         # per rung below smoke256 (smoke256 reuses the Pareto fits of the same (bricks, neurons))
-        candidates=[((4, 4, 4), 16), ((8, 8, 8), 8), ((8, 8, 8), 16)], fixed=((8, 8, 8), 8),
+        candidates=[((4, 4, 4), 16), ((8, 8, 8), 8), ((8, 8, 8), 16), ("auto", 0.03), ("auto", 0.06)],
+        fixed=((8, 8, 8), 8),
         rung_seconds={"smoke64": 45, "smoke128": 45},
         max_iter=None, max_samples=524288, lanes=4096, loop_repeats=400,
+        # auto fits (issue 9's mode) at two density targets, as Pareto points and crossover candidates
+        auto_seconds={"smoke64": 60, "smoke128": 90, "smoke256": 120},
     ),
     "quick": dict(
         pareto_sample="smoke256", rungs=["smoke64", "smoke128", "smoke256"], frame=40, resolution=None,
         repeats=3, target=0.01,
         proxies=[((4, 4, 4), 16, 25), ((8, 8, 8), 8, 30)],
-        candidates=[((4, 4, 4), 16), ((8, 8, 8), 8)], fixed=((8, 8, 8), 8),
-        rung_seconds={"smoke64": 12, "smoke128": 18},
+        candidates=[((4, 4, 4), 16), ((8, 8, 8), 8), ("auto", 0.06)], fixed=((8, 8, 8), 8),
+        rung_seconds={"smoke64": 12, "smoke128": 18}, auto_seconds={"smoke64": 15, "smoke128": 20, "smoke256": 30},
         max_iter=None, max_samples=524288, lanes=4096, loop_repeats=100,
     ),
     "tiny": dict(
         pareto_sample="smoke64", rungs=["smoke64"], frame=40, resolution=(48, 27),
         repeats=1, target=0.01,
-        proxies=[((2, 2, 2), 4, 5)], candidates=[((2, 2, 2), 4)], fixed=((2, 2, 2), 4),
-        rung_seconds={}, max_iter=2, max_samples=2048, lanes=256, loop_repeats=2,
+        proxies=[((2, 2, 2), 4, 5)], candidates=[((2, 2, 2), 4), ("auto", 0.1)], fixed=((2, 2, 2), 4),
+        rung_seconds={}, auto_seconds={"smoke64": 3}, max_iter=2, max_samples=2048, lanes=256, loop_repeats=2,
     ),
 }
 
@@ -178,30 +185,43 @@ class Rung:
                          check_finite=False)[1].reshape(-1)
 
     def fit(self, bricks, neurons, seconds, cfg, quiet=False):
-        key = (tuple(bricks), int(neurons))
+        """Fit (once per settings) and measure a proxy: ``(bricks, neurons)`` fixed, or ``("auto", target)``."""
+        auto = bricks == "auto"
+        key = ("auto", float(neurons)) if auto else (tuple(bricks), int(neurons))
         if key in self.proxies:
             return self.proxies[key]
         from qnet_addon import fit
 
         kw = {}
-        if cfg.get("max_samples"):
-            kw["max_samples"] = cfg["max_samples"]
+        if auto:
+            # the auto mode samples every voxel (AUTO_MAX_SAMPLES) and searches its own sizes
+            kw.update(neurons="auto", bricks="auto", target_rmse=float(neurons) * float(np.max(self.vol.density)))
+        else:
+            kw.update(neurons=int(neurons), bricks=tuple(bricks), max_iter=cfg.get("max_iter"))
+            if cfg.get("max_samples"):
+                kw["max_samples"] = cfg["max_samples"]
         t0 = time.perf_counter()
-        p = fit(self.vol, neurons=neurons, bricks=tuple(bricks), seconds=seconds, seed=0,
-                max_iter=cfg.get("max_iter"), **kw)
+        p = fit(self.vol, seconds=seconds, seed=0, **kw)
         wall = time.perf_counter() - t0
         o, d, tn, tf = self.rays
-        units = work_units(p, o, d, tn, tf, per_ray=True)
+        o, d = np.broadcast_arrays(o, d)
+        every = max(1, int(np.ceil(len(p.nets) * o[..., 0].size / WORK_UNITS_BUDGET)))
+        flat = [np.reshape(a, (-1, 3))[::every] for a in (o, d)] + [np.reshape(a, -1)[::every] for a in (tn, tf)]
+        units = work_units(p, *flat, per_ray=True)
         crossing = units > 0
         tau = integrators.get("qnet", "numba").integrate(p, o, d, t_min=tn, t_max=tf)
         s = metrics.summary(tau, self.tau_ref)
         tr = p.meta.get("training", {})
-        rec = {"bricks": list(bricks), "neurons": int(neurons), "nets": len(p.nets), "floats": int(p.n_floats()),
+        rec = {"label": label(bricks, neurons),
+               "bricks": "auto" if auto else list(bricks), "neurons": "auto" if auto else int(neurons),
+               "target_fraction": float(neurons) if auto else None, "target_met": p.meta.get("target_met"),
+               "nets": len(p.nets), "floats": int(p.n_floats()),
                "voxels": self.voxels, "voxels_per_float": self.voxels / p.n_floats(),
                "fit_seconds_budget": seconds, "fit_seconds_wall": wall, "train_rmse": tr.get("rmse"),
                "train_rmse_rel": tr.get("rmse_rel"), "method": p.meta.get("method"),
-               "units_total": int(units.sum()), "rays_crossing_a_net": int(crossing.sum()),
+               "units_total": int(units.sum()) * every, "rays_crossing_a_net": int(crossing.sum()) * every,
                "units_per_crossing_ray": float(units[crossing].mean()) if crossing.any() else 0.0,
+               "units_counted_on_every": every,
                "mre_0.1": s["mre_0.1"], "T_err_p99": s["T_err_p99"]}
         self.proxies[key] = (p, rec)
         _log(f"{self.name}: fit {label(bricks, neurons)} in {wall:.0f} s (budget {seconds} s): "
@@ -210,7 +230,21 @@ class Rung:
 
 
 def label(bricks, neurons):
+    """A proxy's name: ``(bricks, neurons)`` of a fixed-settings fit, or ``("auto", target)`` of an auto fit
+    (``fit(neurons="auto", bricks="auto", target_rmse=target x peak)``)."""
+    if bricks == "auto":
+        return f"Q-Net auto {neurons * 100:g} %"
     return f"Q-Net {'x'.join(str(v) for v in bricks)} bricks x {neurons}"
+
+
+def short(rec):
+    """The label's short form for the plots' point labels."""
+    return report._short({"family": "qnet_bricked", "params": rec})
+
+
+# Units per ray are counted with the reference's slab tests, nets x rays of work: above this, on every
+# k-th ray (the mean per crossing ray is a statistic; the total is scaled by k).
+WORK_UNITS_BUDGET = 3e8
 
 
 # --------------------------------------------------------------------------
@@ -321,7 +355,9 @@ def run_pareto(rung, cfg, quiet=False):
                  dict(family="dda", label="DDA nearest", params={"interpolation": "nearest"},
                       fn=rung.frame_dda("nearest"), floats=rung.voxels)]
         for b, n, (p, rec) in fits:
-            specs.append(dict(family="qnet_bricked", label=label(b, n), params={"bricks": list(b), "neurons": n},
+            specs.append(dict(family="qnet_bricked", label=rec["label"],
+                              params={"bricks": rec["bricks"], "neurons": rec["neurons"],
+                                      "target_fraction": rec["target_fraction"]},
                               fn=rung.frame_qnet(p), floats=rec["floats"], units=rec["units_total"]))
         extra = []
         if mode == "1core":
@@ -441,7 +477,9 @@ def run_crossover(rungs, cfg, pareto_rung, quiet=False):
     for rung in rungs:
         cands = []
         for b, n in cfg["candidates"]:
-            if rung.name == pareto_rung:
+            if b == "auto":
+                s = cfg["auto_seconds"].get(rung.name, 5)     # (on the Pareto rung: its fit, if it has one)
+            elif rung.name == pareto_rung:
                 s = next((s for bb, nn, s in cfg["proxies"] if tuple(bb) == tuple(b) and nn == n), None)
                 if s is None:
                     raise QNetError(f"Candidate {label(b, n)} has no Pareto fit on {pareto_rung}; list it in 'proxies'.")
@@ -461,9 +499,9 @@ def run_crossover(rungs, cfg, pareto_rung, quiet=False):
         r = res[i:i + 2 + len(cands)]
         i += 2 + len(cands)
         near = metrics.summary(r[1][0], rung.tau_ref)
-        proxies = [dict(rec, label=label(b, n), time_s=t, times_s=ts) for (b, n, (_, rec)), (_, t, ts) in zip(cands, r[2:])]
+        proxies = [dict(rec, time_s=t, times_s=ts) for (_, _, (_, rec)), (_, t, ts) in zip(cands, r[2:])]
         chosen, reached = choose(proxies, target)
-        fixed = next(p for p in proxies if p["bricks"] == list(cfg["fixed"][0]) and p["neurons"] == cfg["fixed"][1])
+        fixed = next(p for p in proxies if p["label"] == label(*cfg["fixed"]))
         across = int(rung.info.get("scene", {}).get("resolution_max", 0)) * 2 or max(rung.vol.density.shape)
         cells = {f: int(rung.cells(f).sum()) for f in ("trilinear", "nearest")}
         rows.append({"sample": rung.name, "voxels_across": across, "grid_shape": list(rung.vol.density.shape),
@@ -507,8 +545,8 @@ def plot_all(fig, out_dir):
          "labels": [f"{r['nearest_mre_0.1'] * 100:.2f}%" for r in rows]},
         {"label": f"Q-Net, fastest at MRE<={tgt * 100:g}% (else best)", "x": x, "y": [c["time_s"] * 1e3 for c in chosen],
          "style": "both", "color": "#1f77b4", "marker": "circle",
-         "labels": [f"{report._short({'family': 'qnet_bricked', 'params': c})} {c['mre_0.1'] * 100:.2f}%" for c in chosen]},
-        {"label": f"Q-Net, same settings ({report._short({'family': 'qnet_bricked', 'params': fixed[0]})})", "x": x,
+         "labels": [f"{short(c)} {c['mre_0.1'] * 100:.2f}%" for c in chosen]},
+        {"label": f"Q-Net, same settings ({short(fixed[0])})", "x": x,
          "y": [c["time_s"] * 1e3 for c in fixed], "style": "both", "color": "#17becf", "marker": "square",
          "labels": ["" if c["label"] == ch["label"] else f"{c['mre_0.1'] * 100:.2f}%" for c, ch in zip(fixed, chosen)]},
     ]
@@ -538,7 +576,7 @@ def write_summary(fig, out_dir):
                   f"{m['load_before'][0]:.2f} before, {m['load_after'][0]:.2f} after)", "",
                   "| method | frame ms | vs exact DDA | vs nearest DDA | MRE 0.1 | T err p99 | floats | voxels/float | units per crossing ray |",
                   "|---|---|---|---|---|---|---|---|---|"]
-        by_label = {f"Q-Net {'x'.join(map(str, r['bricks']))} bricks x {r['neurons']}": r for r in p["proxies"]}
+        by_label = {r["label"]: r for r in p["proxies"]}
         for pt in m["points"]:
             r = by_label.get(pt["label"])
             lines.append(f"| {pt['label']} | {_ms(pt['time_s'])} | {pt['speedup_vs_exact_dda']:.2f}x | "
@@ -547,11 +585,12 @@ def write_summary(fig, out_dir):
                          f"{format(r['units_per_crossing_ray'], '.0f') if r else ''} |")
         lines += ["", f"Pareto front (time vs MRE 0.1): {', '.join(m['front'])}.", "",
                   f"![pareto {mode}]({PARETO_PLOTS[mode][0][1]})", ""]
-    lines += ["Proxy fits (`qnet_addon.fit(vol, neurons=N, bricks=B, seconds=S, seed=0)`):", "",
+    lines += ["Proxy fits (`qnet_addon.fit(vol, neurons=N, bricks=B, seconds=S, seed=0)`; auto: `neurons='auto', "
+              "bricks='auto', target_rmse=target x peak`):", "",
               "| proxy | nets | fit s (budget) | train RMSE / max | rays crossing a net | DDA cells per crossing ray (trilinear) |",
               "|---|---|---|---|---|---|"]
     for r in p["proxies"]:
-        lines.append(f"| {label(r['bricks'], r['neurons'])} | {r['nets']} | {r['fit_seconds_wall']:.0f} ({r['fit_seconds_budget']}) | "
+        lines.append(f"| {r['label']} | {r['nets']} | {r['fit_seconds_wall']:.0f} ({r['fit_seconds_budget']}) | "
                      f"{r['train_rmse_rel']:.4f} | {r['rays_crossing_a_net']} | {p['cells']['trilinear']['per_crossing_ray']:.0f} |")
     c = fig["crossover"]
     lines += ["", f"## Crossover (per core; proxy: the fastest candidate with MRE(0.1) <= {c['target_mre_0.1'] * 100:g} %, "

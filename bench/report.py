@@ -369,6 +369,8 @@ def _short(p):
         return str(pr["neurons"])
     if f == "qnet_bricked":
         b = pr["bricks"]
+        if b == "auto":                      # an auto fit (bench_production): its density target
+            return f"auto {pr['target_fraction'] * 100:g}%"
         grid = f"{b[0]}^3" if len(set(b)) == 1 else "x".join(str(v) for v in b)
         return f"{grid}x{pr['neurons']}"
     if f.startswith("march"):

@@ -58,6 +58,10 @@ def test_crossover_rows(tiny):
     assert r["voxels_across"] == 64 and r["voxels"] == fig["pareto"]["voxels"]
     labels = {q["label"] for q in r["proxies"]}
     assert r["chosen"] in labels and r["fixed"] in labels
+    # the auto mode is a candidate too, named by its density target
+    auto = next(q for q in r["proxies"] if q["bricks"] == "auto")
+    assert auto["label"] == "Q-Net auto 10 %" and auto["target_fraction"] == 0.1
+    assert auto["floats"] * 10 <= auto["voxels"] and auto["units_total"] > 0 and auto["units_counted_on_every"] >= 1
     assert r["dda_trilinear_s"] > 0 and r["dda_nearest_s"] > 0
 
 
