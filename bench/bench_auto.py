@@ -34,13 +34,12 @@ from qnet_addon.io.camera import CameraSpec  # noqa: E402
 from qnet_addon.render import camera_rays, render_dda, render_qnet  # noqa: E402
 
 sys.path.insert(0, HERE)
-from bench_kernels import run_round_robin, work_units  # noqa: E402  (units per ray; round-robin timing)
+from bench_kernels import run_round_robin, sampled_work_units  # noqa: E402  (units per ray; round-robin timing)
 
 
 def measure(proxy, vol, camera, resolution, fit_wall, fit_cpu):
     o, d, tn, tf = camera_rays(camera, resolution)
-    u = work_units(proxy, o.reshape(-1, 3), np.broadcast_to(d, o.shape).reshape(-1, 3),
-                   np.reshape(tn, -1), np.reshape(tf, -1), per_ray=True)
+    u, every = sampled_work_units(proxy, o, d, tn, tf)
     # Frame times side by side on one core (round robin, min of 5 after a warm-up): the exact
     # trilinear DDA, the nearest DDA and the proxy's default (compiled) backend.
     import numba
@@ -61,7 +60,7 @@ def measure(proxy, vol, camera, resolution, fit_wall, fit_cpu):
     return dict(rmse_pct_peak=100 * t["rmse"] / peak, target_pct_peak=100 * proxy.meta["target_rmse"] / peak,
                 target_met=proxy.meta["target_met"], floats=proxy.n_floats(), voxels=int(vol.density.size),
                 compression=vol.density.size / proxy.n_floats(), nets=len(proxy.nets),
-                render_cost_camera=float(u[u > 0].mean()) if (u > 0).any() else 0.0,
+                render_cost_camera=float(u[u > 0].mean()) if (u > 0).any() else 0.0, units_counted_on_every=every,
                 render_cost_axis=proxy.meta.get("render_cost"), fit_wall_s=fit_wall, fit_cpu_s=fit_cpu,
                 loadavg_1min=os.getloadavg()[0], mre_0_1=m["mre_0.1"], T_err_p99=m["T_err_p99"],
                 qnet_render_s=qinfo["qnet_s"], qnet_backend=qinfo["backend"], frame_s_1core=frame_s,

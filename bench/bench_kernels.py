@@ -77,6 +77,17 @@ def work_units(proxy, o, d, tn, tf, per_ray=False):
     return counts.reshape(-1) if per_ray else int(counts.sum())
 
 
+def sampled_work_units(proxy, o, d, tn, tf, budget=3e8):
+    """(units per ray on every k-th ray, k): :func:`work_units` costs nets x rays, minutes for a proxy of
+    40,000 nets at 640 x 360; above ``budget`` of that work it counts every k-th ray (the mean per
+    crossing ray is a statistic; a total scales by k)."""
+    o, d = np.broadcast_arrays(np.asarray(o, dtype=np.float64), np.asarray(d, dtype=np.float64))
+    n = o[..., 0].size
+    every = max(1, int(np.ceil(len(proxy.nets) * n / budget)))
+    tn, tf = (np.broadcast_to(np.asarray(a, dtype=np.float64), o.shape[:-1]).reshape(-1)[::every] for a in (tn, tf))
+    return work_units(proxy, o.reshape(-1, 3)[::every], d.reshape(-1, 3)[::every], tn, tf, per_ray=True), every
+
+
 def unit_terms(proxy, o, d, tn, tf, lanes=None, seed=0):
     """The reference's per-unit quantities: (a0, delta, y_scale w2 L) of ``lanes`` random queued
     units (all when None), and per ray the cancellation sum |unit term| / |tau| (rays with units)."""

@@ -59,7 +59,7 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from bench import report  # noqa: E402  (machine line, round-robin timing, error record, Pareto plot)
-from bench.bench_kernels import work_units  # noqa: E402  (units per ray from the reference's slab tests)
+from bench.bench_kernels import sampled_work_units  # noqa: E402  (units per ray, the reference's slab tests)
 
 from qnet_addon import integrators, metrics  # noqa: E402
 from qnet_addon.errors import QNetError  # noqa: E402
@@ -204,10 +204,7 @@ class Rung:
         p = fit(self.vol, seconds=seconds, seed=0, **kw)
         wall = time.perf_counter() - t0
         o, d, tn, tf = self.rays
-        o, d = np.broadcast_arrays(o, d)
-        every = max(1, int(np.ceil(len(p.nets) * o[..., 0].size / WORK_UNITS_BUDGET)))
-        flat = [np.reshape(a, (-1, 3))[::every] for a in (o, d)] + [np.reshape(a, -1)[::every] for a in (tn, tf)]
-        units = work_units(p, *flat, per_ray=True)
+        units, every = sampled_work_units(p, o, d, tn, tf)
         crossing = units > 0
         tau = integrators.get("qnet", "numba").integrate(p, o, d, t_min=tn, t_max=tf)
         s = metrics.summary(tau, self.tau_ref)
@@ -241,10 +238,6 @@ def short(rec):
     """The label's short form for the plots' point labels."""
     return report._short({"family": "qnet_bricked", "params": rec})
 
-
-# Units per ray are counted with the reference's slab tests, nets x rays of work: above this, on every
-# k-th ray (the mean per crossing ray is a statistic; the total is scaled by k).
-WORK_UNITS_BUDGET = 3e8
 
 
 # --------------------------------------------------------------------------
