@@ -291,12 +291,11 @@ def test_cli_exit_status_says_a_frame_failed(scene, broken_cache, tmp_path):
     assert "error: 1 of 3 frames failed (frame 15:" in r.stderr and "finished frames are skipped" in r.stderr
 
 
-def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goes_on(serial, tmp_path):
-    ref_dir, _ = serial
-    out = tmp_path / "o"
-    args = [sys.executable, "-m", "qnet_addon", "sequence", BLEND, "--frames", "13-18", "--neurons", "6",
-            "--bricks", "2", "--max-iter", "8", "--seconds", "120", "--resolution", "40x30", "--chunk", "3",
-            "--workers", "2", "-o", str(out)]
+def _interrupt_after_the_first_frame(args, out):
+    """Run the CLI; when frame 13's marker exists (the event), stop its workers (SIGSTOP: no frame
+    can finish meanwhile, so the run cannot end between the event and the interrupt, as it did in CI
+    when the other five frames finished within the 50 ms poll), send SIGINT, then let the workers go
+    on (SIGCONT) so the CLI's own teardown ends them.  Returns (process, its children, stderr)."""
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         marker = output_paths(str(out), 13)["frame"]
@@ -304,11 +303,34 @@ def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goe
             assert proc.poll() is None, proc.stderr.read()
             psutil.wait_procs([psutil.Process(proc.pid)], timeout=0.05)
         kids = psutil.Process(proc.pid).children(recursive=True)
+        for k in kids:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                k.suspend()
         proc.send_signal(signal.SIGINT)
+        for k in kids:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                k.resume()
         err = proc.communicate(timeout=120)[1]
     finally:
         if proc.poll() is None:
             proc.kill()
+    return proc, kids, err
+
+
+def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goes_on(serial, tmp_path):
+    ref_dir, _ = serial
+    out = tmp_path / "o"
+    args = [sys.executable, "-m", "qnet_addon", "sequence", BLEND, "--frames", "13-18", "--neurons", "6",
+            "--bricks", "2", "--max-iter", "8", "--seconds", "120", "--resolution", "40x30", "--chunk", "3",
+            "--workers", "2", "-o", str(out)]
+    for attempt in range(3):
+        proc, kids, err = _interrupt_after_the_first_frame(args, out)
+        if proc.returncode == 0 and "6 of 6 frames done" in err:
+            # The run ended before the interrupt reached it: every later frame was already on its way
+            # to the CLI when the workers were stopped.  Not what this test is about: again, afresh.
+            shutil.rmtree(out)
+            continue
+        break
     assert proc.returncode == 130, err
     assert "interrupted; the frames finished so far are in" in err
     gone, alive = psutil.wait_procs(kids, timeout=30)

@@ -127,7 +127,7 @@ def test_fitted_proxy_output_layer_is_least_squares_for_its_hidden_layer():
 
 
 
-def test_kaufman_gauss_newton_matrix_is_the_projected_jacobian_squared():
+def test_kaufman_gauss_newton_matrix_is_j_transpose_p_j():
     """J^T J - M^T G^-1 M, formed chunk by chunk, is J^T P J with P = I - Phi G^-1 Phi^T the
     explicit projector off the weighted features' span (G with the output layer's ridge); the
     gradient is J^T r either way."""

@@ -14,10 +14,11 @@ Training (all full-batch, all bricks of a bricked proxy batched together):
   after every step, and LM steps move only (W1, b1) with Kaufman's Jacobian of
   the projected residual (the Jacobian at the solved output layer, projected
   off the features' span: :meth:`_Trainer._normal_equations`).  Against the
-  unprojected one (both with today's AUTO_UNITS), on auto fits of fresh bakes at the float cap (target 3 %,
-  60 s): s43 3.59 against 3.60 %, s41 3.20 against 3.23 %, s42 2.97 against
-  2.98 % at 4 % less render cost, the plume's 3 % at 6.4 instead of 10.1 units
-  per ray; 15 steps on a blob reach 6-25 % lower error;
+  unprojected one (both with today's AUTO_UNITS), on auto fits of fresh bakes
+  (target 3 %, 60 s): s43 3.59 against 3.60 % and s41 3.20 against 3.23 %
+  (float cap), s42 2.97 against 2.98 % at 4 % less render cost, the plume's
+  3 % at 6.4 instead of 10.1 units per ray; 15 steps on a blob reach 6-25 %
+  lower error;
 * ``"lm"``       plain Levenberg-Marquardt on all parameters;
 * ``"vp-lbfgs"`` variable projection + L-BFGS (torch.optim.LBFGS, strong Wolfe
   line search) on (W1, b1); by the envelope theorem the gradient of the
