@@ -292,14 +292,16 @@ def test_cli_exit_status_says_a_frame_failed(scene, broken_cache, tmp_path):
 
 
 def _interrupt_after_the_first_frame(args, out):
-    """Run the CLI; when frame 13's marker exists (the event), stop its workers (SIGSTOP: no frame
-    can finish meanwhile, so the run cannot end between the event and the interrupt, as it did in CI
-    when the other five frames finished within the 50 ms poll), send SIGINT, then let the workers go
-    on (SIGCONT) so the CLI's own teardown ends them.  Returns (process, its children, stderr)."""
+    """Run the CLI; when a first frame's marker exists (the event: whichever frame, since the two
+    chunks run side by side and either may finish first), stop its workers (SIGSTOP: no frame can
+    finish meanwhile, so the run cannot end between the event and the interrupt), send SIGINT, then
+    let the workers go on (SIGCONT) so the CLI's own teardown ends them.  Returns (process, its
+    children, stderr).  (The first version waited for frame 13's marker: in CI, frame 16 finished
+    first and 13 last, and the run ended before the interrupt.)"""
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        marker = output_paths(str(out), 13)["frame"]
-        while not os.path.exists(marker):              # the event: a first frame is finished
+        markers = [output_paths(str(out), f)["frame"] for f in FRAMES]
+        while not any(os.path.exists(m) for m in markers):     # the event: a first frame is finished
             assert proc.poll() is None, proc.stderr.read()
             psutil.wait_procs([psutil.Process(proc.pid)], timeout=0.05)
         kids = psutil.Process(proc.pid).children(recursive=True)
@@ -337,7 +339,7 @@ def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goe
     assert not alive, f"left behind: {[p.pid for p in alive]}"
     with open(out / "sequence.json", encoding="utf-8") as fh:
         done = [r["frame"] for r in json.load(fh)["frames"] if r["status"] == "fitted"]
-    assert 13 in done and len(done) < 6
+    assert 0 < len(done) < 6
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     with open(out / "sequence.json", encoding="utf-8") as fh:
