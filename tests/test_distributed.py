@@ -291,55 +291,35 @@ def test_cli_exit_status_says_a_frame_failed(scene, broken_cache, tmp_path):
     assert "error: 1 of 3 frames failed (frame 15:" in r.stderr and "finished frames are skipped" in r.stderr
 
 
-def _interrupt_after_the_first_frame(args, out):
-    """Run the CLI; when a first frame's marker exists (the event: whichever frame, since the two
-    chunks run side by side and either may finish first), stop its workers (SIGSTOP: no frame can
-    finish meanwhile, so the run cannot end between the event and the interrupt), send SIGINT, then
-    let the workers go on (SIGCONT) so the CLI's own teardown ends them.  Returns (process, its
-    children, stderr).  (The first version waited for frame 13's marker: in CI, frame 16 finished
-    first and 13 last, and the run ended before the interrupt.)"""
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        markers = [output_paths(str(out), f)["frame"] for f in FRAMES]
-        while not any(os.path.exists(m) for m in markers):     # the event: a first frame is finished
-            assert proc.poll() is None, proc.stderr.read()
-            psutil.wait_procs([psutil.Process(proc.pid)], timeout=0.05)
-        kids = psutil.Process(proc.pid).children(recursive=True)
-        for k in kids:
-            with contextlib.suppress(psutil.NoSuchProcess):
-                k.suspend()
-        proc.send_signal(signal.SIGINT)
-        for k in kids:
-            with contextlib.suppress(psutil.NoSuchProcess):
-                k.resume()
-        err = proc.communicate(timeout=120)[1]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    return proc, kids, err
-
-
 def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goes_on(serial, tmp_path):
     ref_dir, _ = serial
     out = tmp_path / "o"
     args = [sys.executable, "-m", "qnet_addon", "sequence", BLEND, "--frames", "13-18", "--neurons", "6",
             "--bricks", "2", "--max-iter", "8", "--seconds", "120", "--resolution", "40x30", "--chunk", "3",
             "--workers", "2", "-o", str(out)]
-    for attempt in range(3):
-        proc, kids, err = _interrupt_after_the_first_frame(args, out)
-        if proc.returncode == 0 and "6 of 6 frames done" in err:
-            # The run ended before the interrupt reached it: every later frame was already on its way
-            # to the CLI when the workers were stopped.  Not what this test is about: again, afresh.
-            shutil.rmtree(out)
-            continue
-        break
+    # A test runner started in the background (nohup, `cmd &` in a script, some CI runners) hands its
+    # children SIGINT ignored, and Python keeps an inherited SIG_IGN: Ctrl-C would do nothing and the
+    # run would end whole.  The CLI gets the disposition of a terminal's foreground job.
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        marker = output_paths(str(out), 13)["frame"]
+        while not os.path.exists(marker):              # the event: a first frame is finished
+            assert proc.poll() is None, proc.stderr.read()
+            psutil.wait_procs([psutil.Process(proc.pid)], timeout=0.05)
+        kids = psutil.Process(proc.pid).children(recursive=True)
+        proc.send_signal(signal.SIGINT)
+        err = proc.communicate(timeout=120)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
     assert proc.returncode == 130, err
     assert "interrupted; the frames finished so far are in" in err
     gone, alive = psutil.wait_procs(kids, timeout=30)
     assert not alive, f"left behind: {[p.pid for p in alive]}"
     with open(out / "sequence.json", encoding="utf-8") as fh:
         done = [r["frame"] for r in json.load(fh)["frames"] if r["status"] == "fitted"]
-    assert 0 < len(done) < 6
+    assert 13 in done and len(done) < 6
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     with open(out / "sequence.json", encoding="utf-8") as fh:
