@@ -460,6 +460,13 @@ class _Trainer:
     def predict(self, S, w2, b2):
         return self.torch.bmm(S, w2[:, :, None])[:, :, 0] + b2[:, None]
 
+    def _ridged(self, G):
+        """The features' Gram matrices G (B, H+1, H+1) with the output layer's ridge on the
+        diagonal, relative to each one's mean diagonal: (G + lam I, lam (B,))."""
+        torch = self.torch
+        lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
+        return G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device), lam
+
     def project(self, W1, b1, S=None):
         """Exact ridge least-squares output layer for the hidden layer (W1, b1).
 
@@ -483,8 +490,7 @@ class _Trainer:
                 Pw = Phi64 * self.Wt[:, s0:s0 + step, None].double()
                 G += torch.bmm(Pw.transpose(1, 2), Phi64)
                 r += torch.bmm(Pw.transpose(1, 2), self.Y[:, s0:s0 + step, None].double())
-            lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
-            G = G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device)
+            G, lam = self._ridged(G)
             c = _spd_solve(torch, G, r)[0][:, :, 0]
             c_t = c.to(self.dtype)
             f = self.predict(S, c_t[:, :-1], c_t[:, -1])
@@ -637,8 +643,7 @@ class _Trainer:
             JtJ += torch.bmm(J.transpose(1, 2), J).double()
             g += torch.bmm(J.transpose(1, 2), r[:, :, None].to(J.dtype))[:, :, 0].double()
         if kaufman:
-            lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
-            G = G + lam[:, None, None] * torch.eye(H + 1, dtype=f64, device=self.dev)
+            G, _ = self._ridged(G)
             X, _ = _spd_solve(torch, G, M)
             JtJ = JtJ - torch.bmm(M.transpose(1, 2), X)
             JtJ = 0.5 * (JtJ + JtJ.transpose(1, 2))
