@@ -560,3 +560,64 @@ def test_auto_bricks_sit_on_one_world_lattice_across_frames():
     # the same boxes in world space (all but the outer bricks, which the tight bounds cut)
     inner = world_boxes(pa) & world_boxes(pb)
     assert len(inner) >= 0.8 * min(len(pa.nets), len(pb.nets))
+
+
+# ------------------------------------------------------------------ unit steepness
+def _hard_ball(n=14, r=4.3, amp=0.8):
+    """A ball of constant density with a hard edge: where a free fit puts steps between voxels."""
+    x = _grid(n)
+    return (amp * (((x - (n - 1) / 2.0) ** 2).sum(-1) < r * r)).astype(np.float32)
+
+
+def _between_voxel_tau_error(p, d):
+    """Mean |tau| difference, over the x-lines through every voxel centre row, between the
+    proxy integrated in closed form from the first to the last centre and the trilinear
+    interpolant of the proxy's own values at the centres (a trapezoid sum: exact for the
+    interpolant on such a line).  Zero for a proxy that is linear between voxel centres,
+    as the exact reference (the trilinear DDA) is."""
+    n = d.shape[0]
+    yz = np.array([(j, k) for j in range(n) for k in range(n)], dtype=np.float64)
+    o = np.column_stack([np.zeros(len(yz)), yz])
+    tau = p.optical_depth(o, np.array([1.0, 0.0, 0.0]), t_min=0.0, t_max=float(n - 1))
+    xs = np.arange(n, dtype=np.float64)
+    pts = np.stack(np.broadcast_arrays(xs[None, :], yz[:, :1], yz[:, 1:]), -1)
+    v = p.density_index(pts)
+    trap = v.sum(1) - 0.5 * (v[:, 0] + v[:, -1])
+    return float(np.mean(np.abs(tau - trap)))
+
+
+def test_lm_keeps_every_unit_within_the_slope_cap_and_tau_follows_the_voxels(monkeypatch):
+    # identity matrix: world = index space, so the rays below run along voxel rows
+    vol = Volume(_hard_ball(), np.eye(4))
+    out = {}
+    for cap in (None, train.MAX_SLOPE):
+        monkeypatch.setattr(train._Trainer, "max_slope", cap)
+        p = fit(vol, neurons=12, bricks=(2, 2, 2), seconds=30, max_iter=40, method="vp-lm", dtype="float64", seed=0)
+        slopes = np.concatenate([np.linalg.norm(n.W1 * (2.0 / (n.hi - n.lo)), axis=1) for n in p.nets])
+        out[cap] = (float(slopes.max()), _between_voxel_tau_error(p, vol.density), p.meta["training"]["rmse"])
+    free, capped = out[None], out[train.MAX_SLOPE]
+    assert capped[0] <= train.MAX_SLOPE * (1 + 1e-9)
+    assert free[0] > 2 * train.MAX_SLOPE           # the free fit does make steps (else this tests nothing)
+    # between the voxel centres the capped net follows its samples' interpolant more closely
+    assert capped[1] < 0.7 * free[1]
+    assert capped[2] < 1.5 * free[2]               # at a small price in density error at the hard edge
+
+
+def test_slope_cap_keeps_each_units_plane():
+    vol = _volume(_blob(10))
+    prob = train._Problem(vol, None, 4096, np.random.default_rng(0))
+    tr = train._Trainer(torch, prob, 4, torch.float64, torch.device("cpu"), 0, train._Clock(10, None, None))
+    W1 = torch.tensor([[[100.0, 0.0, 0.0], [0.1, 0.2, 0.0], [0.0, -50.0, 50.0], [0.0, 0.0, 1e-3]]], dtype=torch.float64)
+    b1 = torch.tensor([[10.0, 0.3, -4.0, 0.0]], dtype=torch.float64)
+    W, b = tr._cap_slope(W1, b1)
+    slope = (W * tr.to_voxel).norm(dim=2)
+    assert float(slope.max()) <= tr.max_slope * (1 + 1e-12)
+    before = (W1 * tr.to_voxel).norm(dim=2)
+    keep = before <= tr.max_slope
+    assert torch.equal(W[keep], W1[keep]) and torch.equal(b[keep], b1[keep])     # gentle units untouched
+    # a capped unit is the same plane w.u + b = 0, scaled: W and b by one positive factor
+    f = b / b1.where(b1 != 0, torch.ones_like(b1))
+    for h in range(4):
+        if b1[0, h] != 0:
+            torch.testing.assert_close(W[0, h], W1[0, h] * f[0, h])
+            assert f[0, h] > 0

@@ -94,6 +94,7 @@ AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
 AUTO_RESTART = True
 AUTO_RESTART_EVERY = 2
+MAX_SLOPE = 4.0               # a hidden unit's steepness per voxel, at most (LM methods; see _Trainer._cap_slope)
 CORNER_WEIGHT = 0.3           # weight of a cell-corner sample against a voxel centre's (see _Problem)
 AUTO_MAX_SAMPLES = 4_000_000  # every voxel of the bricks up to this: a subsample lets 4-64-unit nets overfit
 AUTO_FIRST_ROUND = 0.4        # share of the budget left for the first round
@@ -375,6 +376,7 @@ class _Trainer:
     ridge_override = None
     edge_steep = (0.1, 1.0)
     kaufman = True        # vp-lm takes Kaufman's projected Jacobian (see _normal_equations)
+    max_slope = MAX_SLOPE  # LM steps keep every unit's steepness per voxel at most this (see _cap_slope)
 
     def __init__(self, torch, prob, neurons, dtype, device, seed, clock, bricks=None, init=None):
         """``bricks``: the subset of ``prob.bricks`` to train (default all).
@@ -432,6 +434,9 @@ class _Trainer:
                 h = min(H, len(b_old))
                 W1[i, :h], b1[i, :h] = w_old[:h], b_old[:h]
         self.W1, self.b1 = t(W1), t(b1)
+        self.to_voxel = t(2.0 / np.stack([b["extent"] for b in bricks]))[:, None, :]   # unit -> voxel space
+        if init is not None and self.max_slope is not None:
+            self.W1, self.b1 = self._cap_slope(self.W1, self.b1)    # a warm start from a fit without the cap
         self.ridge = self.ridge_override if self.ridge_override is not None else 1e-9
         self.w2, self.b2, loss0 = self.project(self.W1, self.b1)
         if init is not None:
@@ -683,6 +688,8 @@ class _Trainer:
                     delta = (-x[:, :, 0]).to(self.dtype)
                     W1n = self.W1 + torch.stack([delta[:, 0:H], delta[:, H:2 * H], delta[:, 2 * H:3 * H]], dim=2)
                     b1n = self.b1 + delta[:, 3 * H:4 * H]
+                    if self.max_slope is not None:
+                        W1n, b1n = self._cap_slope(W1n, b1n)
                     if full:
                         w2n = self.w2 + delta[:, 4 * H:5 * H]
                         b2n = self.b2 + delta[:, 5 * H]
@@ -701,6 +708,24 @@ class _Trainer:
                     if self.clock.left() <= 0:
                         break
                 self.iterations += 1
+
+    def _cap_slope(self, W1, b1):
+        """(W1, b1) with every unit whose steepness per voxel |W1 . (2 / extent)| exceeds
+        max_slope scaled down to it, W1 and b1 by the same factor: its plane w.u + b = 0 stays
+        where it is, and only the width of its rise grows.
+
+        Why: the renderer integrates the net between the voxel centres it was fitted at,
+        where the exact reference is the trilinear interpolant, which rises between two
+        neighbouring voxels over one voxel.  A free LM fit of a 4-voxel brick leaves 10 % of
+        its units steeper than 170 per voxel (1 % steeper than 3,000): steps that fit the
+        samples wherever they sit between them, so tau errs by the step's offset times its
+        height along every ray through it.  At 4 per voxel a unit's 10-90 % rise spans 1.1
+        voxels: no steeper than the interpolant can be.  (Measured on a fresh noise bake,
+        s83 frame 30, auto at 3 %: T error p99 over the camera 0.0156 -> 0.0135, MRE
+        0.48 % -> 0.42 %, same floats and fit time; caps 8 / 3 / 2 / 1.5 per voxel gave
+        0.0150 / 0.0132 / 0.0131 / 0.0121 at 34 / 36 / 40 / 46 units per ray against 35.)"""
+        f = (self.max_slope / (W1 * self.to_voxel).norm(dim=2).clamp_min(1e-30)).clamp_max(1.0)
+        return W1 * f[:, :, None], b1 * f
 
     def _lm_vp(self):
         self._lm(full=False)
