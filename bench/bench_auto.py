@@ -92,7 +92,11 @@ def main(argv=None):
     p = fit(vol, neurons="auto", bricks="auto", seconds=a.seconds, target_rmse=a.target * peak, seed=a.seed)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     r = measure(p, vol, camera, res, wall, cpu)
-    r.update(input=a.input, frame=a.frame, seconds_budget=a.seconds, loadavg_at_start=load0,
+    import subprocess
+    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=os.path.dirname(HERE), capture_output=True,
+                         text=True).stdout.strip()
+    r.update(input=a.input, frame=a.frame, resolution=list(res), commit=rev, seconds_budget=a.seconds,
+             loadavg_at_start=load0,
              rounds=p.meta["auto_search"]["rounds"])
     print(json.dumps({k: v for k, v in r.items() if k != "rounds"}, indent=1))
     if a.out:
