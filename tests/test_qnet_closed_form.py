@@ -728,3 +728,73 @@ def test_shared_plane_slab_tests_equal_per_box_slab_tests_with_zero_components_o
     d = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -0.0]])
     assert_tau(p.optical_depth(o, d), [quad_tau(p, oi, di) for oi, di in zip(o, d)])
     np.testing.assert_allclose(p.optical_depth(o, d, backend="torch"), p.optical_depth(o, d), rtol=1e-12)
+
+
+def _lattice_case(rng, nx=4, ny=3, nz=3, skip=0.25):
+    """A lattice proxy of nets with 1..9 units (some cells empty), and rays from everywhere: origins on
+    shared and outer faces, 0 / -0.0 / 1e-30 / -1e-30 components, t_min / t_max inside the bricks."""
+    edges = [np.cumsum(np.r_[-0.5, rng.uniform(1.0, 3.0, n)]) for n in (nx, ny, nz)]
+    nets = []
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if rng.uniform() < skip:
+                    continue
+                lo = np.array([edges[0][i], edges[1][j], edges[2][k]])
+                hi = np.array([edges[0][i + 1], edges[1][j + 1], edges[2][k + 1]])
+                h = int(rng.integers(1, 10))
+                W = rng.normal(size=(h, 3)) * 3
+                W[0, rng.integers(0, 3)] = 0.0          # a unit flat along one axis
+                nets.append(Net(W, rng.normal(size=h) * 2, rng.normal(size=h), rng.normal() * 0.1, lo, hi,
+                                y_scale=0.6, y_shift=0.0))
+    p = Proxy(np.diag([0.3, 0.2, 0.5, 1.0]) @ np.array([[1, 0, 0, 0.1], [0, 1, 0, -0.2], [0, 0, 1, 0.3], [0, 0, 0, 1.0]]),
+              tuple(int(np.ceil(e[-1])) + 1 for e in edges), nets)
+    assert p.lattice() is not None and len(p.nets) > 10
+    n = 4000
+    xo = np.column_stack([rng.uniform(e[0] - 1.0, e[-1] + 1.0, n) for e in edges])
+    for a in range(3):
+        on = rng.uniform(size=n) < 0.3
+        xo[on, a] = rng.choice(edges[a], size=on.sum())        # exactly on a shared or outer face
+    xd = rng.normal(size=(n, 3))
+    for val, share in ((0.0, 0.25), (-0.0, 0.05), (1e-30, 0.05), (-1e-30, 0.05)):
+        xd[rng.uniform(size=(n, 3)) < share] = val
+    m = p.index_to_world
+    o = xo @ m[:3, :3].T + m[:3, 3]
+    d = xd @ m[:3, :3].T
+    t_min = np.where(rng.uniform(size=n) < 0.2, rng.uniform(0, 3, n), 0.0)
+    t_max = np.where(rng.uniform(size=n) < 0.2, t_min + rng.uniform(0, 3, n), np.inf)
+    return p, o, d, t_min, t_max, np.all(np.abs(xd) > 1e-3, axis=1)
+
+
+def test_torch_lattice_path_equals_numpy_on_faces_and_tiny_components(one_torch_thread, monkeypatch):
+    """The torch twin's lattice path (every plane crossing of a ray at once, cells from counts of
+    crossed planes, one batched product per unit count) against the NumPy reference's per-net slab
+    tests, on rays built to hit their edge cases."""
+    from qnet_addon.proxy import torch_twin
+    torch = one_torch_thread
+
+    def no_per_net_loop(*a, **k):
+        raise AssertionError("the lattice proxy went through the per-net loop")
+    monkeypatch.setattr(torch_twin, "_brick_intervals_torch", no_per_net_loop)
+    for seed in (40, 41, 42):
+        rng = np.random.default_rng(seed)
+        p, o, d, t_min, t_max, oblique = _lattice_case(rng)
+        ref = p.optical_depth(o, d, t_min=t_min, t_max=t_max)
+        got = p.optical_depth(o, d, t_min=t_min, t_max=t_max, backend="torch")
+        assert np.count_nonzero(ref) > 1000
+        assert np.array_equal(got != 0, ref != 0)            # the same rays touch the smoke
+        np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-9)
+        assert np.max(np.abs(got - ref)) < 1e-12 * np.abs(ref).max()
+        # float32: where no component is parallel (a ray lying in a face is on either side of it
+        # once its origin is rounded to float32)
+        got32 = p.optical_depth(o, d, t_min=t_min, t_max=t_max, backend="torch", dtype=torch.float32)
+        assert np.max(np.abs(got32 - ref)[oblique]) < 1e-4 * np.abs(ref).max()
+
+
+def test_torch_lattice_plan_follows_edits_of_the_nets(one_torch_thread):
+    rng = np.random.default_rng(43)
+    p, o, d, *_ = _lattice_case(rng)
+    before = p.optical_depth(o, d, backend="torch")
+    p.nets[0].w2 = p.nets[0].w2 * 3.0            # an assignment: the cached plan must not be reused
+    np.testing.assert_allclose(p.optical_depth(o, d, backend="torch"), p.optical_depth(o, d), rtol=1e-10, atol=1e-13)
+    assert not np.array_equal(before, p.optical_depth(o, d, backend="torch"))

@@ -107,6 +107,128 @@ class TorchNet:
         return L * (self.y_shift + self.y_scale * (out + self.b2))
 
 
+# breakpoints x rays and units x segments per chunk of the lattice path
+_LATTICE_CHUNK = {"cpu": 1 << 20, "gpu": 1 << 25}
+
+
+class _LatticePlan:
+    """A lattice proxy (:meth:`.model.Proxy.lattice`: one net per cell, shared scales) on a device, laid
+    out for :func:`_lattice_tau`: the lattice planes, the net of every cell (-1: none) and the nets
+    grouped by hidden count, each group's weights stacked, so a group is one batched product."""
+
+    def __init__(self, proxy, edges, cell, device, dtype):
+        torch = _torch()
+        kw = dict(device=device, dtype=dtype)
+        nets = proxy.nets
+        self.planes = [torch.as_tensor(e, **kw) for e in edges]
+        self.shape = tuple(len(e) - 1 for e in edges)
+        cell_net = np.full(int(np.prod(self.shape)), -1, dtype=np.int64)
+        cell_net[cell] = np.arange(len(nets))
+        self.cell_net = torch.as_tensor(cell_net, device=device)
+        hidden = np.array([n.hidden for n in nets])
+        group = np.zeros(len(nets), dtype=np.int64)
+        slot = np.zeros(len(nets), dtype=np.int64)
+        self.groups = []
+        for g, h in enumerate(np.unique(hidden)):
+            ids = np.flatnonzero(hidden == h)
+            group[ids], slot[ids] = g, np.arange(len(ids))
+            pick = [nets[i] for i in ids]
+            lo = np.array([n.lo for n in pick])
+            hi = np.array([n.hi for n in pick])
+            self.groups.append(dict(
+                W1=torch.as_tensor(np.array([n.W1 for n in pick]).reshape(len(ids), int(h), 3), **kw),
+                b1=torch.as_tensor(np.array([n.b1 for n in pick]).reshape(len(ids), int(h)), **kw),
+                w2=torch.as_tensor(np.array([n.w2 for n in pick]).reshape(len(ids), int(h)), **kw),
+                b2=torch.as_tensor(np.array([n.b2 for n in pick]), **kw),
+                lo=torch.as_tensor(lo, **kw), scale=torch.as_tensor(2.0 / (hi - lo), **kw), hidden=int(h)))
+        self.group = torch.as_tensor(group, device=device)
+        self.slot = torch.as_tensor(slot, device=device)
+        self.y_scale, self.y_shift = nets[0].y_scale, nets[0].y_shift
+
+
+def _lattice_tau(plan, xo, xd, t0, t1):
+    """tau of index-space rays over [t0, t1] (clipped to the union box) through a lattice proxy, in a
+    fixed number of batched operations per chunk of rays, however many nets the proxy has.
+
+    Per ray, every lattice plane's crossing time (the slab module's formula, as the reference's
+    per-net slab tests use it), clamped to [t0, t1] and sorted: consecutive crossings bound the
+    ray's segments, one per cell crossed; a segment's cell, per axis, from the count of that axis's
+    planes crossed by its start (so each cell owns its lower faces, the union's outer upper faces
+    are closed, and tiny direction components go where the reference sends them).  Then, per
+    hidden count, all segments of all nets of that count at once: u0 = (xo - lo) scale - 1 + t0 ud,
+    eq. 2.14's a0 and delta, the stable mean sigmoid, and tau += L (y_shift + y_scale (w2 . g + b2))."""
+    torch = _torch()
+    dev = xo.device
+    budget = _LATTICE_CHUNK["cpu" if dev.type == "cpu" else "gpu"]
+    tau = torch.zeros(xo.shape[0], dtype=xo.dtype, device=dev)
+    pb = _parallel_below(xd.dtype)
+    K = sum(int(p.numel()) for p in plan.planes) + 2
+    n_ax = plan.shape
+    for r0 in range(0, xo.shape[0], max(1, budget // K)):
+        r1 = min(xo.shape[0], r0 + max(1, budget // K))
+        o, d, a, b = xo[r0:r1], xd[r0:r1], t0[r0:r1, None], t1[r0:r1, None]
+        T, down = [], []
+        for j in range(3):
+            zero, inv = slab.parallel(d[:, j:j + 1], pb, torch)
+            Tj = slab.crossing(o[:, j:j + 1], plan.planes[j], zero, inv, True, torch)
+            # ascending along the planes: as computed where d > 0 or parallel (-inf then +inf), reversed where d < 0
+            down.append((d[:, j:j + 1] < 0) & ~zero)
+            T.append(torch.where(down[j], Tj.flip(1), Tj))
+        B = torch.sort(torch.minimum(torch.maximum(torch.cat([a, b] + T, dim=1), a), b), dim=1)[0]
+        s0 = B[:, :-1].contiguous()
+        L = B[:, 1:] - s0
+        # the cell of segment [s0, s1] per axis from the count of planes crossed by s0 (nothing is crossed
+        # strictly inside it): count - 1 going up (or parallel: the planes at or below the origin, the
+        # last one closed), n - count going down; exactly the reference's slab tests, tiny components too
+        flat = torch.zeros_like(s0, dtype=torch.int64)
+        ok = L > 0
+        for j in range(3):
+            cnt = torch.searchsorted(T[j].contiguous(), s0, right=True)
+            c = torch.where(down[j], n_ax[j] - cnt, cnt - 1)
+            ok &= (c >= 0) & (c < n_ax[j])
+            flat = flat * n_ax[j] + c.clamp(0, n_ax[j] - 1)
+        ray, k = torch.nonzero(ok, as_tuple=True)
+        s0, L, net = s0[ray, k], L[ray, k], plan.cell_net[flat[ray, k]]
+        keep = torch.nonzero(net >= 0).reshape(-1)
+        ray, s0, L, net = ray[keep] + r0, s0[keep], L[keep], net[keep]
+        grp = plan.group[net]
+        for g, G in enumerate(plan.groups):
+            sel = torch.nonzero(grp == g).reshape(-1)
+            H = G["hidden"]
+            step = max(1, budget // (4 * H))
+            for c0 in range(0, sel.numel(), step):
+                ss = sel[c0:c0 + step]
+                j = plan.slot[net[ss]]
+                rr, tt, LL = ray[ss], s0[ss], L[ss]
+                sc = G["scale"][j]
+                ud = xd[rr] * sc
+                u0 = ((xo[rr] - G["lo"][j]) * sc - 1.0) + tt[:, None] * ud
+                W = G["W1"][j]
+                a0 = torch.baddbmm(G["b1"][j][:, :, None], W, u0[:, :, None])[:, :, 0]
+                delta = torch.bmm(W, ud[:, :, None])[:, :, 0] * LL[:, None]
+                val = (mean_sigmoid_torch(a0, delta) * G["w2"][j]).sum(dim=1)
+                tau.index_add_(0, rr, LL * (plan.y_shift + plan.y_scale * (val + G["b2"][j])))
+    return tau
+
+
+def _lattice_plan(proxy, device, dtype):
+    """The proxy's :class:`_LatticePlan` on (device, dtype), cached on the proxy; None for proxies that
+    are not a lattice of several nets (one net, or boxes that do not tile a lattice)."""
+    if len(proxy.nets) < 2:
+        return None
+    key = (str(device), str(dtype), tuple(id(n) for n in proxy.nets), type(proxy.nets[0])._edits)
+    cache = getattr(proxy, "_torch_lattice", None)
+    if cache is not None and cache[0] == key:
+        return cache[1]
+    lat = proxy.lattice()
+    plan = None if lat is None else _LatticePlan(proxy, lat[0], lat[1], device, dtype)
+    try:
+        proxy._torch_lattice = (key, plan)
+    except AttributeError:
+        pass
+    return plan
+
+
 def _brick_intervals_torch(proxy, tnets, xo, xd, s_lo, s_hi):
     """:class:`.closed_form._BrickPlanes` on torch tensors: the same code with the face planes on the device."""
     torch = _torch()
@@ -149,6 +271,10 @@ def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0
     if live.numel():
         xo_l, xd_l = xo[live], xd[live]
         lo_l, hi_l = s_min[live], s_max[live]
+        plan = _lattice_plan(proxy, device, dtype)
+        if plan is not None:
+            tau[live] = _lattice_tau(plan, xo_l, xd_l, t0[live], t1[live])
+            return _finish(tau, density_multiplier, return_tensor, shape)
         acc = torch.zeros(live.numel(), **kw)
         cache = getattr(proxy, "_torch_cache", None)
         key = (str(device), str(dtype), tuple(id(n) for n in proxy.nets))
@@ -169,6 +295,10 @@ def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0
                 if sel.numel():
                     acc.index_add_(0, sel, tn.ray_integrals(xo_l[sel], xd_l[sel], b0[sel], b1[sel]))
         tau[live] = acc
+    return _finish(tau, density_multiplier, return_tensor, shape)
+
+
+def _finish(tau, density_multiplier, return_tensor, shape):
     if density_multiplier != 1.0:
         tau = tau * float(density_multiplier)
     if return_tensor:
