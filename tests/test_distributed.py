@@ -291,17 +291,14 @@ def test_cli_exit_status_says_a_frame_failed(scene, broken_cache, tmp_path):
     assert "error: 1 of 3 frames failed (frame 15:" in r.stderr and "finished frames are skipped" in r.stderr
 
 
-def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goes_on(serial, tmp_path):
-    ref_dir, _ = serial
-    out = tmp_path / "o"
-    args = [sys.executable, "-m", "qnet_addon", "sequence", BLEND, "--frames", "13-18", "--neurons", "6",
-            "--bricks", "2", "--max-iter", "8", "--seconds", "120", "--resolution", "40x30", "--chunk", "3",
-            "--workers", "2", "-o", str(out)]
+def _interrupt_after_the_first_frame(args, out):
+    """Run the CLI, send it SIGINT when its first frame's files appear; (return code, stderr, its children)."""
     # A test runner started in the background (nohup, `cmd &` in a script, some CI runners) hands its
     # children SIGINT ignored, and Python keeps an inherited SIG_IGN: Ctrl-C would do nothing and the
     # run would end whole.  The CLI gets the disposition of a terminal's foreground job.
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    kids = []
     try:
         marker = output_paths(str(out), 13)["frame"]
         while not os.path.exists(marker):              # the event: a first frame is finished
@@ -313,13 +310,31 @@ def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goe
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, err
+    return proc.returncode, err, kids
+
+
+def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goes_on(serial, tmp_path):
+    ref_dir, _ = serial
+    # One worker: the five frames after the first are in one line, so the interrupt lands mid-run
+    # unless the machine is so busy that all of them finish before the CLI sees it.  Then (the run
+    # was whole; nothing to go on from) the same case again, at most three times.
+    for attempt in range(3):
+        out = tmp_path / f"o{attempt}"
+        args = [sys.executable, "-m", "qnet_addon", "sequence", BLEND, "--frames", "13-18", "--neurons", "6",
+                "--bricks", "2", "--max-iter", "8", "--seconds", "120", "--resolution", "40x30", "--chunk", "3",
+                "--workers", "1", "-o", str(out)]
+        rc, err, kids = _interrupt_after_the_first_frame(args, out)
+        gone, alive = psutil.wait_procs(kids, timeout=30)
+        assert not alive, f"left behind: {[p.pid for p in alive]}"
+        with open(out / "sequence.json", encoding="utf-8") as fh:
+            done = [r["frame"] for r in json.load(fh)["frames"] if r["status"] == "fitted"]
+        if len(done) < 6:
+            break
+    else:
+        pytest.fail("every frame was finished before the CLI saw SIGINT, three times in a row")
+    assert rc == 130, err
     assert "interrupted; the frames finished so far are in" in err
-    gone, alive = psutil.wait_procs(kids, timeout=30)
-    assert not alive, f"left behind: {[p.pid for p in alive]}"
-    with open(out / "sequence.json", encoding="utf-8") as fh:
-        done = [r["frame"] for r in json.load(fh)["frames"] if r["status"] == "fitted"]
-    assert 13 in done and len(done) < 6
+    assert 13 in done
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     with open(out / "sequence.json", encoding="utf-8") as fh:
