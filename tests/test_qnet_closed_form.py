@@ -798,3 +798,14 @@ def test_torch_lattice_plan_follows_edits_of_the_nets(one_torch_thread):
     p.nets[0].w2 = p.nets[0].w2 * 3.0            # an assignment: the cached plan must not be reused
     np.testing.assert_allclose(p.optical_depth(o, d, backend="torch"), p.optical_depth(o, d), rtol=1e-10, atol=1e-13)
     assert not np.array_equal(before, p.optical_depth(o, d, backend="torch"))
+
+
+def test_a_proxy_pickles_without_its_torch_tensors(one_torch_thread):
+    import pickle
+    rng = np.random.default_rng(44)
+    p, o, d, *_ = _lattice_case(rng)
+    want = p.optical_depth(o, d, backend="torch")
+    assert getattr(p, "_torch_lattice", None) is not None
+    q = pickle.loads(pickle.dumps(p))
+    assert not hasattr(q, "_torch_lattice") and not hasattr(q, "_torch_cache")
+    np.testing.assert_array_equal(q.optical_depth(o, d, backend="torch"), want)

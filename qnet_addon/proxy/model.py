@@ -175,7 +175,7 @@ class _NpzWritable:
         return buf.getvalue()
 
 
-_CACHES = ("_kernel_pack", "_floats_memo")     # kept on a Proxy, computed from its nets (see Proxy.nets_key)
+_CACHES = ("_kernel_pack", "_floats_memo", "_torch_cache", "_torch_lattice")   # kept on a Proxy, computed from its nets
 
 
 @dataclass
@@ -195,8 +195,9 @@ class Proxy(_NpzWritable):
         return tuple(map(id, self.nets)), Net._edits
 
     def __getstate__(self):
-        # pickled (to render workers) without the caches kept on it (_kernel_pack, _floats_memo):
-        # they are keyed by object identities of this process, and the pack is as big as the weights
+        # pickled (to render workers) without the caches kept on it (_CACHES: the kernel's pack, the
+        # float count, the torch twin's tensors, maybe on a GPU): they are keyed by object identities
+        # of this process, and a pack is as big as the weights
         return {k: v for k, v in self.__dict__.items() if k not in _CACHES}
 
     def __post_init__(self):
