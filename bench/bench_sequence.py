@@ -9,6 +9,9 @@
    frame's proxy (the first from the cold fit's): what ``fit --frames`` does.
 It prints per frame the fit time, the reached error and whether it met E, and
 the sequence's total time against the cold frame's (done means: <= 4x).
+3. With ``--cold-each``: every frame fitted cold as well, with the same target
+   and budget: what the warm start saves frame by frame (later frames can be
+   harder than the first, so step 2's ratio alone does not say that).
 """
 import argparse
 import json
@@ -30,6 +33,7 @@ def main(argv=None):
     ap.add_argument("--frames", required=True)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--target", type=float, default=0.03)
+    ap.add_argument("--cold-each", action="store_true", help="also fit every frame cold, for comparison")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
     from qnet_addon.cli import _frame_range
@@ -65,11 +69,27 @@ def main(argv=None):
     print(f"sequence of {len(frames)} frames: {total:.1f} s = {total / cold_s:.2f} x the cold frame "
           f"(cpu {total_cpu:.1f} s = {total_cpu / max(cold_cpu, 1e-9):.2f} x); frames meeting {100 * e:.2f} %: "
           f"{sum(r['met'] for r in rows)}/{len(rows)}; load {os.getloadavg()[0]:.1f}")
+    cold_rows = []
+    for f in frames if a.cold_each else ():
+        v = vols[f]
+        t = time.perf_counter()
+        p = fit(v, neurons="auto", bricks="auto", seconds=a.seconds, target_rmse=e * float(v.density.max()))
+        cold_rows.append(dict(frame=f, seconds=time.perf_counter() - t,
+                              rmse_pct_peak=100 * p.meta["training"]["rmse_rel"], met=p.meta["target_met"]))
+        print(f"cold frame {f}: {cold_rows[-1]['rmse_pct_peak']:.2f} % (met {cold_rows[-1]['met']}) in "
+              f"{cold_rows[-1]['seconds']:.1f} s", flush=True)
+    cold_total = sum(r["seconds"] for r in cold_rows)
+    if cold_rows:
+        print(f"every frame cold: {cold_total:.1f} s, {sum(r['met'] for r in cold_rows)}/{len(cold_rows)} met; "
+              f"warm / cold = {total / cold_total:.2f}")
     if a.out:
         with open(a.out, "w") as fh:
             json.dump(dict(cold=dict(frame=frames[0], seconds=cold_s, cpu=cold_cpu, rmse_pct_peak=100 * e,
                                      floats=cold.n_floats()), frames=rows, total_seconds=total,
-                           ratio=total / cold_s, loadavg=os.getloadavg()), fh, indent=1)
+                           ratio=total / cold_s, cold_each=cold_rows or None,
+                           cold_each_total_seconds=cold_total if cold_rows else None,
+                           warm_over_cold_each=total / cold_total if cold_rows else None,
+                           loadavg=os.getloadavg()), fh, indent=1)
 
 
 if __name__ == "__main__":
