@@ -136,9 +136,9 @@ class _LatticePlan:
             lo = np.array([n.lo for n in pick])
             hi = np.array([n.hi for n in pick])
             self.groups.append(dict(
-                W1=torch.as_tensor(np.array([n.W1 for n in pick]).reshape(len(ids), int(h), 3), **kw),
-                b1=torch.as_tensor(np.array([n.b1 for n in pick]).reshape(len(ids), int(h)), **kw),
-                w2=torch.as_tensor(np.array([n.w2 for n in pick]).reshape(len(ids), int(h)), **kw),
+                W1=torch.as_tensor(np.stack([n.W1 for n in pick]), **kw),
+                b1=torch.as_tensor(np.stack([n.b1 for n in pick]), **kw),
+                w2=torch.as_tensor(np.stack([n.w2 for n in pick]), **kw),
                 b2=torch.as_tensor(np.array([n.b2 for n in pick]), **kw),
                 lo=torch.as_tensor(lo, **kw), scale=torch.as_tensor(2.0 / (hi - lo), **kw), hidden=int(h)))
         self.group = torch.as_tensor(group, device=device)
@@ -164,9 +164,9 @@ def _lattice_tau(plan, xo, xd, t0, t1):
     pb = _parallel_below(xd.dtype)
     K = sum(int(p.numel()) for p in plan.planes) + 2
     n_ax = plan.shape
-    for r0 in range(0, xo.shape[0], max(1, budget // K)):
-        r1 = min(xo.shape[0], r0 + max(1, budget // K))
-        o, d, a, b = xo[r0:r1], xd[r0:r1], t0[r0:r1, None], t1[r0:r1, None]
+    rstep = max(1, budget // K)
+    for r0 in range(0, xo.shape[0], rstep):
+        o, d, a, b = xo[r0:r0 + rstep], xd[r0:r0 + rstep], t0[r0:r0 + rstep, None], t1[r0:r0 + rstep, None]
         T, down = [], []
         for j in range(3):
             zero, inv = slab.parallel(d[:, j:j + 1], pb, torch)
@@ -211,22 +211,39 @@ def _lattice_tau(plan, xo, xd, t0, t1):
     return tau
 
 
+def _cached(proxy, name, device, dtype, build):
+    """``build()`` kept on the proxy as ``name`` for (device, dtype) and its nets (:meth:`.model.Proxy.nets_key`:
+    their identities and the count of edits to any net), so a render of many frames builds it once."""
+    key = (str(device), str(dtype), proxy.nets_key())
+    cache = getattr(proxy, name, None)
+    if cache is not None and cache[0] == key:
+        return cache[1]
+    value = build()
+    try:
+        setattr(proxy, name, (key, value))
+    except AttributeError:
+        pass
+    return value
+
+
 def _lattice_plan(proxy, device, dtype):
     """The proxy's :class:`_LatticePlan` on (device, dtype), cached on the proxy; None for proxies that
     are not a lattice of several nets (one net, or boxes that do not tile a lattice)."""
     if len(proxy.nets) < 2:
         return None
-    key = (str(device), str(dtype), tuple(id(n) for n in proxy.nets), type(proxy.nets[0])._edits)
-    cache = getattr(proxy, "_torch_lattice", None)
-    if cache is not None and cache[0] == key:
-        return cache[1]
-    lat = proxy.lattice()
-    plan = None if lat is None else _LatticePlan(proxy, lat[0], lat[1], device, dtype)
-    try:
-        proxy._torch_lattice = (key, plan)
-    except AttributeError:
-        pass
-    return plan
+
+    def build():
+        lat = proxy.lattice()
+        return None if lat is None else _LatticePlan(proxy, lat[0], lat[1], device, dtype)
+    return _cached(proxy, "_torch_lattice", device, dtype, build)
+
+
+def _torch_nets(proxy, device, dtype):
+    """One :class:`TorchNet` per net, with its closed upper faces."""
+    nets = [TorchNet(n, device, dtype) for n in proxy.nets]
+    for tn, n in zip(nets, proxy.nets):
+        tn.closed_hi = _torch().as_tensor(proxy.closed_hi(n), device=device)
+    return nets
 
 
 def _brick_intervals_torch(proxy, tnets, xo, xd, s_lo, s_hi):
@@ -270,23 +287,13 @@ def proxy_optical_depth_torch(proxy, origins, directions, density_multiplier=1.0
     tau = torch.zeros(xo.shape[0], **kw)
     if live.numel():
         xo_l, xd_l = xo[live], xd[live]
-        lo_l, hi_l = s_min[live], s_max[live]
         plan = _lattice_plan(proxy, device, dtype)
         if plan is not None:
             tau[live] = _lattice_tau(plan, xo_l, xd_l, t0[live], t1[live])
             return _finish(tau, density_multiplier, return_tensor, shape)
+        lo_l, hi_l = s_min[live], s_max[live]
         acc = torch.zeros(live.numel(), **kw)
-        cache = getattr(proxy, "_torch_cache", None)
-        key = (str(device), str(dtype), tuple(id(n) for n in proxy.nets))
-        if cache is None or cache[0] != key:
-            cache = (key, [TorchNet(n, device, dtype) for n in proxy.nets])
-            for tn, n in zip(cache[1], proxy.nets):
-                tn.closed_hi = torch.as_tensor(proxy.closed_hi(n), device=device)
-            try:
-                proxy._torch_cache = cache
-            except AttributeError:
-                pass
-        nets = cache[1]
+        nets = _cached(proxy, "_torch_cache", device, dtype, lambda: _torch_nets(proxy, device, dtype))
         if len(nets) == 1 and np.array_equal(proxy.nets[0].lo, lo) and np.array_equal(proxy.nets[0].hi, hi):
             acc = nets[0].ray_integrals(xo_l, xd_l, t0[live], t1[live])
         else:
