@@ -35,6 +35,7 @@ from qnet_addon.render import camera_rays, render_dda, render_qnet  # noqa: E402
 
 sys.path.insert(0, HERE)
 from bench_kernels import run_round_robin, sampled_work_units  # noqa: E402  (units per ray; round-robin timing)
+import report  # noqa: E402  (the commit the results name)
 
 
 def measure(proxy, vol, camera, resolution, fit_wall, fit_cpu):
@@ -92,10 +93,7 @@ def main(argv=None):
     p = fit(vol, neurons="auto", bricks="auto", seconds=a.seconds, target_rmse=a.target * peak, seed=a.seed)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     r = measure(p, vol, camera, res, wall, cpu)
-    import subprocess
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=os.path.dirname(HERE), capture_output=True,
-                         text=True).stdout.strip()
-    r.update(input=a.input, frame=a.frame, resolution=list(res), commit=rev, seconds_budget=a.seconds,
+    r.update(input=a.input, frame=a.frame, resolution=list(res), commit=report.commit(), seconds_budget=a.seconds,
              loadavg_at_start=load0,
              rounds=p.meta["auto_search"]["rounds"])
     print(json.dumps({k: v for k, v in r.items() if k != "rounds"}, indent=1))

@@ -23,9 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import statistics
-import subprocess
 import sys
 import time
 
@@ -35,7 +32,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 
-from qnet_addon import integrators, metrics  # noqa: E402
+from bench import report  # noqa: E402  (integrate, timed, machine_info, commit)
+from qnet_addon import metrics  # noqa: E402
 from qnet_addon.io.volume import Volume, atomic_write  # noqa: E402
 from qnet_addon.io.camera import CameraSpec  # noqa: E402
 from qnet_addon.proxy.model import _json_default, load_proxy  # noqa: E402
@@ -44,16 +42,6 @@ from qnet_addon.proxy.model import _json_default, load_proxy  # noqa: E402
 def _res(text):
     w, h = (int(v) for v in text.lower().split("x"))
     return w, h
-
-
-def _rev():
-    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    return r.stdout.strip() or None
-
-
-def _tau(method, source, rays, backend=None, **kw):
-    o, d, tn, tf = rays
-    return integrators.get(method, backend).integrate(source, o, d, t_min=tn, t_max=tf, **kw)
 
 
 def prepare(a):
@@ -68,33 +56,21 @@ def prepare(a):
     proxy = fit(vol, neurons="auto", bricks="auto", seconds=a.seconds, target_rmse=a.target * float(vol.density.max()))
     fit_s = time.perf_counter() - t0
     rays = camera.with_resolution(w, h).rays()
-    tau_ref = _tau("dda", vol, rays, "numba", interpolation="trilinear")
-    tau_near = _tau("dda", vol, rays, "numba", interpolation="nearest")
-    tau_q = _tau("qnet", proxy, rays, "numba")
+    tau_ref = report.integrate("dda", vol, rays, "numba", interpolation="trilinear")
+    tau_near = report.integrate("dda", vol, rays, "numba", interpolation="nearest")
+    tau_q = report.integrate("qnet", proxy, rays, "numba")
     vol.save(os.path.join(a.dir, "volume.npz"))
     camera.to_json(os.path.join(a.dir, "camera.json"))
     proxy.save(os.path.join(a.dir, "proxy.npz"))
     arrays = dict(tau_ref=tau_ref, tau_nearest=tau_near.astype(np.float32), tau_proxy=tau_q.astype(np.float32))
     atomic_write(os.path.join(a.dir, "reference.npz"), lambda f: np.savez_compressed(f, **arrays))
-    info = dict(input=a.input, frame=a.frame, resolution=[w, h], fit_seconds=fit_s, commit=_rev(),
+    info = dict(input=a.input, frame=a.frame, resolution=[w, h], fit_seconds=fit_s, commit=report.commit(),
                 floats=proxy.n_floats(), voxels=int(vol.density.size), nets=len(proxy.nets),
                 rmse_pct_peak=100 * proxy.meta["training"]["rmse"] / float(vol.density.max()),
                 proxy_vs_exact=metrics.summary(tau_q, tau_ref), nearest_vs_exact=metrics.summary(tau_near, tau_ref))
     text = json.dumps(info, indent=1, default=_json_default) + "\n"
     atomic_write(os.path.join(a.dir, "prepared.json"), lambda f: f.write(text.encode("utf-8")))
     print(text)
-
-
-def _timed(fn, repeats, sync):
-    out = fn()
-    sync()
-    times = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        out = fn()
-        sync()
-        times.append(time.perf_counter() - t0)
-    return out, float(statistics.median(times)), times
 
 
 def run(a):
@@ -109,8 +85,7 @@ def run(a):
     rays = CameraSpec.from_json(os.path.join(a.dir, "camera.json")).with_resolution(w, h).rays()
     with np.load(os.path.join(a.dir, "reference.npz")) as z:
         tau_ref, tau_cpu_proxy = z["tau_ref"], z["tau_proxy"].astype(np.float64)
-    res = dict(prepared=prep, device=device, commit=_rev(), torch=torch.__version__, python=platform.python_version(),
-               cpu_count=os.cpu_count(), gpu=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    res = dict(prepared=prep, device=device, commit=report.commit(), machine=report.machine_info(),
                resolution=[w, h], rows=[])
 
     def save():
@@ -119,7 +94,11 @@ def run(a):
 
     def row(name, fn, proxy_row=False):
         try:
-            tau, t, times = _timed(fn, a.repeats, sync)
+            def synced():
+                out = fn()
+                sync()
+                return out
+            tau, t, times = report.timed(synced, a.repeats)
             r = dict(method=name, frame_s=t, times_s=times, **{k: v for k, v in metrics.summary(tau, tau_ref).items()
                                                               if k in ("mre_0.1", "T_err_p99", "T_err_max")})
             if proxy_row:
@@ -131,11 +110,11 @@ def run(a):
         save()
 
     for dt in ("float64", "float32"):
-        row(f"qnet torch {device} {dt}", lambda dt=dt: _tau("qnet", proxy, rays, "torch", device=device, dtype=dt),
+        row(f"qnet torch {device} {dt}", lambda dt=dt: report.integrate("qnet", proxy, rays, "torch", device=device, dtype=dt),
             proxy_row=True)
     for n in (256, 512):
         row(f"midpoint N={n} torch {device} (trilinear grid_sample; no CUDA DDA)",
-            lambda n=n: _tau("midpoint", vol, rays, "torch", n_samples=n, device=device))
+            lambda n=n: report.integrate("midpoint", vol, rays, "torch", n_samples=n, device=device))
     try:
         import numba  # noqa: F401
         have_numba = True
@@ -145,8 +124,8 @@ def run(a):
     if have_numba:
         for interp in ("trilinear", "nearest"):
             row(f"dda {interp} numba CPU ({os.cpu_count()} cores)",
-                lambda i=interp: _tau("dda", vol, rays, "numba", interpolation=i))
-        row(f"qnet numba CPU ({os.cpu_count()} cores)", lambda: _tau("qnet", proxy, rays, "numba"), proxy_row=True)
+                lambda i=interp: report.integrate("dda", vol, rays, "numba", interpolation=i))
+        row(f"qnet numba CPU ({os.cpu_count()} cores)", lambda: report.integrate("qnet", proxy, rays, "numba"), proxy_row=True)
     save()
 
 

@@ -158,6 +158,15 @@ def machine_info():
     return info
 
 
+def commit():
+    """The short hash of the source tree's HEAD (None outside a git checkout), for results to name their code."""
+    try:
+        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    except OSError:
+        return None
+    return r.stdout.strip() or None
+
+
 def machine_line(m):
     load = m.get("load_average_start")
     end = m.get("load_average_end")
