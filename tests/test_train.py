@@ -201,6 +201,29 @@ def test_bricked_mode_skips_empty_bricks_and_partitions_the_bounds():
     assert p.n_floats() < d.size
 
 
+def test_full_error_per_brick_is_the_proxys_own_error_on_bricks_of_unequal_size():
+    # the trainer's full-grid error goes in padded batches of bricks (and of voxels, when
+    # the chunk is small): each brick's sse and max must be those of its own voxels only
+    import torch
+    d = _two_blobs() + _blob(16, centre=(8.0, 4.0, 11.0), sigma=2.0, cut=0.02)
+    vol = _volume(d)
+    prob = train._Problem(vol, (3, 2, 3), None, np.random.default_rng(0))
+    sizes = {len(b["y_full"]) for b in prob.bricks}
+    assert len(sizes) > 1                       # the padding is exercised
+    clock = train._Clock(60.0, None, None)
+    tr = train._Trainer(torch, prob, 5, torch.float64, torch.device("cpu"), 0, clock)
+    for chunk in (1 << 22, 37):                 # whole bricks per chunk, and a few voxels per chunk
+        sse, mx = tr.full_error(per_brick=True, chunk_elems=chunk)
+        W1, b1, w2, b2 = (a.numpy() for a in (tr.W1, tr.b1, tr.w2, tr.b2))
+        for i, b in enumerate(prob.bricks):
+            f = 1.0 / (1.0 + np.exp(-(b["u_full"] @ W1[i].T + b1[i]))) @ w2[i] + b2[i]
+            err = (f - b["y_full"]) * prob.y_scale
+            assert sse[i] == pytest.approx(float(err @ err), rel=1e-12, abs=1e-300)
+            assert mx[i] == pytest.approx(float(np.abs(err).max()), rel=1e-12)
+        total, peak = tr.full_error(chunk_elems=chunk)
+        assert total == pytest.approx(float(sse.sum()), rel=1e-12) and peak == mx.max()
+
+
 def test_brick_partition_covers_the_tight_bounds_exactly():
     d = np.zeros((16, 16, 16), np.float32)
     d[1:15, 2:13, 3:9] = 1.0

@@ -528,21 +528,42 @@ class _Trainer:
         b2 = (self.b2 if b2 is None else b2).to(f64)
         sse = np.zeros(self.B)
         mx = np.zeros(self.B)
-        step = max(1, chunk_elems // max(1, self.H))
+        U, Y, M = self._full_samples()
+        n = U.shape[1]
+        step = max(1, min(n, chunk_elems // max(1, self.H)))       # voxels per brick and chunk
+        per = max(1, chunk_elems // (step * max(1, self.H)))        # bricks per chunk
+        ys = self.prob.y_scale
         with torch.no_grad():
-            for i, b in enumerate(self.bricks):
-                u, y = b["u_full"], b["y_full"]
-                for s in range(0, len(y), step):
+            for s in range(0, self.B, per):
+                sl = slice(s, s + per)
+                for v in range(0, n, step):
                     self.clock.tick()
-                    U = torch.as_tensor(u[s:s + step], dtype=f64, device=self.dev)[None]
-                    S = self.feats(W1[i:i + 1], b1[i:i + 1], U)
-                    f = self.predict(S, w2[i:i + 1], b2[i:i + 1])[0].double().cpu().numpy()
-                    err = (f - y[s:s + step]) * self.prob.y_scale
-                    sse[i] += float(np.dot(err, err))
-                    mx[i] = max(mx[i], float(np.abs(err).max()))
+                    vs = slice(v, v + step)
+                    S = self.feats(W1[sl], b1[sl], U[sl, vs])
+                    err = (self.predict(S, w2[sl], b2[sl]) - Y[sl, vs]) * M[sl, vs]
+                    sse[sl] += ((err * err).sum(dim=1) * (ys * ys)).cpu().numpy()
+                    mx[sl] = np.maximum(mx[sl], (err.abs().amax(dim=1) * ys).cpu().numpy())
         if per_brick:
             return sse, mx
         return float(sse.sum()), float(mx.max())
+
+    def _full_samples(self):
+        """Every voxel centre of the trained bricks as padded float64 tensors (U (B, n, 3),
+        Y (B, n), mask (B, n)), built once per trainer."""
+        cached = getattr(self, "_full", None)
+        if cached is not None:
+            return cached
+        torch = self.torch
+        n = max(len(b["y_full"]) for b in self.bricks)
+        U = np.zeros((self.B, n, 3))
+        Y = np.zeros((self.B, n))
+        M = np.zeros((self.B, n))
+        for i, b in enumerate(self.bricks):
+            k = len(b["y_full"])
+            U[i, :k], Y[i, :k], M[i, :k] = b["u_full"], b["y_full"], 1.0
+        t = lambda a: torch.as_tensor(a, dtype=torch.float64, device=self.dev)
+        self._full = (t(U), t(Y), t(M))
+        return self._full
 
     def full_rmse(self, **kw):
         sse, _ = self.full_error(**kw)
