@@ -131,8 +131,8 @@ class QNET_OT_fit(JobOperatorMixin, Operator):
                f"{rel_txt}, {s['floats']} floats for {s['voxel_floats']} voxels.")
         if s.get("target_met") is False and isinstance(s.get("target_rmse"), (int, float)):
             # a shortfall is never silent: say the target and what was reached
-            self.report({'WARNING'}, f"{msg} The target {s['target_rmse']:.4g} was NOT met in the time budget; "
-                                     "give the fit more time or a larger target error.")
+            why = s.get("shortfall") or "the time budget ran out; give the fit more time or a larger target error"
+            self.report({'WARNING'}, f"{msg} The target {s['target_rmse']:.4g} was NOT met: {why}.")
         else:
             self.report({'INFO'}, msg)
         state.tag_redraw(context)

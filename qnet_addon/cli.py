@@ -336,8 +336,14 @@ def _fit_closing(proxy, vol):
             f"({100 * target / peak:.2f} %)")
     if m.get("target_met"):
         return f"{head}: met; {size}."
-    return (f"{head}: TARGET MISSED within the {m.get('seconds_budget', 0):.0f} s budget; {size}. "
-            "Give more --seconds or a larger --target-rmse.")
+    from .fitting.train import shortfall
+    cause, remedy = shortfall(m) or (f"the {m.get('seconds_budget', 0):.0f} s budget ran out",
+                                     "give the fit more time or a larger target error")
+    flags = {"more time": "more time (--seconds)", "more floats": "more floats (--max-floats)",
+             "a larger target error": "a larger target error (--target-rmse)"}
+    for k, v in flags.items():
+        remedy = remedy.replace(k, v)
+    return f"{head}: TARGET MISSED: {cause}; {size}. To meet it, {remedy}."
 
 
 def _suffixed(path, tag):

@@ -117,6 +117,7 @@ def model_summary(proxy):
     first frame's figures, the fitted ``frames`` and ``frame_range`` (text), and
     ``sequence``: the worst and mean density RMSE (of each frame's peak), the
     frames that missed their target, mean floats and render cost, fit seconds."""
+    from .fitting.train import shortfall_text
     from .proxy import ProxySequence
 
     if isinstance(proxy, ProxySequence):
@@ -143,6 +144,7 @@ def model_summary(proxy):
         "target_rmse": m.get("target_rmse"), "render_cost": m.get("render_cost"),
         "seconds": m.get("seconds"), "floats": floats, "voxel_floats": voxels,
         "compression": (voxels / floats) if floats else 0.0,
+        "shortfall": shortfall_text(m),
     }
 
 
@@ -217,8 +219,10 @@ def fit_frames_message(name, result):
     missed = [r["frame"] for r in fitted if r.get("target_met") is False]
     if missed:
         level = "WARNING"
+        why = next((r["shortfall"] for r in fitted if r.get("target_met") is False and r.get("shortfall")),
+                   "the time budget ran out; give the fit more time or a larger target error")
         text += (f" Frame{'s' if len(missed) > 1 else ''} {frames_text(missed)} did NOT meet the target error "
-                 "in the time budget; give the fit more time or a larger target error.")
+                 f"({'the first: ' if len(missed) > 1 else ''}{why}).")
     if failed:
         level = "WARNING"
         which = frames_text([r["frame"] for r in failed])

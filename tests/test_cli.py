@@ -245,6 +245,9 @@ def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
     out = json.loads(r.stdout)
     assert out["model"]["target_met"] is False and "TARGET MISSED" in out["closing"]
     assert "TARGET MISSED" in r.stderr and "1e-07" in r.stderr
+    # the closing says why it stopped and which flags would meet it
+    assert "budget ran out" in out["closing"] or "float cap" in out["closing"]
+    assert "a larger target error (--target-rmse)" in out["closing"]
 
 
 def test_fit_frames_writes_one_sequence_and_render_picks_the_frame(tmp_path):

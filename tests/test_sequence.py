@@ -47,7 +47,9 @@ class FakeFit:
                   hi=np.array(shape) - 0.5)
         return Proxy(index_to_world=vol.index_to_world, shape=shape, nets=[net], meta={
             **vol.meta, "training": {"rmse": 0.01 * frame, "rmse_rel": 0.01 * frame / peak, "max_density": peak},
-            "target_rmse": kwargs.get("target_rmse"), "target_met": frame != 3, "render_cost": 4.0})
+            "target_rmse": kwargs.get("target_rmse"), "target_met": frame != 3, "render_cost": 4.0,
+            "seconds": 0.6, "seconds_budget": kwargs.get("seconds"),
+            **({"auto_search": {"stopped": "float cap", "max_floats": 40}} if frame == 3 else {})})
 
 
 def test_every_frame_fitted_in_order_each_from_the_previous_proxy():
@@ -205,7 +207,10 @@ def test_summary_message_and_refusal_of_an_unfitted_frame():
     level, text = tasks.fit_frames_message("Dom", result)
     assert level == "WARNING"
     assert text.startswith("Fitted 'Dom' frames 1-3 (3 frames) in ")
-    assert "Frame 3 did NOT meet the target error" in text
+    assert ("Frame 3 did NOT meet the target error (the model is at its float cap (40 floats) and its error was "
+            "no longer falling fast enough to reach the target, so it stopped after 0.6 s of the 1.0 s budget; allow "
+            "more floats or a larger target error).") in text
+    assert [r.get("shortfall") is None for r in res.rows] == [True, True, False, True]
     assert "Frame 9 could not be fitted (Frame 9 is not in the cache of 'Dom'" in text
     with pytest.raises(ProxyError) as info:
         tasks.model_for_frame(res.sequence, 7)

@@ -396,6 +396,40 @@ def test_auto_mode_says_when_the_target_was_missed():
     assert p.n_floats() <= vol.density.size // train.AUTO_FLOAT_RATIO
 
 
+def test_auto_mode_stops_early_at_the_float_cap_when_the_target_is_out_of_reach():
+    # a target far below what 400 floats can reach: once the model is at its cap and the
+    # error falls too slowly to get there, the search says so and returns, budget unspent
+    rng = np.random.default_rng(1)
+    d = sum(_blob(24, centre=tuple(c), sigma=1.0, amp=0.5, cut=2e-2) for c in rng.uniform(3, 21, (40, 3)))
+    vol = _volume(d)
+    target = 1e-3 * float(vol.density.max())
+    p = fit(vol, neurons="auto", bricks="auto", seconds=120, target_rmse=target, seed=0, max_floats=400)
+    s = p.meta["auto_search"]
+    assert p.meta["target_met"] is False and s["stopped"] == "float cap"
+    assert p.n_floats() <= 400 and len(s["rounds"]) >= 3
+    assert p.meta["seconds"] < p.meta["seconds_budget"]
+    cause, remedy = train.shortfall(p.meta)
+    assert "float cap (400 floats)" in cause and "more floats" in remedy
+    from qnet_addon import tasks            # what the Fit button's closing report says
+    assert tasks.model_summary(p)["shortfall"] == f"{cause}; {remedy}"
+    # a reachable target does not stop there
+    vol = _volume(_detail_and_smooth())
+    q = fit(vol, neurons="auto", bricks="auto", seconds=60, target_rmse=0.03 * float(vol.density.max()), seed=0)
+    assert q.meta["target_met"] is True and q.meta["auto_search"]["stopped"] == "target met"
+    assert train.shortfall(q.meta) is None
+
+
+def test_reachable_rmse_is_the_best_recent_pace_held_to_the_end():
+    r = [dict(rmse=1.0, seconds=1.0), dict(rmse=0.8, seconds=2.0), dict(rmse=0.75, seconds=4.0),
+         dict(rmse=0.74, seconds=5.0)]
+    assert train._reachable_rmse(r[:2], 100.0) == 0.0            # too early to tell
+    # paces of the last two rounds: 0.025 / s and 0.01 / s; the best, for 10 s
+    assert train._reachable_rmse(r, 10.0) == pytest.approx(0.74 - 0.25)
+    assert train._reachable_rmse(r, 0.0) == pytest.approx(0.74)
+    flat = r + [dict(rmse=0.76, seconds=6.0), dict(rmse=0.77, seconds=7.0)]
+    assert train._reachable_rmse(flat, 50.0) == pytest.approx(0.77)   # rising: no progress to count on
+
+
 def test_auto_mode_default_target_is_three_percent_of_peak():
     vol = _volume(_two_blobs())
     p = fit(vol, neurons="auto", bricks="auto", seconds=20, seed=0)

@@ -34,10 +34,11 @@ import time
 from dataclasses import dataclass, field
 
 from ..errors import FitCancelled, VolumeError, cancel_test
+from .train import shortfall_text
 
 #: The row of a fitted frame: what the panel, the CLI and a farm's log show per frame.
 ROW_KEYS = ("frame", "seconds", "load_seconds", "rmse", "rmse_rel", "max_density", "target_rmse", "target_met",
-            "floats", "voxels", "nets", "render_cost", "warm_started")
+            "floats", "voxels", "nets", "render_cost", "warm_started", "shortfall")
 
 
 @dataclass
@@ -70,7 +71,8 @@ def frame_row(frame, proxy, volume, fit_seconds, load_seconds, warm_started):
             "rmse": tr.get("rmse"), "rmse_rel": tr.get("rmse_rel"), "max_density": tr.get("max_density"),
             "target_rmse": m.get("target_rmse"), "target_met": m.get("target_met"),
             "floats": int(proxy.n_floats()), "voxels": int(volume.density.size), "nets": len(proxy.nets),
-            "render_cost": m.get("render_cost"), "warm_started": bool(warm_started)}
+            "render_cost": m.get("render_cost"), "warm_started": bool(warm_started),
+            "shortfall": shortfall_text(m)}
 
 
 def _loader(source):

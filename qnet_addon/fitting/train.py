@@ -102,6 +102,7 @@ AUTO_LATER_ROUND = 0.35       # ... and for each later one
 AUTO_MIN_ROUND_S = 0.3
 AUTO_MIN_GROUP_S = 0.5
 AUTO_MIN_GAIN = 1e-3          # a round that moves no brick must lower the error by this much
+AUTO_CAP_BOUND = 0.98         # at this share of the float cap the search stops once the target is out of reach
 AUTO_DROP_FRACTION = 0.05     # the faintest bricks, together this share of the error budget, get no net
 AUTO_DROP_MASS = 1e-3         # ... and at most this share of the mass (tau sees the missing mass)
 AUTO_TRADE = 0.7              # at the float cap, steps down may cost at most this share of the step up's gain
@@ -519,7 +520,10 @@ class _Trainer:
         """(sse, max_abs) over every voxel of the trained bricks, ORIGINAL units
         (with ``per_brick``: sse and max_abs as arrays, one entry per brick).
 
-        Always in float64, like the proxy's own evaluation."""
+        Always in float64, like the proxy's own evaluation.  The bricks go in batches
+        (their voxels padded to the batch's largest brick, the padding masked out), a few
+        batched products per batch: one product per brick per chunk cost an auto round on
+        4,547 bricks 0.1 s of tensor set-up per thousand bricks."""
         torch = self.torch
         f64 = torch.float64
         W1 = (self.W1 if W1 is None else W1).to(f64)
@@ -1363,8 +1367,13 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     the fewer units within the error budget (downward); a step down that pays
     for a step up is kept whatever it costs (it was planned to).  It stops
     when the target is met and nothing is left to shrink, or the budget runs
-    out, or a round changes nothing; the result says the reached RMSE and the
-    target either way.
+    out, or a round changes nothing, or the model is at the float cap (at least
+    AUTO_CAP_BOUND of it) and even its best pace of the last two rounds, held
+    for the rest of the budget, would not reach the target (a fresh noise bake,
+    s131 frame 30: 3.69 % after 120 s, 3.74 % at 45 s: the rest of the budget
+    buys 0.05 % points).  The result says the reached RMSE, the target and why
+    it stopped (``stopped``: "target met", "budget", "float cap" or "no
+    progress") either way.
     """
     d = np.asarray(volume.density)
     if target_rmse is None:
@@ -1470,6 +1479,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     # The first round always runs to the end: every brick needs a net, if only
     # its initial one (out of time, _train returns the initial hidden layer
     # with its exact output layer).
+    stopped = None
     while (rnd == 0 or clock.left() > AUTO_MIN_ROUND_S) and todo.any():
         rnd += 1
         share = clock.left() * (AUTO_FIRST_ROUND if rnd == 1 else AUTO_LATER_ROUND)
@@ -1538,7 +1548,13 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
                            dropped=int(np.count_nonzero(level == 0)) if lowest else 0,
                            seconds=round(seconds0 - clock.left(), 3)))
         if not moved or (not changed and total > before * (1.0 - AUTO_MIN_GAIN)):
+            stopped = "no progress"
             break                  # nothing trained, or no brick moved and the error stood still
+        if total > budget_sse and floats >= AUTO_CAP_BOUND * cap:
+            reach = _reachable_rmse(rounds, clock.left())
+            if reach > target_rmse:
+                stopped = "float cap"
+                break              # at the cap, and even the best recent pace would not get there in time
         # next round
         trial = level.copy()
         todo = np.zeros(B, dtype=bool)
@@ -1570,12 +1586,65 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     info = dict(method=_pick_method(method, max(units)), neurons=int(max(units)), iterations=int(iterations),
                 mse=total / prob.n_total, rmse=rmse, max_abs=float(mx.max()), rmse_rel=rmse / prob.y_scale,
                 target_met=met, history=history)
+    if met:
+        stopped = "target met"
+    elif stopped is None:
+        stopped = "budget" if clock.left() <= AUTO_MIN_ROUND_S else "no progress"
     search = dict(target_rmse=float(target_rmse), reached_rmse=rmse, target_met=met, max_floats=int(cap_total),
+                  stopped=stopped,
                   rounds=rounds, units_ladder=list(ladder), dropped_at_start=int(dropped),
                   rule="per-brick units: up where the error misses (paid for at the float cap by steps down "
                        "where they cost least), down where smooth, none where the density is worth less "
                        "than a net; least render cost meeting the target within the float cap")
     return prob, params, info, search
+
+
+def shortfall(meta):
+    """Why a fit missed its target and what to do, as (cause, remedy) clauses for one sentence
+    (the CLI names its flags, Blender its settings); None when the target was met or not given.
+    ``meta``: a fitted proxy's meta."""
+    if meta.get("target_met") is not False:
+        return None
+    search = meta.get("auto_search") or {}
+    stopped = search.get("stopped")
+    secs, budget = (_seconds_text(meta.get(k)) for k in ("seconds", "seconds_budget"))
+    cap, floats = search.get("max_floats"), meta.get("floats")
+    at_cap = isinstance(cap, (int, float)) and isinstance(floats, (int, float)) and floats >= AUTO_CAP_BOUND * cap
+    if stopped == "float cap":
+        return (f"the model is at its float cap ({int(cap)} floats) and its error was no longer falling fast "
+                f"enough to reach the target, so it stopped after {secs} s of the {budget} s budget",
+                "allow more floats or a larger target error")
+    if stopped == "no progress":
+        return ("the error stopped falling before the budget ran out",
+                "allow more floats or a larger target error" if at_cap else "give a larger target error")
+    cause = f"the {budget} s budget ran out"
+    if at_cap:
+        return cause + f" with the model at its float cap ({int(cap)} floats)", \
+            "give the fit more time, more floats or a larger target error"
+    return cause, "give the fit more time or a larger target error"
+
+
+def _seconds_text(x):
+    x = float(x or 0.0)
+    return f"{x:.0f}" if x >= 10 else f"{x:.1f}"
+
+
+def shortfall_text(meta):
+    """:func:`shortfall` as one clause "cause; remedy", or None."""
+    why = shortfall(meta)
+    return None if why is None else f"{why[0]}; {why[1]}"
+
+
+def _reachable_rmse(rounds, seconds_left):
+    """The RMSE the auto search could still reach in ``seconds_left`` at its best pace of the last two
+    rounds (error per second, held constant: an optimistic bound, since the gains of later rounds shrink,
+    and two rounds cover the restart rounds, whose gains come every other round).  Before its third round
+    it cannot tell: 0."""
+    if len(rounds) < 3:
+        return 0.0
+    pace = max((a["rmse"] - b["rmse"]) / max(b["seconds"] - a["seconds"], 1e-9)
+               for a, b in zip(rounds[-3:-1], rounds[-2:]))
+    return rounds[-1]["rmse"] - max(pace, 0.0) * max(seconds_left, 0.0)
 
 
 def _plan_steps(level, trial, todo, forced, sse, n_b, seen, fl, ladder, lowest, room, excess, T2):
