@@ -88,14 +88,22 @@ STALL_REL = 1e-4
 # seq64 16.0 against 18.0, the plume 10.1 against 12.7), from one unit (a faint brick's slope).
 AUTO_UNITS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128, 256, 512)
 AUTO_START_UNITS = 8
-AUTO_BRICK_EDGE = 4           # voxels per brick side of the auto grid (coarsened to fit the float cap; see _auto_fit)
+# Voxels per brick side of the auto grid (coarsened to fit the float cap; see _auto_fit).  At the float
+# cap on a fresh noise bake (s131 frame 30, 3 %, 120 s) edges 4 / 6 / 8 reached 3.69 / 3.71 / 4.39 % at
+# 53 / 119 / 202 units per camera ray: no accuracy to gain from bigger bricks, and rays pay for them.
+AUTO_BRICK_EDGE = 4
 AUTO_FLOAT_RATIO = 10         # never more floats than grid voxels / this, unless asked
 AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
 AUTO_RESTART = True
 AUTO_RESTART_EVERY = 2
 MAX_SLOPE = 4.0               # a hidden unit's steepness per voxel, at most (LM methods; see _Trainer._cap_slope)
-CORNER_WEIGHT = 0.3           # weight of a cell-corner sample against a voxel centre's (see _Problem)
+# Weight of a cell-corner sample against a voxel centre's (see _Problem).  It trades density RMSE (voxel
+# centres) for tau (the trilinear field between them), measured at the float cap on s131 frame 30 (3 %,
+# 120 s): weights 0.3 / 0.1 / 0 gave RMSE 3.69 / 3.28 / 3.13 % against T err p99 0.0145 / 0.0159 / 0.040
+# and MRE(0.1) 0.45 / 0.48 / 1.05 %: without corners the nets swing between the centres even with the
+# slope cap, and the target is missed either way there.
+CORNER_WEIGHT = 0.3
 AUTO_MAX_SAMPLES = 4_000_000  # every voxel of the bricks up to this: a subsample lets 4-64-unit nets overfit
 AUTO_FIRST_ROUND = 0.4        # share of the budget left for the first round
 AUTO_LATER_ROUND = 0.35       # ... and for each later one
@@ -645,7 +653,13 @@ class _Trainer:
         G = Phi^T Phi (+ the output layer's ridge) and M = Phi^T J.  The gradient stays J^T r:
         at the solved output layer r is orthogonal to the features.  Without the projection,
         a step moves the hidden layer as if the output layer stayed fixed (it is re-solved
-        anyway): slower where the two are coupled, as a unit's steepness and its weight are."""
+        anyway): slower where the two are coupled, as a unit's steepness and its weight are.
+
+        Tried and dropped: the system in float32 from the projected Jacobian itself
+        (P J = J - Phi G^-1 Phi^T J, then (P J)^T P J: no subtraction of near-equal matrices,
+        and its batched products 3-4x faster than these float64 ones).  Its steps were worse:
+        the fresh bake s157 frame 30 met 3 % in 55.9 s against 35.3 s, and s131 reached 3.70
+        against 3.66 % at the float cap."""
         torch = self.torch
         B, H = self.B, self.H
         N = self.U.shape[1]
@@ -1568,7 +1582,11 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
                     params[k] = rec[2]
                     sse[k], mx[k], level[k] = rec[0], rec[1], trial[k]
                     todo[k] = forced[k] = False
-            # the rest keep training where they are
+            # the rest keep training where they are.  (Tried: leaving out bricks that two
+            # same-level rounds in a row, continued and fresh, improved by under 1 % or 0.2 %:
+            # in the tail 90 % of a round's gain comes from 5-15 % of its bricks, so later rounds
+            # trained 5-50x fewer, but s157 frame 30 then stalled at 3.03 or 3.01 % where every
+            # brick training reaches 3.00 %: the many small gains are the tail's progress.)
             todo |= (sse / n_b > 0.25 * T2) & (level > 0)
         else:
             if warm is not None:
