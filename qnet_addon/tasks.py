@@ -144,7 +144,7 @@ def model_summary(proxy):
         "target_rmse": m.get("target_rmse"), "render_cost": m.get("render_cost"),
         "seconds": m.get("seconds"), "floats": floats, "voxel_floats": voxels,
         "compression": (voxels / floats) if floats else 0.0,
-        "shortfall": shortfall_text(m),
+        "shortfall": shortfall_text(m), "stopped": (m.get("auto_search") or {}).get("stopped"),
     }
 
 

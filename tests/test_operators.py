@@ -7,6 +7,7 @@ One fit (3 s budget) is shared by the tests that need a model.
 """
 import glob
 import importlib.util
+import json
 import math
 import multiprocessing
 import os
@@ -536,6 +537,13 @@ def test_panels_draw_in_every_state(ext, tmp_path):
                  "Q-Net:", "DDA:", "MRE (slack 0.1)", "Transmittance error", "legend"):
         assert want in text, want
     assert ("operator", "qnet.fit") in [(k, t) for k, t in log]
+    assert not any("missed" in t for t in labels)
+    # A model that missed its target says so, and why, in the panel
+    summary = json.loads(dom.qnet.summary)
+    dom.qnet.summary = json.dumps({**summary, "target_met": False, "target_rmse": 0.0125, "stopped": "float cap"})
+    labels, _ = _draw_all(bpy)
+    assert "Target 0.0125 missed: the model is at its float cap" in labels
+    dom.qnet.summary = json.dumps(summary)
     # While a job runs the main panel shows its progress and a cancel button.
     jobs = ext_mod("jobs")
     def target(p, c):

@@ -11,6 +11,10 @@ from ..qnet_addon.io.mantaflow import frames_text
 # not colour properties: a colour field would look editable and change nothing).
 _LEGEND = {}
 _SWATCH = 16
+# Why a fit missed its target (meta["auto_search"]["stopped"]), short enough for a panel row;
+# the report after the fit says it in full, with what would meet it.
+_MISSED = {"float cap": "the model is at its float cap", "budget": "the time budget ran out",
+           "no progress": "the error stopped falling"}
 
 
 def register_icons():
@@ -243,6 +247,9 @@ class QNET_PT_results(_Sub):
             if isinstance(rmse, (int, float)):
                 extra = f" ({100 * rel:.2f} % of max)" if isinstance(rel, (int, float)) else ""
                 col.label(text=f"Fit error: density RMSE {rmse:.4g}{extra}")
+            if fit.get("target_met") is False:
+                why = _MISSED.get(fit.get("stopped"), "within the time budget")
+                col.label(text=f"Target {fit.get('target_rmse') or 0:.4g} missed: {why}", icon='ERROR')
             col.label(text=f"{fit.get('floats')} floats vs {fit.get('voxel_floats')} voxels "
                            f"({fit.get('compression', 0):.1f}x smaller)")
             col.label(text=f"{fit.get('nets')} net(s) of {fit.get('neurons')} neurons, "
