@@ -2,7 +2,7 @@
 volumes that are not in samples/, measured the way a user would see it.
 
     python bench/bench_auto.py SCENE.blend --frame 30 [--seconds 120] [--target 0.03]
-                               [--resolution 160x120] [--out results.json]
+                               [--resolution WxH] [--out results.json]
     python bench/bench_auto.py VOLUME.npz --camera-json camera.json ...
 
 Bake a fresh volume with Blender's Mantaflow first (noise on):
@@ -78,14 +78,14 @@ def main(argv=None):
     ap.add_argument("--camera-json")
     ap.add_argument("--seconds", type=float, default=120.0)
     ap.add_argument("--target", type=float, default=0.03, help="target RMSE as a fraction of the peak")
-    ap.add_argument("--resolution", default="160x120")
+    ap.add_argument("--resolution", default=None, help="WxH (default: the camera's own size)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out")
     a = ap.parse_args(argv)
     from qnet_addon.cli import load_input
     vol, cam, _ = load_input(a.input, a.frame)
     camera = CameraSpec.from_json(a.camera_json) if a.camera_json else CameraSpec.from_dict(cam)
-    res = tuple(int(v) for v in a.resolution.split("x"))
+    res = tuple(int(v) for v in a.resolution.split("x")) if a.resolution else tuple(camera.image_size())
     _import_torch()
     peak = float(np.max(vol.density))
     load0 = os.getloadavg()[0]

@@ -26,6 +26,9 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from qnet_addon.fitting.train import _import_torch, fit  # noqa: E402
 
+sys.path.insert(0, HERE)
+import report  # noqa: E402  (the commit the results name)
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
@@ -59,7 +62,8 @@ def main(argv=None):
         p = fit(v, neurons="auto", bricks="auto", seconds=a.seconds, target_rmse=e * peak, warm_start=warm)
         row = dict(frame=f, seconds=time.perf_counter() - t, cpu=time.process_time() - c,
                    rmse_pct_peak=100 * p.meta["training"]["rmse_rel"], met=p.meta["target_met"],
-                   floats=p.n_floats(), voxels=int(v.density.size), render_cost=p.meta["render_cost"])
+                   floats=p.n_floats(), voxels=int(v.density.size), render_cost=p.meta["render_cost"],
+                   stopped=(p.meta.get("auto_search") or {}).get("stopped"))
         rows.append(row)
         print(f"warm frame {f}: {row['rmse_pct_peak']:.2f} % (target {100 * e:.2f} %, met {row['met']}) in "
               f"{row['seconds']:.1f} s (cpu {row['cpu']:.1f} s), {row['floats']} floats, cost {row['render_cost']:.0f}",
@@ -89,7 +93,8 @@ def main(argv=None):
                            ratio=total / cold_s, cold_each=cold_rows or None,
                            cold_each_total_seconds=cold_total if cold_rows else None,
                            warm_over_cold_each=total / cold_total if cold_rows else None,
-                           loadavg=os.getloadavg()), fh, indent=1)
+                           loadavg=os.getloadavg(), commit=report.commit(), input=a.input,
+                           seconds_budget=a.seconds), fh, indent=1)
 
 
 if __name__ == "__main__":
