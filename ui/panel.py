@@ -248,7 +248,7 @@ class QNET_PT_results(_Sub):
                 extra = f" ({100 * rel:.2f} % of max)" if isinstance(rel, (int, float)) else ""
                 col.label(text=f"Fit error: density RMSE {rmse:.4g}{extra}")
             if fit.get("target_met") is False:
-                why = _MISSED.get(fit.get("stopped"), "within the time budget")
+                why = _MISSED.get(fit.get("stopped"), "the time budget ran out")
                 col.label(text=f"Target {fit.get('target_rmse') or 0:.4g} missed: {why}", icon='ERROR')
             col.label(text=f"{fit.get('floats')} floats vs {fit.get('voxel_floats')} voxels "
                            f"({fit.get('compression', 0):.1f}x smaller)")

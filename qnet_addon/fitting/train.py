@@ -1383,9 +1383,11 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     when the target is met and nothing is left to shrink, or the budget runs
     out, or a round changes nothing, or the model is at the float cap (at least
     AUTO_CAP_BOUND of it) and even its best pace of the last two rounds, held
-    for the rest of the budget, would not reach the target (a fresh noise bake,
-    s131 frame 30: 3.69 % after 120 s, 3.74 % at 45 s: the rest of the budget
-    buys 0.05 % points).  The result says the reached RMSE, the target and why
+    for the rest of the budget, would not reach the target.  (Fresh noise bakes
+    at 3 %: s131 frame 30 stops at 53 s with 3.66 %, where the whole 120 s gave
+    3.69 %; s157 frame 24 at 29 s with 3.54 % where running on gave 3.45 % at
+    87 s; a 10-frame s157 sequence took 36 % less time, each frame 0.03-0.08 %
+    points higher.  The target was missed either way.)  The result says the reached RMSE, the target and why
     it stopped (``stopped``: "target met", "budget", "float cap" or "no
     progress") either way.
     """
