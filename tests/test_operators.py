@@ -537,9 +537,12 @@ def test_panels_draw_in_every_state(ext, tmp_path):
                  "Q-Net:", "DDA:", "MRE (slack 0.1)", "Transmittance error", "legend"):
         assert want in text, want
     assert ("operator", "qnet.fit") in [(k, t) for k, t in log]
-    assert not any("missed" in t for t in labels)
-    # A model that missed its target says so, and why, in the panel
+    # A model that missed its target says so, and why, in the panel; one that met it does not
+    # (the shared 3 s fit may miss on a loaded machine, so both are set here)
     summary = json.loads(dom.qnet.summary)
+    dom.qnet.summary = json.dumps({**summary, "target_met": True, "target_rmse": 0.0125, "stopped": "target met"})
+    labels, _ = _draw_all(bpy)
+    assert not any("missed" in t for t in labels)
     dom.qnet.summary = json.dumps({**summary, "target_met": False, "target_rmse": 0.0125, "stopped": "float cap"})
     labels, _ = _draw_all(bpy)
     assert "Target 0.0125 missed: the model is at its float cap" in labels
