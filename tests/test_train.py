@@ -224,6 +224,32 @@ def test_full_error_per_brick_is_the_proxys_own_error_on_bricks_of_unequal_size(
         assert total == pytest.approx(float(sse.sum()), rel=1e-12) and peak == mx.max()
 
 
+def test_initial_units_are_drawn_per_brick_from_its_own_voxels_and_gradients():
+    # all bricks' initial units in one draw: each unit's plane passes near a voxel of its
+    # own brick, and the edge units' voxels follow that brick's |gradient| weights
+    rng = np.random.default_rng(5)
+    probs = [np.array([0.7, 0.2, 0.1]), np.array([1.0]), np.array([0.25, 0.25, 0.5, 0.0])]
+    p, off, n = train._ragged(probs)
+    rows = np.array([0, 1, 2])
+    idx = train._weighted_index(rng.random((3, 200_000)), p, off, n, rows)
+    for r, pr in enumerate(probs):
+        assert np.all((idx[r] >= off[r]) & (idx[r] < off[r] + n[r]))
+        freq = np.bincount(idx[r] - off[r], minlength=n[r]) / idx.shape[1]
+        assert np.allclose(freq, pr, atol=0.005)
+    assert not np.any(idx[2] == off[2] + 3)                 # a zero weight is never drawn
+    vol = _volume(_two_blobs() + _blob(16, centre=(8.0, 4.0, 11.0), sigma=2.0, cut=0.02))
+    prob = train._Problem(vol, (3, 2, 3), None, np.random.default_rng(0))
+    tr = train._Trainer.__new__(train._Trainer)
+    tr.edge_fraction, tr.edge_steep = 0.5, (0.1, 1.0)
+    W1, b1 = tr._initial_units(prob.bricks, 12, np.random.default_rng(1))
+    assert W1.shape == (len(prob.bricks), 12, 3) and np.all(np.isfinite(W1)) and np.all(np.isfinite(b1))
+    for b, w, c in zip(prob.bricks, W1, b1):
+        # each plane w.u + c = 0 passes within a voxel of one of this brick's occupied or edge voxels
+        pts = np.concatenate([b["occ_u"], b["grad_u"]])
+        dist = np.abs(pts @ w.T + c) / np.linalg.norm(w, axis=1)
+        assert np.all(dist.min(axis=0) <= 2.0 / b["extent"].min() + 1e-12)
+
+
 def test_brick_partition_covers_the_tight_bounds_exactly():
     d = np.zeros((16, 16, 16), np.float32)
     d[1:15, 2:13, 3:9] = 1.0

@@ -139,6 +139,29 @@ class _OutOfTime(Exception):
 SPD_JITTER = (1e-10, 1e-7, 1e-4, 1e-1)
 
 
+def _ragged(arrays):
+    """Arrays of different lengths along axis 0 as one: (concatenated, offsets, lengths)."""
+    n = np.array([len(a) for a in arrays], dtype=np.int64)
+    off = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+    return np.concatenate(arrays) if len(arrays) else np.zeros(0), off, n
+
+
+def _draw_index(u, off, n):
+    """Uniform indices into each row's segment of a ragged array: u (B, k) in [0, 1) -> off + floor(u n)."""
+    return off[:, None] + np.minimum((u * n[:, None]).astype(np.int64), np.maximum(n - 1, 0)[:, None])
+
+
+def _weighted_index(u, p, off, n, rows):
+    """Indices drawn with probabilities ``p`` within each row's segment of a ragged array, for the
+    rows ``rows`` (whose segments are not empty), from u (len(rows), k) in [0, 1): one search for
+    all rows, since row b's probabilities (each segment's sum to 1), cumulated, span (b, b + 1]."""
+    owner = np.repeat(np.arange(len(n)), n)
+    cum = np.cumsum(p)
+    key = owner + (cum - np.repeat(np.concatenate([[0.0], cum])[off], n))
+    idx = np.searchsorted(key, rows[:, None] + u, side="right")
+    return np.clip(idx, off[rows, None], (off + n - 1)[rows, None])
+
+
 def _spd_solve(torch, A, b):
     """Solve the batched symmetric positive definite systems ``A x = b``.
 
@@ -412,30 +435,7 @@ class _Trainer:
         t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)
         self.U, self.Y, self.Wt = t(U), t(Y), t(Wt)
         self.sw = self.Wt.sqrt()
-        # Initialisation: hidden hyperplanes through random occupied voxels with
-        # random unit normals and random steepness (transition 1 voxel .. the box).
-        W1 = np.zeros((B, H, 3))
-        b1 = np.zeros((B, H))
-        for i, b in enumerate(bricks):
-            occ = b["occ_u"]
-            ext = b["extent"]
-            p = occ[rng.integers(0, len(occ), H)] + rng.uniform(-1, 1, (H, 3)) / ext
-            v = rng.normal(size=(H, 3))
-            L = float(ext.max())
-            s = np.exp(rng.uniform(math.log(4.0 / L), math.log(4.0), H))   # per voxel
-            # edge_fraction of the units start on edges: a plane through a voxel
-            # picked with probability ~ |grad density|, normal along the gradient,
-            # steepness log-uniform in edge_steep (per voxel).
-            gu, gv = b["grad_u"], b["grad_v"]
-            m = int(round(self.edge_fraction * H)) if len(gu) else 0
-            if m:
-                pick = rng.choice(len(gu), m, p=b["grad_p"])
-                p[:m] = gu[pick] + rng.uniform(-0.5, 0.5, (m, 3)) / ext
-                v[:m] = gv[pick] + 0.15 * rng.normal(size=(m, 3))
-                s[:m] = np.exp(rng.uniform(math.log(self.edge_steep[0]), math.log(self.edge_steep[1]), m))
-            v /= np.linalg.norm(v, axis=1, keepdims=True)
-            W1[i] = (s[:, None] * v) * (ext / 2.0)[None, :]
-            b1[i] = -np.einsum("hd,hd->h", W1[i], p)
+        W1, b1 = self._initial_units(bricks, H, rng)
         fresh_W1, fresh_b1 = W1.copy(), b1.copy()
         if init is not None:
             for i in range(B):
@@ -464,6 +464,38 @@ class _Trainer:
         clock.rmse = math.sqrt(max(clock.loss, 0.0)) * prob.y_scale
         self.iterations = 0
         self.history = []
+
+    def _initial_units(self, bricks, H, rng):
+        """Initial hidden layers (W1 (B, H, 3), b1 (B, H)) of all bricks at once: hyperplanes
+        through random occupied voxels with random unit normals and steepness log-uniform per
+        voxel (transition 1 voxel .. the box); edge_fraction of the units instead through a
+        voxel drawn with probability ~ |grad density| (bricks without a gradient keep the
+        random ones), normal along the gradient, steepness log-uniform in edge_steep.  (A
+        loop over bricks drawing each one's numbers took 6-9 % of an auto fit of 2,000-4,500
+        bricks in Python and numpy calls.)"""
+        B = len(bricks)
+        ext = np.stack([b["extent"] for b in bricks])                      # (B, 3) voxels per side
+        occ, o_off, o_len = _ragged([b["occ_u"] for b in bricks])
+        p = occ[_draw_index(rng.random((B, H)), o_off, o_len)] + rng.uniform(-1, 1, (B, H, 3)) / ext[:, None, :]
+        v = rng.normal(size=(B, H, 3))
+        lo = np.log(4.0 / ext.max(axis=1))
+        s = np.exp(lo[:, None] + rng.random((B, H)) * (math.log(4.0) - lo)[:, None])   # per voxel
+        m = int(round(self.edge_fraction * H))
+        gu, g_off, g_len = _ragged([b["grad_u"] for b in bricks])
+        has = g_len > 0
+        if m and has.any():
+            gv, _, _ = _ragged([b["grad_v"] for b in bricks])
+            gp, _, _ = _ragged([b["grad_p"] for b in bricks])
+            k = np.flatnonzero(has)
+            pick = _weighted_index(rng.random((len(k), m)), gp, g_off, g_len, k)
+            e = ext[k, None, :]
+            p[k, :m] = gu[pick] + rng.uniform(-0.5, 0.5, (len(k), m, 3)) / e
+            v[k, :m] = gv[pick] + 0.15 * rng.normal(size=(len(k), m, 3))
+            s[k, :m] = np.exp(rng.uniform(math.log(self.edge_steep[0]), math.log(self.edge_steep[1]), (len(k), m)))
+        v /= np.linalg.norm(v, axis=2, keepdims=True)
+        W1 = (s[:, :, None] * v) * (ext / 2.0)[:, None, :]
+        b1 = -np.einsum("bhd,bhd->bh", W1, p)
+        return W1, b1
 
     # ---------------------------------------------------------- primitives
     def feats(self, W1, b1, U=None):
