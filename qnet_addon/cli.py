@@ -214,7 +214,8 @@ def _fit_kwargs(args):
     if neurons is None and bricks is None:
         neurons = bricks = "auto"
     return dict(neurons=neurons if neurons is not None else "auto", bricks=bricks, seconds=args.seconds,
-                target_rmse=args.target_rmse, device=args.device, seed=args.seed, max_floats=args.max_floats)
+                target_rmse=args.target_rmse, device=args.device, seed=args.seed, max_floats=args.max_floats,
+                whole_budget=bool(getattr(args, "whole_budget", False)))
 
 
 def _fit_volume(vol, args, progress):
@@ -590,6 +591,9 @@ def build_parser():
                                      "before) into one proxy sequence file")
     sp.add_argument("--max-floats", type=_number("--max-floats", whole=True), default=None,
                     help="auto mode: most floats the model may store (default voxels / 10)")
+    sp.add_argument("--whole-budget", action="store_true",
+                    help="auto mode: at the float cap, train on to the end of --seconds even once the target is "
+                         "out of reach (by default the fit stops there and says so)")
     sp.add_argument("--device", default="cpu", help="cpu or cuda")
     sp.add_argument("--seed", type=_number("--seed", positive=False, whole=True), default=0)
     sp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

@@ -225,6 +225,13 @@ def test_image_writers_reject_bad_shapes():
         png_bytes(np.zeros((2, 2, 5)))
 
 
+def test_whole_budget_flag_reaches_the_fit():
+    from qnet_addon import cli as cli_mod
+    parse = cli_mod.build_parser().parse_args
+    assert cli_mod._fit_kwargs(parse(["fit", "v.npz", "-o", "m.npz"]))["whole_budget"] is False
+    assert cli_mod._fit_kwargs(parse(["fit", "v.npz", "-o", "m.npz", "--whole-budget"]))["whole_budget"] is True
+
+
 def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
     # no --neurons/--bricks: auto mode, target 3 % of the peak, the float cap
     x = np.stack(np.meshgrid(*[np.arange(20.0)] * 3, indexing="ij"), axis=-1)

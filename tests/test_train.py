@@ -438,6 +438,11 @@ def test_auto_mode_stops_early_at_the_float_cap_when_the_target_is_out_of_reach(
     assert "float cap (400 floats)" in cause and "more floats" in remedy
     from qnet_addon import tasks            # what the Fit button's closing report says
     assert tasks.model_summary(p)["shortfall"] == f"{cause}; {remedy}"
+    # asked for the whole budget, it trains on at the cap instead
+    w = fit(vol, neurons="auto", bricks="auto", seconds=8, target_rmse=target, seed=0, max_floats=400,
+            whole_budget=True)
+    assert w.meta["target_met"] is False and w.meta["auto_search"]["stopped"] in ("budget", "no progress")
+    assert len(w.meta["auto_search"]["rounds"]) > len(s["rounds"]) or w.meta["auto_search"]["stopped"] == "budget"
     # a reachable target does not stop there
     vol = _volume(_detail_and_smooth())
     q = fit(vol, neurons="auto", bricks="auto", seconds=60, target_rmse=0.03 * float(vol.density.max()), seed=0)

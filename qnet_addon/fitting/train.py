@@ -1174,7 +1174,7 @@ def _check_fit_size(volume, neurons, bricks, max_samples, max_floats):
 
 def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, device="cpu", seed=0,
         dtype=None, progress=None, cancel=None, method=None, max_samples=None, max_iter=None, max_floats=None,
-        warm_start=None):
+        warm_start=None, whole_budget=False):
     """Fit a neural density proxy to ``volume`` and return a ``Proxy``.
 
     neurons: hidden units per net (default 256 single / 24 per brick), or "auto".
@@ -1267,7 +1267,8 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
         search = None
     else:
         prob, params, info, search = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples,
-                                              dev, seed, dt, clock, method, max_floats, warm_start)
+                                              dev, seed, dt, clock, method, max_floats, warm_start,
+                                              whole_budget=whole_budget)
         target_rmse = search["target_rmse"]
     units = [0 if p is None else len(p[1]) for p in params]    # None: a brick auto mode left without a net
     extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
@@ -1381,7 +1382,7 @@ def _nets_needed(mask, abs_d, sq_d, edges, budget_sse):
 
 
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
-              warm=None):
+              warm=None, whole_budget=False):
     """Adaptive search for the least render cost that meets the target.
 
     The grid: ``bricks`` when given, else bricks of about AUTO_BRICK_EDGE
@@ -1419,7 +1420,8 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     at 3 %: s131 frame 30 stops at 53 s with 3.66 %, where the whole 120 s gave
     3.69 %; s157 frame 24 at 29 s with 3.54 % where running on gave 3.45 % at
     87 s; a 10-frame s157 sequence took 36 % less time, each frame 0.03-0.08 %
-    points higher.  The target was missed either way.)  The result says the reached RMSE, the target and why
+    points higher.  The target was missed either way; ``whole_budget=True``
+    trains on to the end instead.)  The result says the reached RMSE, the target and why
     it stopped (``stopped``: "target met", "budget", "float cap" or "no
     progress") either way.
     """
@@ -1598,7 +1600,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         if not moved or (not changed and total > before * (1.0 - AUTO_MIN_GAIN)):
             stopped = "no progress"
             break                  # nothing trained, or no brick moved and the error stood still
-        if total > budget_sse and floats >= AUTO_CAP_BOUND * cap:
+        if not whole_budget and total > budget_sse and floats >= AUTO_CAP_BOUND * cap:
             reach = _reachable_rmse(rounds, clock.left())
             if reach > target_rmse:
                 stopped = "float cap"
