@@ -338,8 +338,7 @@ def _fit_closing(proxy, vol):
     if m.get("target_met"):
         return f"{head}: met; {size}."
     from .fitting.train import shortfall
-    cause, remedy = shortfall(m) or (f"the {m.get('seconds_budget', 0):.0f} s budget ran out",
-                                     "give the fit more time or a larger target error")
+    cause, remedy = shortfall(m)          # (target_met is False here: shortfall always has a reason)
     flags = {"more time": "more time (--seconds)", "more floats": "more floats (--max-floats)",
              "a larger target error": "a larger target error (--target-rmse)"}
     for k, v in flags.items():
