@@ -224,6 +224,107 @@ def test_full_error_per_brick_is_the_proxys_own_error_on_bricks_of_unequal_size(
         assert total == pytest.approx(float(sse.sum()), rel=1e-12) and peak == mx.max()
 
 
+def _three_blobs():
+    return _two_blobs() + _blob(16, centre=(8.0, 4.0, 11.0), sigma=2.0, cut=0.02)
+
+
+def _fit_threads():
+    return [t for t in threading.enumerate() if t.name.startswith("qnet-fit-")]
+
+
+@pytest.fixture
+def two_threads():
+    import torch
+    saved = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield torch
+    torch.set_num_threads(saved)
+
+
+def test_a_batch_in_shards_gives_every_brick_its_own_nets_in_order(two_threads):
+    # a batch of bricks split across threads: the joined result is one net per brick, in
+    # the batch's order, each with the error of its own voxels; torch's threads come back
+    torch = two_threads
+    vol = _volume(_three_blobs())
+    prob = train._Problem(vol, (3, 2, 3), None, np.random.default_rng(0))
+    events = []
+    clock = train._Clock(60.0, events.append, None)
+    tr, sse, mx = train._train(torch, prob, prob.bricks, 4, 30.0, None, torch.device("cpu"), 0, torch.float64,
+                               clock, "vp-lm", max_iter=5, shards=3)
+    assert isinstance(tr, train._Sharded) and len(tr.trainers) == 3
+    assert sum(t.B for t in tr.trainers) == len(prob.bricks) == len(sse) == len(mx)
+    assert torch.get_num_threads() == 2 and not _fit_threads()
+    assert 1 <= tr.iterations <= 5
+    for (W1, b1, w2, b2), b, s_k, m_k in zip(tr.brick_params(), prob.bricks, sse, mx):
+        f = 1.0 / (1.0 + np.exp(-(b["u_full"] @ W1.T + b1))) @ w2 + b2
+        err = (f - b["y_full"]) * prob.y_scale
+        assert s_k == pytest.approx(float(err @ err), rel=1e-9, abs=1e-300)
+        assert m_k == pytest.approx(float(np.abs(err).max()), rel=1e-9)
+    # the joined history is the whole batch's error (each shard's latest, summed)
+    assert tr.history and tr.history[-1][1] ** 2 == pytest.approx(sum(t.history[-1][1] ** 2 for t in tr.trainers))
+    assert events and all(e["stage"] for e in events)          # progress came from this thread
+
+
+def test_shards_run_side_by_side_and_only_for_large_cpu_batches(monkeypatch, two_threads):
+    torch = two_threads
+    vol = _volume(_three_blobs())
+    prob = train._Problem(vol, (3, 2, 3), None, np.random.default_rng(0))
+    cpu = torch.device("cpu")
+    work = sum(len(b["y"]) for b in prob.bricks) * 4
+    monkeypatch.setattr(train, "SHARD_MIN_WORK", work // 2)
+    assert train._shards(torch, cpu, prob.bricks, 4, None) == 2
+    assert train._shards(torch, cpu, prob.bricks, 4, 0.01) == 1          # a target: one trainer sees it
+    assert train._shards(torch, torch.device("meta"), prob.bricks, 4, None) == 1
+    monkeypatch.setattr(train, "SHARD_MIN_WORK", work)
+    assert train._shards(torch, cpu, prob.bricks, 4, None) == 1
+    # side by side: both shards wait for each other before training (sequential shards would
+    # break the barrier at its timeout)
+    barrier = threading.Barrier(2, timeout=60)
+    run = train._Trainer.run
+
+    def meet(self, *a, **k):
+        barrier.wait()
+        return run(self, *a, **k)
+
+    monkeypatch.setattr(train._Trainer, "run", meet)
+    tr, sse, _ = train._train(torch, prob, prob.bricks, 4, 30.0, None, cpu, 0, torch.float64,
+                              train._Clock(60.0, None, None), "vp-lm", max_iter=2, shards=2)
+    assert len(tr.trainers) == 2 and np.all(np.isfinite(sse))
+
+
+def test_an_auto_fit_with_two_threads_meets_its_target_in_parallel_rounds(two_threads):
+    torch = two_threads
+    vol = _volume(_detail_and_smooth())
+    peak = float(vol.density.max())
+    p = fit(vol, neurons="auto", bricks="auto", seconds=60, target_rmse=0.01 * peak, seed=0)
+    assert p.meta["target_met"] is True and _rmse(p, vol) <= 0.01 * peak
+    assert p.meta["torch_threads"] == 2 and torch.get_num_threads() == 2 and not _fit_threads()
+
+
+@pytest.mark.parametrize("fault", ["cancel", "error"])
+def test_a_cancel_or_a_shards_error_stops_every_shard(monkeypatch, two_threads, fault):
+    # in a thread of a sharded batch: the caller's cancel, or one shard's own error;
+    # either way every shard stops, the fit raises that one, and no thread is left
+    torch = two_threads
+    vol = _volume(_three_blobs())
+    monkeypatch.setattr(train, "SHARD_MIN_WORK", 1)
+    ev = threading.Event()
+    run = train._Trainer.run
+
+    def faulty(self, *a, **k):
+        if threading.current_thread().name == "qnet-fit-1":
+            if fault == "error":
+                raise RuntimeError("shard 1 broke")
+            ev.set()                                # the caller's cancel, seen by the calling thread
+        return run(self, *a, **k)
+
+    monkeypatch.setattr(train._Trainer, "run", faulty)
+    want = FitCancelled if fault == "cancel" else RuntimeError
+    with pytest.raises(want):
+        fit(vol, neurons="auto", bricks="auto", seconds=300, target_rmse=1e-9, cancel=ev, whole_budget=True)
+    assert torch.get_num_threads() == 2 and not _fit_threads()
+
+
 def test_initial_units_are_drawn_per_brick_from_its_own_voxels_and_gradients():
     # all bricks' initial units in one draw: each unit's plane passes near a voxel of its
     # own brick, and the edge units' voxels follow that brick's |gradient| weights

@@ -7,7 +7,9 @@ the density is ``y_shift + y_scale * f(u)``: both normalisations live inside
 the proxy, so the fitted proxy speaks the volume's original units (the
 dissertation's section 3.2.3 rescaling bug cannot happen).
 
-Training (all full-batch, all bricks of a bricked proxy batched together):
+Training (all full-batch, all bricks of a bricked proxy batched together; on
+CPU the batches, and large batches split into shards of bricks, train side by
+side, one per torch thread, :func:`_parallel`):
 
 * ``"vp-lm"``    variable projection + Levenberg-Marquardt: the linear output
   layer (w2, b2) is solved exactly by ridge-regularised weighted least squares
@@ -63,6 +65,7 @@ needed: the sampled loss and the full-grid error agree to a few per cent.)
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -79,6 +82,7 @@ DEFAULT_MAX_SAMPLES = {"single": 32768, "bricked": 131072}
 DILATION = 2
 PROGRESS_INTERVAL = 0.1
 SMALL_WORK = 1_000_000      # samples x neurons below which CPU fits use one thread
+SHARD_MIN_WORK = 100_000    # training samples x units per thread, at least, before a batch of bricks is split
 STALL_WINDOW = 25
 STALL_REL = 1e-4
 # Auto search (see _auto_fit).
@@ -259,6 +263,27 @@ class _Clock:
                                elapsed=now - self.start, eta=max(0.0, self.deadline - now), stage=self.stage))
         if self.strict and now > self.deadline:
             raise _OutOfTime()
+
+
+class _ShardClock(_Clock):
+    """One thread's clock while a batch of bricks trains in a thread of :func:`_parallel`.
+
+    Its own deadline, strictness, stage and loss (the trainer sets them); the
+    fit's start; no progress reports and no reading of the caller's cancel
+    (the thread that runs the shards does both, from its own clock); it stops
+    when ``abort`` is set: a cancel, or another shard's error."""
+
+    def __init__(self, parent, abort):
+        self.start = parent.start
+        self.deadline = parent.deadline
+        self.progress = None
+        self.cancelled = abort.is_set
+        self.last = -1e9
+        self.stage = parent.stage
+        self.iteration = 0
+        self.loss = float("nan")
+        self.rmse = float("nan")
+        self.strict = False
 
 
 # ------------------------------------------------------------------ bricking
@@ -956,11 +981,147 @@ def _pick_method(method, neurons):
     return method
 
 
+def _shards(torch, dev, bricks, neurons, target_rmse):
+    """How many threads train this batch of bricks: one per torch thread on CPU, each with
+    at least SHARD_MIN_WORK training samples x units; 1 on a GPU, for a small batch, or with a
+    target (the trainer's target test is on the whole batch's error)."""
+    threads = torch.get_num_threads()
+    if dev.type != "cpu" or threads < 2 or target_rmse is not None or len(bricks) < 2:
+        return 1
+    work = sum(len(b["y"]) for b in bricks) * int(neurons)
+    return int(max(1, min(threads, len(bricks), work // SHARD_MIN_WORK)))
+
+
+def _workers(torch, dev):
+    """Threads that train a round's batches side by side: torch's threads on CPU, 1 on a GPU."""
+    return max(1, torch.get_num_threads()) if dev.type == "cpu" else 1
+
+
+def _split(bricks, n):
+    """``n`` runs of consecutive bricks with about equal training samples (index arrays)."""
+    cum = np.cumsum([len(b["y"]) for b in bricks], dtype=np.float64)
+    cuts = np.searchsorted(cum, cum[-1] * np.arange(1, n) / n, side="left") + 1
+    cuts = np.unique(np.clip(cuts, 1, len(bricks) - 1))
+    return [r for r in np.split(np.arange(len(bricks)), cuts) if len(r)]
+
+
+class _Sharded:
+    """The trainers of one batch's shards, read as one: ``brick_params()`` in the batch's
+    order, ``iterations`` (steps run side by side: the most any shard ran) and ``history``
+    ((elapsed, rmse) of the whole batch: each shard's latest loss summed)."""
+
+    def __init__(self, trainers):
+        self.trainers = trainers
+        self.iterations = max(t.iterations for t in trainers)
+        events = sorted((t_, j, r) for j, tr in enumerate(trainers) for t_, r in tr.history)
+        latest = [None] * len(trainers)
+        self.history = []
+        for t_, j, r in events:
+            latest[j] = r
+            if all(v is not None for v in latest):
+                self.history.append((t_, math.sqrt(sum(v * v for v in latest))))
+
+    def brick_params(self):
+        return [p for tr in self.trainers for p in tr.brick_params()]
+
+
+def _parallel(torch, clock, prob, tasks, workers):
+    """Run ``tasks`` (each a function of a clock that trains bricks) on ``workers`` threads;
+    their results, in order.
+
+    The bricks' problems are independent, and a batch of tiny nets leaves torch's
+    own threads idle (a 32 s auto fit of s157 frame 21: 32.4 s of CPU with 2 threads
+    against 33.4 s with 1), so batches run side by side, each with torch at one
+    thread (two 1-thread fits in two threads: 36.0 s wall for both, 1.85x).  One
+    thread per batch also keeps every solve single-threaded, which is what makes it
+    safe (:func:`_spd_solve`).  A task gets its own :class:`_ShardClock` when it
+    starts (its deadline is set from there, within the fit's); the calling thread
+    reports progress (the running tasks' losses summed) and watches for a cancel.
+    A cancel or any task's error stops them all; it is raised here once every
+    thread has returned."""
+    if int(workers) <= 1:
+        return [t(clock) for t in tasks]      # one thread: in this one, with the fit's own clock
+    abort = threading.Event()
+    lock = threading.Lock()
+    todo = list(range(len(tasks)))
+    out = [None] * len(tasks)
+    clocks = {}
+    errors = []
+
+    def work():
+        while not abort.is_set():
+            with lock:
+                if not todo:
+                    return
+                j = todo.pop(0)
+                c = clocks[j] = _ShardClock(clock, abort)
+            try:
+                out[j] = tasks[j](c)
+            except BaseException as e:       # noqa: BLE001 - handed to the caller's thread below
+                errors.append(e)
+                abort.set()
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    pool = [threading.Thread(target=work, name=f"qnet-fit-{j}", daemon=True)
+            for j in range(max(1, min(int(workers), len(tasks))))]
+    try:
+        for w in pool:
+            w.start()
+        try:
+            for w in pool:
+                while w.is_alive():
+                    w.join(PROGRESS_INTERVAL)
+                    with lock:
+                        running = [clocks[j] for j in clocks if out[j] is None]
+                    if running:
+                        clock.stage = running[0].stage
+                        clock.iteration = max(c.iteration for c in running)
+                        clock.loss = float(sum(c.loss for c in running))
+                        clock.rmse = math.sqrt(max(clock.loss, 0.0)) * prob.y_scale
+                    clock.tick()            # progress, and FitCancelled on a cancel
+        except BaseException:
+            abort.set()
+            for w in pool:
+                w.join()
+            raise
+    finally:
+        torch.set_num_threads(threads)
+    if errors:
+        # the error that stopped the rest (theirs are FitCancelled from the abort)
+        raise next((e for e in errors if not isinstance(e, FitCancelled)), errors[0])
+    return out
+
+
+def _train_tasks(torch, prob, bricks, neurons, seconds, dev, seed, dt, method, max_iter, init, n):
+    """:func:`_train` of ``bricks`` in ``n`` shards of consecutive bricks, as tasks for
+    :func:`_parallel`, and the function that joins their results into one."""
+    parts = _split(bricks, n) if n > 1 else [np.arange(len(bricks))]
+
+    def task(idx, j):
+        return lambda c: _train(torch, prob, [bricks[i] for i in idx], neurons, seconds, None, dev,
+                                seed if j == 0 else [int(seed), j], dt, c, method, max_iter,
+                                init=None if init is None else [init[i] for i in idx], shards=1)
+
+    def join(res):
+        if len(res) == 1:
+            return res[0]
+        return _Sharded([r[0] for r in res]), np.concatenate([r[1] for r in res]), np.concatenate([r[2] for r in res])
+
+    return [task(idx, j) for j, idx in enumerate(parts)], join
+
+
 def _train(torch, prob, bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method, max_iter=None,
-           init=None):
+           init=None, shards=None):
     """Train one batch of bricks with the same unit count for at most ``seconds``
     (the final float64 evaluation included).  Returns (trainer, sse, max_abs),
-    sse and max_abs per brick over every voxel, original units."""
+    sse and max_abs per brick over every voxel, original units.  On CPU a large
+    batch is split across torch's threads (:func:`_parallel`; ``shards``
+    overrides how many)."""
+    n = _shards(torch, dev, bricks, neurons, target_rmse) if shards is None else int(shards)
+    if n > 1 and target_rmse is None:
+        tasks, join = _train_tasks(torch, prob, bricks, neurons, seconds, dev, seed, dt, method, max_iter, init, n)
+        return join(_parallel(torch, clock, prob, tasks, n))
     clock.stage = "init"
     clock.tick(force=True)
     outer = clock.deadline
@@ -1538,6 +1699,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         work = {lv: float(sum(n_b[i] for i in idx if trial[i] == lv)) * ladder[lv] for lv in set(trial[idx])}
         total_work = sum(work.values())
         moved = []
+        batches = []
         for lv in sorted(work):
             members = [int(i) for i in idx if trial[i] == lv]
             H = ladder[lv]
@@ -1556,12 +1718,21 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
                         _shrink(params[i], H) if params[i] is not None else
                         (warm_init[i] if warm_init[i] is not None else (np.zeros((0, 3)), np.zeros(0)))
                         for i in members]
-            clock.stage = f"auto round {rnd}: {len(members)} bricks x {H} units"
             m = _pick_method(method, H)
             # a warm start's first round only measures it: a frame like the one before may already meet the target
             iters = 0 if (rnd == 1 and warm is not None) else AUTO_MAX_ITER[m]
-            tr, s_new, m_new = _train(torch, prob, [prob.bricks[i] for i in members], H, secs, None, dev,
-                                      seed + rnd, dt, clock, m, max_iter=iters, init=init)
+            group = [prob.bricks[i] for i in members]
+            n_sh = _shards(torch, dev, group, H, None)
+            tasks, join = _train_tasks(torch, prob, group, H, secs, dev, seed + rnd, dt, m, iters, init, n_sh)
+            batches.append((lv, members, tasks, join, secs))
+        # The round's batches (a group of one unit count each, a large one in shards) run side
+        # by side on torch's threads, the longest time share first; each keeps its own share.
+        flat = sorted(((t, secs) for _, _, ts, _, secs in batches for t in ts), key=lambda ts: -ts[1])
+        clock.stage = f"auto round {rnd}: {len(idx)} bricks in {len(batches)} groups"
+        res = _parallel(torch, clock, prob, [t for t, _ in flat], _workers(torch, dev)) if flat else []
+        by_task = {id(t): r for (t, _), r in zip(flat, res)}
+        for lv, members, tasks, join, _ in batches:
+            tr, s_new, m_new = join([by_task[id(t)] for t in tasks])
             iterations += tr.iterations
             history += tr.history
             for j, i in enumerate(tr.brick_params()):
@@ -1639,7 +1810,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     met = bool(rmse <= target_rmse)
     info = dict(method=_pick_method(method, max(units)), neurons=int(max(units)), iterations=int(iterations),
                 mse=total / prob.n_total, rmse=rmse, max_abs=float(mx.max()), rmse_rel=rmse / prob.y_scale,
-                target_met=met, history=history)
+                target_met=met, history=sorted(history))
     if met:
         stopped = "target met"
     elif stopped is None:
