@@ -315,12 +315,14 @@ def _interrupt_after_the_first_frame(args, out):
 
 def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goes_on(serial, tmp_path):
     ref_dir, _ = serial
-    # One worker: the five frames after the first are in one line, so the interrupt lands mid-run
-    # unless the machine is so busy that all of them finish before the CLI sees it.  Then (the run
-    # was whole; nothing to go on from) the same case again, at most three times.
+    # One worker and all 12 frames of the sample: the eleven after the first are in one line, so the
+    # interrupt lands mid-run unless the machine is so busy that all of them finish before the CLI sees
+    # it (with the five of 13-18, a fresh-clone CI run on a busy 2-core machine did, three times in a
+    # row).  Then (the run was whole; nothing to go on from) the same case again, at most three times.
+    # Chunks of 3 from frame 13 are the reference's, so 13-18 must come out as the serial run's.
     for attempt in range(3):
         out = tmp_path / f"o{attempt}"
-        args = [sys.executable, "-m", "qnet_addon", "sequence", BLEND, "--frames", "13-18", "--neurons", "6",
+        args = [sys.executable, "-m", "qnet_addon", "sequence", BLEND, "--frames", "13-24", "--neurons", "6",
                 "--bricks", "2", "--max-iter", "8", "--seconds", "120", "--resolution", "40x30", "--chunk", "3",
                 "--workers", "1", "-o", str(out)]
         rc, err, kids = _interrupt_after_the_first_frame(args, out)
@@ -328,7 +330,7 @@ def test_ctrl_c_keeps_the_finished_frames_leaves_no_process_and_the_next_run_goe
         assert not alive, f"left behind: {[p.pid for p in alive]}"
         with open(out / "sequence.json", encoding="utf-8") as fh:
             done = [r["frame"] for r in json.load(fh)["frames"] if r["status"] == "fitted"]
-        if len(done) < 6:
+        if len(done) < 12:
             break
     else:
         pytest.fail("every frame was finished before the CLI saw SIGINT, three times in a row")

@@ -8,8 +8,8 @@ the proxy, so the fitted proxy speaks the volume's original units (the
 dissertation's section 3.2.3 rescaling bug cannot happen).
 
 Training (all full-batch, all bricks of a bricked proxy batched together; on
-CPU the batches, and large batches split into shards of bricks, train side by
-side, one per torch thread, :func:`_parallel`):
+CPU an auto round's batches, large ones split into shards of bricks, train side
+by side, one per torch thread, :func:`_parallel`):
 
 * ``"vp-lm"``    variable projection + Levenberg-Marquardt: the linear output
   layer (w2, b2) is solved exactly by ridge-regularised weighted least squares
@@ -982,9 +982,10 @@ def _pick_method(method, neurons):
 
 
 def _shards(torch, dev, bricks, neurons, target_rmse):
-    """How many threads train this batch of bricks: one per torch thread on CPU, each with
-    at least SHARD_MIN_WORK training samples x units; 1 on a GPU, for a small batch, or with a
-    target (the trainer's target test is on the whole batch's error)."""
+    """How many threads train this batch of bricks (an auto round's): one per torch thread on
+    CPU, each with at least SHARD_MIN_WORK training samples x units; 1 on a GPU, for a small
+    batch, or with a target (the trainer's target test is on the whole batch's error).  The
+    split depends on the thread count, as an auto fit already does on the machine's speed."""
     threads = torch.get_num_threads()
     if dev.type != "cpu" or threads < 2 or target_rmse is not None or len(bricks) < 2:
         return 1
@@ -1210,8 +1211,10 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
     init = None
     if warm is not None:
         init = [u[:2] if u is not None else (np.zeros((0, 3)), np.zeros(0)) for u in _warm_units(prob, warm, volume.index_to_world)]
+    # one batch, whatever the thread count: fixed settings with max_iter and no target give the
+    # same proxy on any machine (the cluster runs' bit-for-bit promise); auto fits stop on a clock anyway
     tr, sse, mx = _train(torch, prob, prob.bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method,
-                         max_iter, init=init)
+                         max_iter, init=init, shards=1)
     mse = float(sse.sum()) / prob.n_total
     rmse = math.sqrt(mse)
     info = dict(method=method, neurons=int(neurons), iterations=int(tr.iterations),
