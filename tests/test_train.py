@@ -249,8 +249,9 @@ def test_a_batch_in_shards_gives_every_brick_its_own_nets_in_order(two_threads):
     prob = train._Problem(vol, (3, 2, 3), None, np.random.default_rng(0))
     events = []
     clock = train._Clock(60.0, events.append, None)
-    tr, sse, mx = train._train(torch, prob, prob.bricks, 4, 30.0, None, torch.device("cpu"), 0, torch.float64,
-                               clock, "vp-lm", max_iter=5, shards=3)
+    tasks, join = train._train_tasks(torch, prob, prob.bricks, 4, 30.0, torch.device("cpu"), 0, torch.float64,
+                                     "vp-lm", 5, None, 3)
+    tr, sse, mx = join(train._parallel(torch, clock, prob, tasks, 3))
     assert isinstance(tr, train._Sharded) and len(tr.trainers) == 3
     assert sum(t.B for t in tr.trainers) == len(prob.bricks) == len(sse) == len(mx)
     assert torch.get_num_threads() == 2 and not _fit_threads()
@@ -287,8 +288,8 @@ def test_shards_run_side_by_side_and_only_for_large_cpu_batches(monkeypatch, two
         return run(self, *a, **k)
 
     monkeypatch.setattr(train._Trainer, "run", meet)
-    tr, sse, _ = train._train(torch, prob, prob.bricks, 4, 30.0, None, cpu, 0, torch.float64,
-                              train._Clock(60.0, None, None), "vp-lm", max_iter=2, shards=2)
+    tasks, join = train._train_tasks(torch, prob, prob.bricks, 4, 30.0, cpu, 0, torch.float64, "vp-lm", 2, None, 2)
+    tr, sse, _ = join(train._parallel(torch, train._Clock(60.0, None, None), prob, tasks, 2))
     assert len(tr.trainers) == 2 and np.all(np.isfinite(sse))
 
 

@@ -264,26 +264,13 @@ class _Clock:
         if self.strict and now > self.deadline:
             raise _OutOfTime()
 
-
-class _ShardClock(_Clock):
-    """One thread's clock while a batch of bricks trains in a thread of :func:`_parallel`.
-
-    Its own deadline, strictness, stage and loss (the trainer sets them); the
-    fit's start; no progress reports and no reading of the caller's cancel
-    (the thread that runs the shards does both, from its own clock); it stops
-    when ``abort`` is set: a cancel, or another shard's error."""
-
-    def __init__(self, parent, abort):
-        self.start = parent.start
-        self.deadline = parent.deadline
-        self.progress = None
-        self.cancelled = abort.is_set
-        self.last = -1e9
-        self.stage = parent.stage
-        self.iteration = 0
-        self.loss = float("nan")
-        self.rmse = float("nan")
-        self.strict = False
+    def shard(self, abort):
+        """This clock for one thread of :func:`_parallel`: the same start and deadline, its own
+        strictness, stage and loss (the trainer sets them), no progress reports, and it stops
+        when ``abort`` is set (a cancel, which the calling thread reads, or another task's error)."""
+        c = _Clock(self.deadline - self.start, None, abort, start=self.start)
+        c.stage = self.stage
+        return c
 
 
 # ------------------------------------------------------------------ bricking
@@ -1035,7 +1022,7 @@ def _parallel(torch, clock, prob, tasks, workers):
     against 33.4 s with 1), so batches run side by side, each with torch at one
     thread (two 1-thread fits in two threads: 36.0 s wall for both, 1.85x).  One
     thread per batch also keeps every solve single-threaded, which is what makes it
-    safe (:func:`_spd_solve`).  A task gets its own :class:`_ShardClock` when it
+    safe (:func:`_spd_solve`).  A task gets its own clock (:meth:`_Clock.shard`) when it
     starts (its deadline is set from there, within the fit's); the calling thread
     reports progress (the running tasks' losses summed) and watches for a cancel.
     A cancel or any task's error stops them all; it is raised here once every
@@ -1055,7 +1042,7 @@ def _parallel(torch, clock, prob, tasks, workers):
                 if not todo:
                     return
                 j = todo.pop(0)
-                c = clocks[j] = _ShardClock(clock, abort)
+                c = clocks[j] = clock.shard(abort)
             try:
                 out[j] = tasks[j](c)
             except BaseException as e:       # noqa: BLE001 - handed to the caller's thread below
@@ -1102,7 +1089,7 @@ def _train_tasks(torch, prob, bricks, neurons, seconds, dev, seed, dt, method, m
     def task(idx, j):
         return lambda c: _train(torch, prob, [bricks[i] for i in idx], neurons, seconds, None, dev,
                                 seed if j == 0 else [int(seed), j], dt, c, method, max_iter,
-                                init=None if init is None else [init[i] for i in idx], shards=1)
+                                init=None if init is None else [init[i] for i in idx])
 
     def join(res):
         if len(res) == 1:
@@ -1113,16 +1100,10 @@ def _train_tasks(torch, prob, bricks, neurons, seconds, dev, seed, dt, method, m
 
 
 def _train(torch, prob, bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method, max_iter=None,
-           init=None, shards=None):
+           init=None):
     """Train one batch of bricks with the same unit count for at most ``seconds``
     (the final float64 evaluation included).  Returns (trainer, sse, max_abs),
-    sse and max_abs per brick over every voxel, original units.  On CPU a large
-    batch is split across torch's threads (:func:`_parallel`; ``shards``
-    overrides how many)."""
-    n = _shards(torch, dev, bricks, neurons, target_rmse) if shards is None else int(shards)
-    if n > 1 and target_rmse is None:
-        tasks, join = _train_tasks(torch, prob, bricks, neurons, seconds, dev, seed, dt, method, max_iter, init, n)
-        return join(_parallel(torch, clock, prob, tasks, n))
+    sse and max_abs per brick over every voxel, original units."""
     clock.stage = "init"
     clock.tick(force=True)
     outer = clock.deadline
@@ -1214,7 +1195,7 @@ def _fit_one(torch, volume, prob, neurons, seconds, target_rmse, dev, seed, dt, 
     # one batch, whatever the thread count: fixed settings with max_iter and no target give the
     # same proxy on any machine (the cluster runs' bit-for-bit promise); auto fits stop on a clock anyway
     tr, sse, mx = _train(torch, prob, prob.bricks, neurons, seconds, target_rmse, dev, seed, dt, clock, method,
-                         max_iter, init=init, shards=1)
+                         max_iter, init=init)
     mse = float(sse.sum()) / prob.n_total
     rmse = math.sqrt(mse)
     info = dict(method=method, neurons=int(neurons), iterations=int(tr.iterations),
