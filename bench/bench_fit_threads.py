@@ -26,6 +26,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 from qnet_addon.fitting.train import _import_torch, fit  # noqa: E402
+from qnet_addon.io.volume import atomic_write  # noqa: E402
 
 sys.path.insert(0, HERE)
 import report  # noqa: E402  (the commit and the machine the results name)
@@ -75,10 +76,8 @@ def main(argv=None):
         doc = dict(input=a.input, frame=a.frame, seconds_budget=a.seconds, target=a.target, seed=a.seed,
                    runs=runs, best_wall_s={str(k): v for k, v in best.items()}, speedup=speedup,
                    commit=report.commit(), machine=report.machine_info())
-        tmp = a.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(doc, f, indent=1)
-        os.replace(tmp, a.out)
+        text = json.dumps(doc, indent=1)
+        atomic_write(a.out, lambda f: f.write(text.encode("utf-8")))
 
 
 if __name__ == "__main__":
