@@ -5,6 +5,7 @@ result must not depend on the machine's speed.
 """
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -722,6 +723,58 @@ def test_warm_start_from_the_previous_frame_fits_the_next_faster():
     assert warm.meta["training"]["rmse"] < 0.7 * cold.meta["training"]["rmse"]
     auto = fit(_volume(d2), neurons="auto", bricks="auto", seconds=30, seed=0, warm_start=p1)
     assert auto.meta["target_met"] is True
+    assert "warm_start_given_up" not in auto.meta["auto_search"]      # a frame like the one before keeps it
+
+
+def _other_frame():
+    """A frame unlike _two_blobs: smoke elsewhere in the same grid."""
+    return _blob(16, centre=(4.0, 11.0, 5.0), sigma=1.5) + _blob(16, centre=(11.0, 4.0, 11.0), sigma=2.5)
+
+
+def test_a_warm_start_that_misses_after_its_rounds_gives_way_to_a_cold_search():
+    # A target no model reaches here: the warm units miss it after 1 + WARM_ROUNDS rounds (the first
+    # only measures them), and the search starts again cold in the time left, on the same samples.
+    vol = _volume(_other_frame())
+    p1 = fit(_volume(_two_blobs()), neurons="auto", bricks="auto", seconds=5, seed=0)
+    peak = float(vol.density.max())
+    t0 = time.perf_counter()
+    p = fit(vol, neurons="auto", bricks="auto", seconds=6, seed=0, target_rmse=1e-4 * peak, warm_start=p1)
+    elapsed = time.perf_counter() - t0
+    s = p.meta["auto_search"]
+    given_up = s["warm_start_given_up"]
+    assert given_up["rounds"] == 1 + train.WARM_ROUNDS and given_up["kept"] is False
+    assert s["stopped"] in ("budget", "float cap", "no progress") and p.meta["target_met"] is False
+    # the cold search's rounds stand, and its model is at least as good as the warm one it replaced
+    assert s["rounds"][0]["round"] == 1 and len(s["rounds"]) >= 2
+    assert p.meta["training"]["rmse"] <= given_up["rmse"]
+    assert elapsed <= 1.1 * 6 + train.SETUP_S                       # the budget covers both searches
+    from qnet_addon.fitting.sequence import frame_row
+    assert frame_row(2, p, vol, elapsed, 0.0, True)["warm_start_kept"] is False
+
+
+def test_the_warm_model_stands_where_the_cold_search_ends_worse(monkeypatch):
+    vol = _volume(_other_frame())
+    p1 = fit(_volume(_two_blobs()), neurons="auto", bricks="auto", seconds=5, seed=0)
+    real = train._auto_fit
+    calls = []
+
+    def worse_when_cold(*a, **kw):
+        out = real(*a, **kw)
+        calls.append(kw.get("prob") is not None)
+        if kw.get("prob") is not None:            # the cold search: report it as worse than anything
+            prob, params, info, search = out
+            out = prob, params, dict(info, rmse=float("inf")), search
+        return out
+
+    monkeypatch.setattr(train, "_auto_fit", worse_when_cold)
+    p = fit(vol, neurons="auto", bricks="auto", seconds=4, seed=0, target_rmse=1e-4 * float(vol.density.max()),
+            warm_start=p1)
+    s = p.meta["auto_search"]
+    assert calls == [False, True]
+    assert s["warm_start_given_up"]["kept"] is True and s["cold_rmse"] == float("inf")
+    assert len(s["rounds"]) == 1 + train.WARM_ROUNDS                 # the warm search's rounds
+    assert p.meta["training"]["rmse"] == pytest.approx(s["warm_start_given_up"]["rmse"])
+    assert s["stopped"] != "warm start given up"
 
 
 def test_auto_bricks_sit_on_one_world_lattice_across_frames():

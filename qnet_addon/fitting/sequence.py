@@ -38,7 +38,7 @@ from .train import shortfall_text
 
 #: The row of a fitted frame: what the panel, the CLI and a farm's log show per frame.
 ROW_KEYS = ("frame", "seconds", "load_seconds", "rmse", "rmse_rel", "max_density", "target_rmse", "target_met",
-            "floats", "voxels", "nets", "render_cost", "warm_started", "shortfall")
+            "floats", "voxels", "nets", "render_cost", "warm_started", "warm_start_kept", "shortfall")
 
 
 @dataclass
@@ -72,7 +72,15 @@ def frame_row(frame, proxy, volume, fit_seconds, load_seconds, warm_started):
             "target_rmse": m.get("target_rmse"), "target_met": m.get("target_met"),
             "floats": int(proxy.n_floats()), "voxels": int(volume.density.size), "nets": len(proxy.nets),
             "render_cost": m.get("render_cost"), "warm_started": bool(warm_started),
+            "warm_start_kept": _warm_kept(m) if warm_started else None,
             "shortfall": shortfall_text(m)}
+
+
+def _warm_kept(meta):
+    """Whether a warm-started frame's proxy grew from the warm start (False: the fit gave the warm
+    units up and the cold search's model stands; see train.WARM_ROUNDS)."""
+    given_up = (meta.get("auto_search") or {}).get("warm_start_given_up")
+    return True if given_up is None else bool(given_up["kept"])
 
 
 def _loader(source):

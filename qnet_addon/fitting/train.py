@@ -101,6 +101,16 @@ AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
 AUTO_RESTART = True
 AUTO_RESTART_EVERY = 2
+# A warm-started auto fit that still misses its target after this many training rounds starts again
+# cold (see fit).  On noise bakes the warm units crawl near the target (s173 frame 23: 27 rounds where
+# a cold fit needs 12), while the cold search, which grows every net from one unit, gets lower
+# sooner.  Measured on fresh bakes, 30 s a frame, the target the cold first frame's error, frames
+# 22-26 after a cold 21, in one process: s173 (noise x2) warm as before 59.9 / 58.8 s, 2 of 5 frames
+# met, mean 3.59 %; every frame cold 58.1 / 62.9 s, 3 met, 3.55 %; this rule 69.6 / 61.7 s, 3 met,
+# 3.55 %.  s191 (no noise) meets its target in the one round: 3.7 s for the 5 frames, as before,
+# though its frames differ more (consecutive frames' RMSE 12-14 % of the peak against s173's 8-10 %).
+# Two rounds instead of one cost s173 another 11 s for the same errors.
+WARM_ROUNDS = 1
 MAX_SLOPE = 4.0               # a hidden unit's steepness per voxel, at most (LM methods; see _Trainer._cap_slope)
 # Weight of a cell-corner sample against a voxel centre's (see _Problem).  It trades density RMSE (voxel
 # centres) for tau (the trilinear field between them), measured at the float cap on s131 frame 30 (3 %,
@@ -1414,6 +1424,20 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
         prob, params, info, search = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples,
                                               dev, seed, dt, clock, method, max_floats, warm_start,
                                               whole_budget=whole_budget)
+        if search["stopped"] == "warm start given up":
+            # The warm units missed the target after WARM_ROUNDS rounds: the frame differs too much
+            # from the one before, so the search starts again cold in the time left, on the same
+            # samples, and the better of the two stands.
+            clock.stage = "cold search (the warm start missed)"
+            cold = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock,
+                             method, max_floats, None, whole_budget=whole_budget, prob=prob)
+            given_up = dict(rmse=info["rmse"], rounds=len(search["rounds"]),
+                            seconds=search["rounds"][-1]["seconds"], kept=bool(info["rmse"] < cold[2]["rmse"]))
+            if given_up["kept"]:       # (the cold search had too little time left)
+                search = dict(search, stopped=cold[3]["stopped"], cold_rmse=cold[2]["rmse"])
+            else:
+                prob, params, info, search = cold
+            search["warm_start_given_up"] = given_up
         target_rmse = search["target_rmse"]
     units = [0 if p is None else len(p[1]) for p in params]    # None: a brick auto mode left without a net
     extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
@@ -1527,7 +1551,7 @@ def _nets_needed(mask, abs_d, sq_d, edges, budget_sse):
 
 
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
-              warm=None, whole_budget=False):
+              warm=None, whole_budget=False, prob=None):
     """Adaptive search for the least render cost that meets the target.
 
     The grid: ``bricks`` when given, else bricks of about AUTO_BRICK_EDGE
@@ -1580,7 +1604,9 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     start = ladder.index(AUTO_START_UNITS) if neurons == "auto" else 0
     lowest = 1 if ladder[0] == 0 else 0        # the smallest real net
     fl = [0 if h == 0 else _net_floats(h) for h in ladder]
-    if bricks == "auto":
+    if prob is not None:
+        pass                     # the same volume's problem, built by a call before (a warm start given up)
+    elif bricks == "auto":
         # bricks of `edge` voxels on a lattice anchored in world space, coarsened
         # (counted before anything is built) while even the smallest nets miss the cap
         # (the bricks the drop rule leaves without a net take no floats: they are not counted)
@@ -1755,6 +1781,9 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         if not moved or (not changed and total > before * (1.0 - AUTO_MIN_GAIN)):
             stopped = "no progress"
             break                  # nothing trained, or no brick moved and the error stood still
+        if warm is not None and rnd == 1 + WARM_ROUNDS and total > budget_sse:
+            stopped = "warm start given up"
+            break                  # the warm units crawl: a cold search gets there sooner (see fit)
         if not whole_budget and total > budget_sse and floats >= AUTO_CAP_BOUND * cap:
             reach = _reachable_rmse(rounds, clock.left())
             if reach > target_rmse:
@@ -1797,7 +1826,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
                 target_met=met, history=sorted(history))
     if met:
         stopped = "target met"
-    elif stopped is None:
+    elif stopped is None or (stopped == "warm start given up" and clock.left() <= AUTO_MIN_ROUND_S):
         stopped = "budget" if clock.left() <= AUTO_MIN_ROUND_S else "no progress"
     search = dict(target_rmse=float(target_rmse), reached_rmse=rmse, target_met=met, max_floats=int(cap_total),
                   stopped=stopped,
