@@ -752,6 +752,19 @@ def test_a_warm_start_that_misses_after_its_rounds_gives_way_to_a_cold_search():
     assert frame_row(2, p, vol, elapsed, 0.0, True)["warm_start_kept"] is False
 
 
+def test_a_warm_start_within_the_give_up_factor_goes_on_warm(monkeypatch):
+    monkeypatch.setattr(train, "WARM_GIVE_UP", 1e6)          # any miss is "close" now
+    vol = _volume(_other_frame())
+    p1 = fit(_volume(_two_blobs()), neurons="auto", bricks="auto", seconds=5, seed=0)
+    p = fit(vol, neurons="auto", bricks="auto", seconds=3, seed=0, target_rmse=1e-4 * float(vol.density.max()),
+            warm_start=p1)
+    s = p.meta["auto_search"]
+    assert "warm_start_given_up" not in s and len(s["rounds"]) > 1 + train.WARM_ROUNDS
+    from qnet_addon.fitting.sequence import frame_row
+    assert frame_row(2, p, vol, 1.0, 0.0, True)["warm_start_kept"] is True
+    assert frame_row(2, p, vol, 1.0, 0.0, False)["warm_start_kept"] is None
+
+
 def test_the_warm_model_stands_where_the_cold_search_ends_worse(monkeypatch):
     vol = _volume(_other_frame())
     p1 = fit(_volume(_two_blobs()), neurons="auto", bricks="auto", seconds=5, seed=0)

@@ -101,16 +101,18 @@ AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
 AUTO_RESTART = True
 AUTO_RESTART_EVERY = 2
-# A warm-started auto fit that still misses its target after this many training rounds starts again
-# cold (see fit).  On noise bakes the warm units crawl near the target (s173 frame 23: 27 rounds where
-# a cold fit needs 12), while the cold search, which grows every net from one unit, gets lower
-# sooner.  Measured on fresh bakes, 30 s a frame, the target the cold first frame's error, frames
-# 22-26 after a cold 21, in one process: s173 (noise x2) warm as before 59.9 / 58.8 s, 2 of 5 frames
-# met, mean 3.59 %; every frame cold 58.1 / 62.9 s, 3 met, 3.55 %; this rule 69.6 / 61.7 s, 3 met,
-# 3.55 %.  s191 (no noise) meets its target in the one round: 3.7 s for the 5 frames, as before,
-# though its frames differ more (consecutive frames' RMSE 12-14 % of the peak against s173's 8-10 %).
-# Two rounds instead of one cost s173 another 11 s for the same errors.
+# A warm-started auto fit still more than WARM_GIVE_UP x its target RMSE after this many training
+# rounds starts again cold (see fit).  On noise bakes the warm units crawl near the target (s173
+# frame 23: 27 rounds where a cold fit needs 12), while the cold search, which grows every net from
+# one unit, gets lower sooner.  After the first training round the warm frames of s173 that went on
+# to meet the target soon (3-4 rounds) stood at 1.01-1.06 x the target, those that crawled or missed
+# at 1.09-1.21 x.  bench_sequence, frames 21-30 at 30 s, against c018066 just before, fresh bakes:
+# s173 (noise) 96.6 against 94.8 s, 8 against 7 of 10 frames at the cold error, the missed frames
+# 0.08-0.11 % points lower; s157 (noise) 168.9 against 131.3 s, 2 of 10 either way (the float cap
+# binds), every frame 0.05-0.10 points lower, as the cold searches run on where the warm crawl's
+# slow pace stopped it; s191 (no noise) keeps every warm start: the same errors, 10.0 against 12.7 s.
 WARM_ROUNDS = 1
+WARM_GIVE_UP = 1.07       # ... and is then more than this factor above the target RMSE
 MAX_SLOPE = 4.0               # a hidden unit's steepness per voxel, at most (LM methods; see _Trainer._cap_slope)
 # Weight of a cell-corner sample against a voxel centre's (see _Problem).  It trades density RMSE (voxel
 # centres) for tau (the trilinear field between them), measured at the float cap on s131 frame 30 (3 %,
@@ -1781,7 +1783,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         if not moved or (not changed and total > before * (1.0 - AUTO_MIN_GAIN)):
             stopped = "no progress"
             break                  # nothing trained, or no brick moved and the error stood still
-        if warm is not None and rnd == 1 + WARM_ROUNDS and total > budget_sse:
+        if warm is not None and rnd == 1 + WARM_ROUNDS and total > WARM_GIVE_UP ** 2 * budget_sse:
             stopped = "warm start given up"
             break                  # the warm units crawl: a cold search gets there sooner (see fit)
         if not whole_budget and total > budget_sse and floats >= AUTO_CAP_BOUND * cap:
