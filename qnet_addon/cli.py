@@ -307,10 +307,13 @@ def _fit_frames(args, t0, out):
             rows.append(row)
             return
         closing = _fit_closing(proxy, vol)
+        if row.get("warm_start_kept") is False:
+            closing += " (Fitted cold: the previous frame's nets were still too far from the target after a round.)"
         if not args.quiet or proxy.meta.get("target_met") is False:
             print(f"fit frame {row['frame']}: {closing}", file=sys.stderr, flush=True)
         rows.append({"frame": row["frame"], **_model_figures(proxy, vol, row["seconds"]),
-                     "warm_started": row["warm_started"], "closing": closing})
+                     "warm_started": row["warm_started"], "warm_start_kept": row.get("warm_start_kept"),
+                     "closing": closing})
 
     source = os.path.abspath(args.input)
     result = fit_frames(spec, frames, _fit_kwargs(args), progress=_fit_progress(args), meta={"source": source},

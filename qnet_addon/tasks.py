@@ -223,6 +223,10 @@ def fit_frames_message(name, result):
                    "the time budget ran out; give the fit more time or a larger target error")
         text += (f" Frame{'s' if len(missed) > 1 else ''} {frames_text(missed)} did NOT meet the target error "
                  f"({'the first: ' if len(missed) > 1 else ''}{why}).")
+    cold = [r["frame"] for r in fitted if r.get("warm_start_kept") is False]
+    if cold:
+        text += (f" Frame{'s' if len(cold) > 1 else ''} {frames_text(cold)} {'were' if len(cold) > 1 else 'was'} "
+                 "fitted cold: the previous frame's nets were still too far from the target after a round.")
     if failed:
         level = "WARNING"
         which = frames_text([r["frame"] for r in failed])

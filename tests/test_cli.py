@@ -271,6 +271,10 @@ def test_fit_frames_writes_one_sequence_and_render_picks_the_frame(tmp_path):
     model = load_model(seq)
     assert isinstance(model, ProxySequence) and model.frames == [39, 40]
     assert model.proxy_for(40).meta["warm_started"] is True and model.proxy_for(39).meta["warm_started"] is False
+    # whether frame 40 grew from frame 39's nets or was fitted cold, the JSON and the line say which
+    kept = out["frames"][1]["warm_start_kept"]
+    assert out["frames"][0]["warm_start_kept"] is None and isinstance(kept, bool)
+    assert ("fitted cold" in out["frames"][1]["closing"].lower()) is (not kept)
     # each frame's proxy carries its own bounds and metadata
     assert model.proxy_for(39).meta["frame"] == 39 and model.proxy_for(40).meta["frame"] == 40
     r = cli("render", PLUME, "--frame", 40, "--method", "qnet", "--model", seq, "--resolution", "32x24",

@@ -220,4 +220,8 @@ def test_summary_message_and_refusal_of_an_unfitted_frame():
     assert tasks.model_for_frame(res.sequence, 2) is res.sequence.proxy_for(2)
     clean = fit_frames(_volume, [1, 2], {"seconds": 1.0}, fit=FakeFit())
     level, text = tasks.fit_frames_message("Dom", {"summary": tasks.model_summary(clean.sequence), "rows": clean.rows})
-    assert level == "INFO" and "NOT" not in text and "could not" not in text
+    assert level == "INFO" and "NOT" not in text and "could not" not in text and "cold" not in text
+    rows = [dict(r, warm_start_kept=k) for r, k in zip(clean.rows, (None, False))]
+    level, text = tasks.fit_frames_message("Dom", {"summary": tasks.model_summary(clean.sequence), "rows": rows})
+    assert level == "INFO" and text.endswith(" Frame 2 was fitted cold: the previous frame's nets were still too "
+                                             "far from the target after a round.")
