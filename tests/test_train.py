@@ -726,6 +726,20 @@ def test_warm_start_from_the_previous_frame_fits_the_next_faster():
     assert "warm_start_given_up" not in auto.meta["auto_search"]      # a frame like the one before keeps it
 
 
+def test_a_warm_frame_that_meets_its_target_still_sheds_what_it_does_not_need():
+    # the same frame again: the warm nets meet the target as they are, and the search then tries
+    # fewer units where the error is small, as a cold one does (warm frames grew without it)
+    vol = _volume(_three_blobs())
+    target = 0.03 * float(vol.density.max())
+    p1 = fit(vol, neurons="auto", bricks="auto", seconds=10, seed=0, target_rmse=target / 3, max_floats=4000)
+    p2 = fit(vol, neurons="auto", bricks="auto", seconds=10, seed=0, target_rmse=target, max_floats=4000,
+             warm_start=p1)
+    s = p2.meta["auto_search"]
+    assert s["rounds"][0]["rmse"] <= target and p2.meta["target_met"] is True
+    assert len(s["rounds"]) >= 2 and s["rounds"][-1]["floats"] < s["rounds"][0]["floats"]
+    assert p2.meta["render_cost"] < p1.meta["render_cost"]
+
+
 def _other_frame():
     """A frame unlike _two_blobs: smoke elsewhere in the same grid."""
     return _blob(16, centre=(4.0, 11.0, 5.0), sigma=1.5) + _blob(16, centre=(11.0, 4.0, 11.0), sigma=2.5)
@@ -760,6 +774,8 @@ def test_a_warm_start_within_the_give_up_factor_goes_on_warm(monkeypatch):
             warm_start=p1)
     s = p.meta["auto_search"]
     assert "warm_start_given_up" not in s and len(s["rounds"]) > 1 + train.WARM_ROUNDS
+    # round 1 measures the warm nets, round 2 trains them as they are: no unit added or taken yet
+    assert s["rounds"][1]["floats"] == s["rounds"][0]["floats"]
     from qnet_addon.fitting.sequence import frame_row
     assert frame_row(2, p, vol, 1.0, 0.0, True)["warm_start_kept"] is True
     assert frame_row(2, p, vol, 1.0, 0.0, False)["warm_start_kept"] is None

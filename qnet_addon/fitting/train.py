@@ -101,17 +101,23 @@ AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
 AUTO_RESTART = True
 AUTO_RESTART_EVERY = 2
-# A warm-started auto fit still more than WARM_GIVE_UP x its target RMSE after this many training
-# rounds starts again cold (see fit).  On noise bakes the warm units crawl near the target (s173
-# frame 23: 27 rounds where a cold fit needs 12), while the cold search, which grows every net from
-# one unit, gets lower sooner.  After the first training round the warm frames of s173 that went on
-# to meet the target soon (3-4 rounds) stood at 1.01-1.06 x the target, those that crawled or missed
-# at 1.09-1.21 x.  bench_sequence, frames 21-30 at 30 s, against c018066 just before, fresh bakes:
-# s173 (noise) 96.6 against 94.8 s, 8 against 7 of 10 frames at the cold error, the missed frames
-# 0.08-0.11 % points lower; s157 (noise) 168.9 against 131.3 s, 2 of 10 either way (the float cap
-# binds), every frame 0.05-0.10 points lower, as the cold searches run on where the warm crawl's
-# slow pace stopped it; s191 (no noise) keeps every warm start: the same errors, 10.0 against 12.7 s.
-WARM_ROUNDS = 1
+# A warm-started auto fit: round 1 measures the previous frame's nets on this frame, round 2 trains
+# them as they are, and the rounds after plan steps as a cold search does, shrinking too once the
+# target is met.  (Before, round 1's error, about 2x the target where one round brings it to 1.1x,
+# planned the steps: the units only grew, and on the fresh smooth bake s191, frames 22-30 at 30 s,
+# the warm frames took 10.3 s for a mean 18.8 units per ray at 2.60 % where each frame fitted cold
+# took 25.5 s for 11.6 at 2.93 %, the target 2.96 %.  Now 15.8 s for 12.4 at 2.90 %.  On the noise
+# bake s173, at the float cap, 75.6 against 74.6 s, 7 of 9 frames met either way, 28.9 against 29.0.)
+# One still more than WARM_GIVE_UP x its target RMSE after WARM_ROUNDS training rounds starts again
+# cold (see fit).  On noise bakes the warm units crawl near the target (s173 frame 23: 27 rounds
+# where a cold fit needs 12), while the cold search, which grows every net from one unit, gets
+# lower sooner.  After their first training round the warm frames of s173 that went on to meet the
+# target soon (3-4 rounds) stood at 1.01-1.06 x the target, those that crawled or missed at
+# 1.09-1.21 x.  bench_sequence of that first rule (one training round, no hold), frames 21-30 at
+# 30 s, against c018066 just before: s173 (noise) 96.6 against 94.8 s, 8 against 7 of 10 frames at
+# the cold error, the missed frames 0.08-0.11 % points lower; s157 (noise) 168.9 against 131.3 s, 2
+# of 10 either way (the float cap binds), frames 23-30 0.05-0.10 points lower; s191 no change.
+WARM_ROUNDS = 2
 WARM_GIVE_UP = 1.07       # ... and is then more than this factor above the target RMSE
 MAX_SLOPE = 4.0               # a hidden unit's steepness per voxel, at most (LM methods; see _Trainer._cap_slope)
 # Weight of a cell-corner sample against a voxel centre's (see _Problem).  It trades density RMSE (voxel
@@ -1354,8 +1360,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
              the voxel count of the grid / AUTO_FLOAT_RATIO).
     warm_start: a Proxy (the previous frame's) whose hidden units start the
              fit: each brick takes the units of the warm net holding its centre
-             (see _warm_units); in auto mode also its unit count.  The output
-             layer is solved afresh (variable projection).
+             (see _warm_units); in auto mode also its unit count (see
+             WARM_ROUNDS: a warm start far from the target gives way to a cold
+             search).  The output layer is solved afresh (variable projection).
     progress(dict(iteration, loss, rmse, elapsed, eta, stage)) is called at
     every stage change and then at most every PROGRESS_INTERVAL (0.1 s); the
     work between two polls is chunked so the longest gap measured on the plume
@@ -1427,9 +1434,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
                                               dev, seed, dt, clock, method, max_floats, warm_start,
                                               whole_budget=whole_budget)
         if search["stopped"] == "warm start given up":
-            # The warm units missed the target after WARM_ROUNDS rounds: the frame differs too much
-            # from the one before, so the search starts again cold in the time left, on the same
-            # samples, and the better of the two stands.
+            # The warm units were still far from the target after WARM_ROUNDS training rounds, where
+            # they crawl: the search starts again cold in the time left, on the same samples, and
+            # the better of the two stands.
             clock.stage = "cold search (the warm start missed)"
             cold = _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock,
                              method, max_floats, None, whole_budget=whole_budget, prob=prob)
@@ -1794,7 +1801,11 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         # next round
         trial = level.copy()
         todo = np.zeros(B, dtype=bool)
-        if total > budget_sse:
+        if total > budget_sse and warm is not None and rnd == 1:
+            # The warm units measured on the new frame: its error says little about the floats it
+            # needs (a training round halves it), so they train as they are before any step is planned.
+            todo = level > 0
+        elif total > budget_sse:
             _plan_steps(level, trial, todo, forced, sse, n_b, seen, fl, ladder, lowest, cap - floats,
                         total - budget_sse, T2)
             for k in np.flatnonzero(trial != level):
@@ -1811,8 +1822,6 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
             # brick training reaches 3.00 %: the many small gains are the tail's progress.)
             todo |= (sse / n_b > 0.25 * T2) & (level > 0)
         else:
-            if warm is not None:
-                break              # a warm-started frame stops at the target: its allocation came shrunk already
             per = sse / n_b
             for k in np.flatnonzero((per < AUTO_SMOOTH * T2) & (level > np.maximum(floor, lowest))):
                 trial[k] = level[k] - 1
