@@ -72,25 +72,29 @@ def main(argv=None):
     total, total_cpu = time.perf_counter() - t_all, time.process_time() - c_all
     print(f"sequence of {len(frames)} frames: {total:.1f} s = {total / cold_s:.2f} x the cold frame "
           f"(cpu {total_cpu:.1f} s = {total_cpu / max(cold_cpu, 1e-9):.2f} x); frames meeting {100 * e:.2f} %: "
-          f"{sum(r['met'] for r in rows)}/{len(rows)}; load {os.getloadavg()[0]:.1f}")
+          f"{sum(r['met'] for r in rows)}/{len(rows)}; mean units per ray {np.mean([r['render_cost'] for r in rows]):.1f}; "
+          f"load {os.getloadavg()[0]:.1f}")
     cold_rows = []
     for f in frames if a.cold_each else ():
         v = vols[f]
         t = time.perf_counter()
         p = fit(v, neurons="auto", bricks="auto", seconds=a.seconds, target_rmse=e * float(v.density.max()))
         cold_rows.append(dict(frame=f, seconds=time.perf_counter() - t,
-                              rmse_pct_peak=100 * p.meta["training"]["rmse_rel"], met=p.meta["target_met"]))
+                              rmse_pct_peak=100 * p.meta["training"]["rmse_rel"], met=p.meta["target_met"],
+                              floats=p.n_floats(), render_cost=p.meta["render_cost"]))
         print(f"cold frame {f}: {cold_rows[-1]['rmse_pct_peak']:.2f} % (met {cold_rows[-1]['met']}) in "
-              f"{cold_rows[-1]['seconds']:.1f} s", flush=True)
+              f"{cold_rows[-1]['seconds']:.1f} s, cost {cold_rows[-1]['render_cost']:.0f}", flush=True)
     cold_total = sum(r["seconds"] for r in cold_rows)
     if cold_rows:
-        print(f"every frame cold: {cold_total:.1f} s, {sum(r['met'] for r in cold_rows)}/{len(cold_rows)} met; "
+        print(f"every frame cold: {cold_total:.1f} s, {sum(r['met'] for r in cold_rows)}/{len(cold_rows)} met, "
+              f"mean units per ray {np.mean([r['render_cost'] for r in cold_rows]):.1f}; "
               f"warm / cold = {total / cold_total:.2f}")
     if a.out:
         with open(a.out, "w") as fh:
             json.dump(dict(cold=dict(frame=frames[0], seconds=cold_s, cpu=cold_cpu, rmse_pct_peak=100 * e,
                                      floats=cold.n_floats()), frames=rows, total_seconds=total,
-                           ratio=total / cold_s, cold_each=cold_rows or None,
+                           ratio=total / cold_s, mean_render_cost=float(np.mean([r["render_cost"] for r in rows])),
+                           cold_each=cold_rows or None,
                            cold_each_total_seconds=cold_total if cold_rows else None,
                            warm_over_cold_each=total / cold_total if cold_rows else None,
                            loadavg=os.getloadavg(), commit=report.commit(), input=a.input,
