@@ -101,22 +101,19 @@ AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
 AUTO_RESTART = True
 AUTO_RESTART_EVERY = 2
-# A warm-started auto fit: round 1 measures the previous frame's nets on this frame, round 2 trains
-# them as they are, and the rounds after plan steps as a cold search does, shrinking too once the
-# target is met.  (Before, round 1's error, about 2x the target where one round brings it to 1.1x,
-# planned the steps: the units only grew, and on the fresh smooth bake s191, frames 22-30 at 30 s,
-# the warm frames took 10.3 s for a mean 18.8 units per ray at 2.60 % where each frame fitted cold
-# took 25.5 s for 11.6 at 2.93 %, the target 2.96 %.  Now 15.8 s for 12.4 at 2.90 %.  On the noise
-# bake s173, at the float cap, 75.6 against 74.6 s, 7 of 9 frames met either way, 28.9 against 29.0.)
-# One still more than WARM_GIVE_UP x its target RMSE after WARM_ROUNDS training rounds starts again
-# cold (see fit).  On noise bakes the warm units crawl near the target (s173 frame 23: 27 rounds
-# where a cold fit needs 12), while the cold search, which grows every net from one unit, gets
-# lower sooner.  After their first training round the warm frames of s173 that went on to meet the
-# target soon (3-4 rounds) stood at 1.01-1.06 x the target, those that crawled or missed at
-# 1.09-1.21 x.  bench_sequence of that first rule (one training round, no hold), frames 21-30 at
-# 30 s, against c018066 just before: s173 (noise) 96.6 against 94.8 s, 8 against 7 of 10 frames at
-# the cold error, the missed frames 0.08-0.11 % points lower; s157 (noise) 168.9 against 131.3 s, 2
-# of 10 either way (the float cap binds), frames 23-30 0.05-0.10 points lower; s191 no change.
+# A warm-started auto fit: round 1 measures the previous frame's nets on this frame (about 2x the
+# target), round 2 trains them as they are, and only then are steps planned, as in a cold search,
+# the shrinking ones included.  Planned from round 1's error (before fcd2750), the units only grew:
+# the fresh smooth bake s191 (frames 21-30, 30 s a frame) rendered a mean 17.8 units per ray warm
+# where each frame fitted cold renders 11.3; now 11.9, in 13.2 s for the ten frames against 12.7 s.
+# A warm fit still more than WARM_GIVE_UP x its target RMSE after WARM_ROUNDS training rounds starts
+# again cold (see fit): on noise bakes the warm units crawl near the target (s173 frame 23: 27 rounds
+# where a cold fit needs 12), while the cold search, which grows every net from one unit, gets lower
+# sooner.  The warm frames of s173 that went on to meet the target within a few rounds stood at
+# 1.00-1.06 x after these rounds, those that crawled or missed higher.  Sequences at 8229723 against
+# c018066 (README, footnote 7): s173 8 against 7 of 10 frames at the cold error in 81.3 against
+# 94.8 s; s157 3 against 2, frames 23-30 0.05-0.11 % points lower, in 163.7 against 131.3 s
+# (the float cap binds: the cold searches run on where the warm crawl's slow pace stopped it).
 WARM_ROUNDS = 2
 WARM_GIVE_UP = 1.07       # ... and is then more than this factor above the target RMSE
 MAX_SLOPE = 4.0               # a hidden unit's steepness per voxel, at most (LM methods; see _Trainer._cap_slope)
