@@ -1439,7 +1439,7 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
                              method, max_floats, None, whole_budget=whole_budget, prob=prob)
             given_up = dict(rmse=info["rmse"], rounds=len(search["rounds"]),
                             seconds=search["rounds"][-1]["seconds"], kept=bool(info["rmse"] < cold[2]["rmse"]))
-            if given_up["kept"]:       # (the cold search had too little time left)
+            if given_up["kept"]:       # the warm model is the better one (the cold search's time was short)
                 search = dict(search, stopped=cold[3]["stopped"], cold_rmse=cold[2]["rmse"])
             else:
                 prob, params, info, search = cold
@@ -1787,7 +1787,8 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         if not moved or (not changed and total > before * (1.0 - AUTO_MIN_GAIN)):
             stopped = "no progress"
             break                  # nothing trained, or no brick moved and the error stood still
-        if warm is not None and rnd == 1 + WARM_ROUNDS and total > WARM_GIVE_UP ** 2 * budget_sse:
+        if (warm is not None and rnd == 1 + WARM_ROUNDS and total > WARM_GIVE_UP ** 2 * budget_sse
+                and clock.left() > AUTO_MIN_ROUND_S):
             stopped = "warm start given up"
             break                  # the warm units crawl: a cold search gets there sooner (see fit)
         if not whole_budget and total > budget_sse and floats >= AUTO_CAP_BOUND * cap:
@@ -1834,7 +1835,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
                 target_met=met, history=sorted(history))
     if met:
         stopped = "target met"
-    elif stopped is None or (stopped == "warm start given up" and clock.left() <= AUTO_MIN_ROUND_S):
+    elif stopped is None:
         stopped = "budget" if clock.left() <= AUTO_MIN_ROUND_S else "no progress"
     search = dict(target_rmse=float(target_rmse), reached_rmse=rmse, target_met=met, max_floats=int(cap_total),
                   stopped=stopped,
