@@ -70,9 +70,10 @@ def main(argv=None):
               flush=True)
         warm = p
     total, total_cpu = time.perf_counter() - t_all, time.process_time() - c_all
+    mean_cost = float(np.mean([r["render_cost"] for r in rows]))
     print(f"sequence of {len(frames)} frames: {total:.1f} s = {total / cold_s:.2f} x the cold frame "
           f"(cpu {total_cpu:.1f} s = {total_cpu / max(cold_cpu, 1e-9):.2f} x); frames meeting {100 * e:.2f} %: "
-          f"{sum(r['met'] for r in rows)}/{len(rows)}; mean units per ray {np.mean([r['render_cost'] for r in rows]):.1f}; "
+          f"{sum(r['met'] for r in rows)}/{len(rows)}; mean units per ray {mean_cost:.1f}; "
           f"load {os.getloadavg()[0]:.1f}")
     cold_rows = []
     for f in frames if a.cold_each else ():
@@ -93,7 +94,7 @@ def main(argv=None):
         with open(a.out, "w") as fh:
             json.dump(dict(cold=dict(frame=frames[0], seconds=cold_s, cpu=cold_cpu, rmse_pct_peak=100 * e,
                                      floats=cold.n_floats()), frames=rows, total_seconds=total,
-                           ratio=total / cold_s, mean_render_cost=float(np.mean([r["render_cost"] for r in rows])),
+                           ratio=total / cold_s, mean_render_cost=mean_cost,
                            cold_each=cold_rows or None,
                            cold_each_total_seconds=cold_total if cold_rows else None,
                            warm_over_cold_each=total / cold_total if cold_rows else None,

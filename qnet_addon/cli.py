@@ -286,7 +286,7 @@ def _fit_frames(args, t0, out):
     """``fit --frames A-B``: every frame of a baked .blend, each warm-started from
     the previous frame's proxy (:func:`fitting.sequence.fit_frames`), saved as one
     proxy sequence.  A frame that cannot be read is said on stderr and in the JSON."""
-    from .fitting.sequence import fit_frames
+    from .fitting.sequence import FITTED_COLD, fit_frames
     from .io.blend import extract
     from .io.mantaflow import DomainSpec
 
@@ -308,7 +308,7 @@ def _fit_frames(args, t0, out):
             return
         closing = _fit_closing(proxy, vol)
         if row.get("warm_start_kept") is False:
-            closing += " (Fitted cold: the previous frame's nets were still too far from the target after a round.)"
+            closing += f" ({FITTED_COLD[0].upper()}{FITTED_COLD[1:]}.)"
         if not args.quiet or proxy.meta.get("target_met") is False:
             print(f"fit frame {row['frame']}: {closing}", file=sys.stderr, flush=True)
         rows.append({"frame": row["frame"], **_model_figures(proxy, vol, row["seconds"]),

@@ -203,6 +203,7 @@ def fit_frames_message(name, result):
     """What the panel reports after a frame-range fit (:func:`fit_frames_task`'s result):
     ``(level, text)``, level "WARNING" when a frame missed its target or could not be
     fitted (never silent), else "INFO"."""
+    from .fitting.sequence import FITTED_COLD
     from .io.mantaflow import frames_text
 
     rows, seq = result["rows"], result["summary"]["sequence"]
@@ -226,7 +227,7 @@ def fit_frames_message(name, result):
     cold = [r["frame"] for r in fitted if r.get("warm_start_kept") is False]
     if cold:
         text += (f" Frame{'s' if len(cold) > 1 else ''} {frames_text(cold)} {'were' if len(cold) > 1 else 'was'} "
-                 "fitted cold: the previous frame's nets were still too far from the target after a round.")
+                 f"{FITTED_COLD}.")
     if failed:
         level = "WARNING"
         which = frames_text([r["frame"] for r in failed])

@@ -39,6 +39,8 @@ from .train import shortfall_text
 #: The row of a fitted frame: what the panel, the CLI and a farm's log show per frame.
 ROW_KEYS = ("frame", "seconds", "load_seconds", "rmse", "rmse_rel", "max_density", "target_rmse", "target_met",
             "floats", "voxels", "nets", "render_cost", "warm_started", "warm_start_kept", "shortfall")
+#: How the CLI and the panel say that a warm-started frame was fitted cold (``warm_start_kept`` False).
+FITTED_COLD = "fitted cold: the previous frame's nets were still too far from the target after a round"
 
 
 @dataclass
