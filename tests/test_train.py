@@ -156,6 +156,45 @@ def test_kaufman_gauss_newton_matrix_is_j_transpose_p_j():
     assert np.trace(JtJ_k[0].numpy()) < np.trace(JtJ_p[0].numpy())
 
 
+def test_lm_steps_start_from_their_hidden_layers_own_projection():
+    """vp-lm's Gauss-Newton system takes the features, fit and Gram factor its last accepted
+    projection left (reuse_projection): at every step they are those of the current hidden
+    layer, on steps that moved some bricks and rejected others too (the per-brick merge), and
+    the system equals the one computed afresh."""
+    rng = np.random.default_rng(4)
+    d = sum(_blob(20, centre=tuple(c), sigma=1.5, amp=0.6, cut=1e-2) for c in rng.uniform(3, 17, (12, 3)))
+    prob = train._Problem(_volume(d), 4, 1 << 20, np.random.default_rng(0), corners=True)
+    seen = dict(steps=0, partial=0, prev=None)
+
+    class Checked(train._Trainer):
+        def _normal_equations(self, full, kaufman, chunk, state=None):
+            assert state is not None and kaufman
+            S = self.feats(self.W1, self.b1)
+            assert torch.equal(state["S"], S)
+            f = self.predict(S, self.w2, self.b2)
+            assert torch.allclose(state["f"], f, rtol=1e-6, atol=1e-7)
+            _, _, _, fresh = self.project(self.W1, self.b1, state=True)
+            assert torch.allclose(state["L"], fresh["L"], rtol=1e-9, atol=1e-12)
+            assert torch.equal(state["ok"], fresh["ok"])
+            reused = super()._normal_equations(full, kaufman, chunk, state)
+            again = super()._normal_equations(full, kaufman, chunk, None)
+            scale = float(again[0].abs().max())
+            assert torch.allclose(reused[0], again[0], rtol=0, atol=1e-3 * scale)
+            assert torch.allclose(reused[1], again[1], rtol=1e-6, atol=1e-12)
+            if seen["prev"] is not None:
+                moved = (self.W1 != seen["prev"]).flatten(1).any(dim=1)
+                seen["partial"] += bool(moved.any() and not moved.all())
+            seen["prev"], seen["steps"] = self.W1.clone(), seen["steps"] + 1
+            return reused
+
+    tr = Checked(torch, prob, 6, torch.float32, torch.device("cpu"), 0, train._Clock(60, None, None))
+    assert tr.B > 8 and tr.reuse_projection
+    loss0 = float(tr.project(tr.W1, tr.b1)[2].sum())
+    tr.run("vp-lm", None, max_iter=20)
+    assert seen["steps"] == 20 and seen["partial"] >= 1
+    assert float(tr.project(tr.W1, tr.b1)[2].sum()) < 0.5 * loss0
+
+
 def test_kaufman_steps_reach_a_lower_error_in_the_same_iterations(monkeypatch):
     vol = _volume(_blob(12, centre=(5.0, 6.0, 5.5), sigma=2.0))
     out = {}
@@ -532,7 +571,10 @@ def test_auto_mode_stops_early_at_the_float_cap_when_the_target_is_out_of_reach(
     d = sum(_blob(24, centre=tuple(c), sigma=1.0, amp=0.5, cut=2e-2) for c in rng.uniform(3, 21, (40, 3)))
     vol = _volume(d)
     target = 1e-3 * float(vol.density.max())
-    p = fit(vol, neurons="auto", bricks="auto", seconds=120, target_rmse=target, seed=0, max_floats=400)
+    # (the pace test holds the best recent pace for the time left: 30 s, against 120 s before
+    # the LM steps reused their projection, whose faster rounds kept a 120 s search going until
+    # a round stood still, "no progress")
+    p = fit(vol, neurons="auto", bricks="auto", seconds=30, target_rmse=target, seed=0, max_floats=400)
     s = p.meta["auto_search"]
     assert p.meta["target_met"] is False and s["stopped"] == "float cap"
     assert p.n_floats() <= 400 and len(s["rounds"]) >= 3

@@ -181,26 +181,28 @@ def _weighted_index(u, p, off, n, rows):
     return np.clip(idx, off[rows, None], (off + n - 1)[rows, None])
 
 
-def _spd_solve(torch, A, b):
-    """Solve the batched symmetric positive definite systems ``A x = b``.
+class _one_thread:
+    """torch pinned to one thread on CPU for a LAPACK call (see _spd_solve), restored after."""
 
-    A (B, P, P), b (B, P, 1) -> (x (B, P, 1), ok (B,) bool).  Batched Cholesky
-    (``cholesky_ex`` + ``cholesky_solve``) with torch pinned to one thread on
-    CPU: a batched ``torch.linalg.solve`` with more than one thread runs MKL's
-    getrf inside torch's OpenMP ``parallel_for`` and deadlocks or fails with
-    "Parameter 6 was incorrect on entry to DLASWP" (pytorch#141358, #142815;
-    reproduced here at 8 x 512^2 and 27 x 257^2).  One thread runs the batch
-    loop inline, so no nested parallel region exists to deadlock, and it was
-    also the fastest (``bench/bench_solve.py``).  A matrix whose factorisation
-    fails (numerically indefinite) is retried with growing diagonal jitter
-    (``SPD_JITTER``, relative to its mean diagonal); where all fail, x is 0 and
-    ok False, so the caller treats that brick as a rejected step.
-    """
-    pin = A.device.type == "cpu" and torch.get_num_threads() > 1
-    threads = torch.get_num_threads()
-    if pin:
-        torch.set_num_threads(1)
-    try:
+    def __init__(self, torch, dev):
+        self.torch = torch
+        self.threads = torch.get_num_threads()
+        self.pin = dev.type == "cpu" and self.threads > 1
+
+    def __enter__(self):
+        if self.pin:
+            self.torch.set_num_threads(1)
+
+    def __exit__(self, *exc):
+        if self.pin:
+            self.torch.set_num_threads(self.threads)
+
+
+def _spd_factor(torch, A):
+    """Batched Cholesky factors of the symmetric positive definite ``A`` (B, P, P):
+    (L (B, P, P), ok (B,) bool); see _spd_solve.  Where a factorisation fails L is the
+    identity and ok False."""
+    with _one_thread(torch, A.device):
         L, info = torch.linalg.cholesky_ex(A)
         ok = info == 0
         if not bool(ok.all()):
@@ -218,12 +220,33 @@ def _spd_solve(torch, A, b):
                     break
             if bad.numel():
                 L[bad] = eye
+    return L, ok
+
+
+def _spd_apply(torch, L, ok, b):
+    """x = A^-1 b from _spd_factor's (L, ok); x is 0 where ok is False or x is not finite."""
+    with _one_thread(torch, L.device):
         x = torch.cholesky_solve(b, L)
-        x = torch.where(ok[:, None, None] & torch.isfinite(x), x, torch.zeros_like(x))
-    finally:
-        if pin:
-            torch.set_num_threads(threads)
-    return x, ok
+    return torch.where(ok[:, None, None] & torch.isfinite(x), x, torch.zeros_like(x))
+
+
+def _spd_solve(torch, A, b):
+    """Solve the batched symmetric positive definite systems ``A x = b``.
+
+    A (B, P, P), b (B, P, 1) -> (x (B, P, 1), ok (B,) bool).  Batched Cholesky
+    (``cholesky_ex`` + ``cholesky_solve``) with torch pinned to one thread on
+    CPU: a batched ``torch.linalg.solve`` with more than one thread runs MKL's
+    getrf inside torch's OpenMP ``parallel_for`` and deadlocks or fails with
+    "Parameter 6 was incorrect on entry to DLASWP" (pytorch#141358, #142815;
+    reproduced here at 8 x 512^2 and 27 x 257^2).  One thread runs the batch
+    loop inline, so no nested parallel region exists to deadlock, and it was
+    also the fastest (``bench/bench_solve.py``).  A matrix whose factorisation
+    fails (numerically indefinite) is retried with growing diagonal jitter
+    (``SPD_JITTER``, relative to its mean diagonal); where all fail, x is 0 and
+    ok False, so the caller treats that brick as a rejected step.
+    """
+    L, ok = _spd_factor(torch, A)
+    return _spd_apply(torch, L, ok, b), ok
 
 
 _WARM = []
@@ -435,6 +458,7 @@ class _Trainer:
     ridge_override = None
     edge_steep = (0.1, 1.0)
     kaufman = True        # vp-lm takes Kaufman's projected Jacobian (see _normal_equations)
+    reuse_projection = True  # vp-lm steps start from the last projection's features and Gram factor
     max_slope = MAX_SLOPE  # LM steps keep every unit's steepness per voxel at most this (see _cap_slope)
 
     def __init__(self, torch, prob, neurons, dtype, device, seed, clock, bricks=None, init=None):
@@ -540,10 +564,12 @@ class _Trainer:
         lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
         return G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device), lam
 
-    def project(self, W1, b1, S=None):
+    def project(self, W1, b1, S=None, state=False):
         """Exact ridge least-squares output layer for the hidden layer (W1, b1).
 
-        Returns (w2, b2, per-brick loss) where loss = weighted SSE + ridge term."""
+        Returns (w2, b2, per-brick loss) where loss = weighted SSE + ridge term; with
+        ``state``, also what the next LM step needs of it (see _normal_equations): the
+        features S, the fit f, and the Cholesky factor of the ridged Gram matrix."""
         torch = self.torch
         with torch.no_grad():
             if S is None:
@@ -552,23 +578,24 @@ class _Trainer:
             # dtype: the sigmoid features are strongly collinear, and a float32
             # Gram matrix would need a ridge large enough to spoil the fit.
             # Row chunks keep the temporaries small and let cancel act promptly.
+            # The Gram matrix and the right-hand side are one product: Phi^T W [Phi, y].
             B, N, H = S.shape
-            G = torch.zeros((B, H + 1, H + 1), dtype=torch.float64, device=S.device)
-            r = torch.zeros((B, H + 1, 1), dtype=torch.float64, device=S.device)
+            Gr = torch.zeros((B, H + 1, H + 2), dtype=torch.float64, device=S.device)
             step = max(256, (1 << 21) // max(1, B * (H + 1)))
             for s0 in range(0, N, step):
                 self.clock.tick()
                 Sc = S[:, s0:s0 + step].double()
-                Phi64 = torch.cat([Sc, torch.ones_like(Sc[:, :, :1])], dim=2)
-                Pw = Phi64 * self.Wt[:, s0:s0 + step, None].double()
-                G += torch.bmm(Pw.transpose(1, 2), Phi64)
-                r += torch.bmm(Pw.transpose(1, 2), self.Y[:, s0:s0 + step, None].double())
-            G, lam = self._ridged(G)
-            c = _spd_solve(torch, G, r)[0][:, :, 0]
+                K = torch.cat([Sc, torch.ones_like(Sc[:, :, :1]), self.Y[:, s0:s0 + step, None].double()], dim=2)
+                Pw = K[:, :, :H + 1] * self.Wt[:, s0:s0 + step, None].double()
+                Gr += torch.bmm(Pw.transpose(1, 2), K)
+            G, lam = self._ridged(Gr[:, :, :H + 1])
+            L, ok = _spd_factor(torch, G)
+            c = _spd_apply(torch, L, ok, Gr[:, :, H + 1:])[:, :, 0]
             c_t = c.to(self.dtype)
             f = self.predict(S, c_t[:, :-1], c_t[:, -1])
             loss = ((f - self.Y) ** 2 * self.Wt).sum(dim=1).double() + lam * (c * c).sum(dim=1)
-        return c_t[:, :-1].contiguous(), c_t[:, -1].contiguous(), loss
+        out = (c_t[:, :-1].contiguous(), c_t[:, -1].contiguous(), loss)
+        return out + (dict(S=S, f=f, L=L, ok=ok),) if state else out
 
     def data_loss(self, W1, b1, w2, b2):
         S = self.feats(W1, b1)
@@ -692,19 +719,33 @@ class _Trainer:
         return False
 
     # J columns for the hidden parameters, ordered [W1[:,:,0], W1[:,:,1], W1[:,:,2], b1].
-    def _jac(self, S, sl, w2, full):
+    def _jac(self, S, sl, w2, full, f64=False):
+        """J (B, n, P) for the samples ``sl``; with ``f64`` (vp-lm's float64 system) written
+        as float64 straight into one array, without a float32 copy to convert."""
         torch = self.torch
         U = self.U[:, sl]
         sw = self.sw[:, sl, None]
         A = S * (1 - S) * w2[:, None, :] * sw
+        if f64 and not full:
+            H = A.shape[2]
+            A = A.double()
+            J = torch.empty(A.shape[:2] + (4 * H,), dtype=torch.float64, device=A.device)
+            for i in range(3):
+                torch.mul(A, U[:, :, i:i + 1], out=J[:, :, i * H:(i + 1) * H])
+            J[:, :, 3 * H:] = A
+            return J
         cols = [A * U[:, :, 0:1], A * U[:, :, 1:2], A * U[:, :, 2:3], A]
         if full:
             cols += [S * sw, sw]
         return torch.cat(cols, dim=2)
 
-    def _normal_equations(self, full, kaufman, chunk):
+    def _normal_equations(self, full, kaufman, chunk, state=None):
         """The Gauss-Newton system of one LM step, (J^T J (B, P, P), J^T r (B, P)) in float64,
         accumulated over sample chunks; None when the time ran out meanwhile.
+
+        ``state``: what :meth:`project` of the current hidden layer left (``state=True``):
+        its features, fit and Gram factor are this step's, so they are not computed again
+        (REUSE_PROJECTION; ``None`` computes everything here).
 
         With ``kaufman`` (variable projection): the output layer is re-solved after every
         step, so the residual's Jacobian is Kaufman's P J, P the projector off the span of
@@ -727,27 +768,36 @@ class _Trainer:
         JtJ = torch.zeros((B, P, P), dtype=f64, device=self.dev)
         g = torch.zeros((B, P), dtype=f64, device=self.dev)
         if kaufman:
-            G = torch.zeros((B, H + 1, H + 1), dtype=f64, device=self.dev)
+            if state is None:
+                G = torch.zeros((B, H + 1, H + 1), dtype=f64, device=self.dev)
             M = torch.zeros((B, H + 1, P), dtype=f64, device=self.dev)
         for s in range(0, N, chunk):
             self.clock.tick()
             if self.clock.left() <= 0:
                 return None
             sl = slice(s, s + chunk)
-            S = self.feats(self.W1, self.b1, self.U[:, sl])
-            r = (self.predict(S, self.w2, self.b2) - self.Y[:, sl]) * self.sw[:, sl]
-            J = self._jac(S, sl, self.w2, full)
+            if state is None:
+                S = self.feats(self.W1, self.b1, self.U[:, sl])
+                r = (self.predict(S, self.w2, self.b2) - self.Y[:, sl]) * self.sw[:, sl]
+            else:
+                S = state["S"][:, sl]
+                r = (state["f"][:, sl] - self.Y[:, sl]) * self.sw[:, sl]
+            # float64 products with Kaufman's form: J^T J - M^T G^-1 M cancels where J lies
+            # near the features' span
+            J = self._jac(S, sl, self.w2, full, f64=kaufman)
             if kaufman:
-                # float64 products: J^T J - M^T G^-1 M cancels where J lies near the features' span
-                J = J.double()
                 Phi = torch.cat([S, torch.ones_like(S[:, :, :1])], dim=2).double() * self.sw[:, sl, None].double()
-                G += torch.bmm(Phi.transpose(1, 2), Phi)
+                if state is None:
+                    G += torch.bmm(Phi.transpose(1, 2), Phi)
                 M += torch.bmm(Phi.transpose(1, 2), J)
             JtJ += torch.bmm(J.transpose(1, 2), J).double()
             g += torch.bmm(J.transpose(1, 2), r[:, :, None].to(J.dtype))[:, :, 0].double()
         if kaufman:
-            G, _ = self._ridged(G)
-            X, _ = _spd_solve(torch, G, M)
+            if state is None:
+                G, _ = self._ridged(G)
+                X, _ = _spd_solve(torch, G, M)
+            else:
+                X = _spd_apply(torch, state["L"], state["ok"], M)
             JtJ = JtJ - torch.bmm(M.transpose(1, 2), X)
             JtJ = 0.5 * (JtJ + JtJ.transpose(1, 2))
         return JtJ, g
@@ -758,8 +808,12 @@ class _Trainer:
         P = 5 * H + 1 if full else 4 * H
         chunk = max(256, (1 << 20) // max(1, B * P))
         mu = torch.full((B,), 1e-3, dtype=torch.float64, device=self.dev)
+        reuse = (not full) and self.kaufman and self.reuse_projection
+        state = None
         if full:
             loss = self.data_loss(self.W1, self.b1, self.w2, self.b2).double()
+        elif reuse:
+            self.w2, self.b2, loss, state = self.project(self.W1, self.b1, state=True)
         else:
             self.w2, self.b2, loss = self.project(self.W1, self.b1)
         eye = torch.eye(P, dtype=torch.float64, device=self.dev)
@@ -769,7 +823,7 @@ class _Trainer:
                 self.report(loss.sum())
                 if self._stop(loss.sum()):
                     return
-                normal = self._normal_equations(full, kaufman, chunk)
+                normal = self._normal_equations(full, kaufman, chunk, state)
                 if normal is None:
                     return             # out of time while forming them
                 JtJ, g = normal
@@ -792,6 +846,8 @@ class _Trainer:
                         w2n = self.w2 + delta[:, 4 * H:5 * H]
                         b2n = self.b2 + delta[:, 5 * H]
                         lossn = self.data_loss(W1n, b1n, w2n, b2n).double()
+                    elif reuse:
+                        w2n, b2n, lossn, state_n = self.project(W1n, b1n, state=True)
                     else:
                         w2n, b2n, lossn = self.project(W1n, b1n)
                     ok = solved & torch.isfinite(lossn) & (lossn < loss)
@@ -802,6 +858,10 @@ class _Trainer:
                         self.w2 = torch.where(ok[:, None], w2n, self.w2)
                         self.b2 = torch.where(ok, b2n, self.b2)
                         loss = torch.where(ok, lossn, loss)
+                        if reuse:
+                            state = state_n if bool(ok.all()) else {
+                                k: torch.where(ok.view((-1,) + (1,) * (v.dim() - 1)), state_n[k], v)
+                                for k, v in state.items()}
                         break
                     if self.clock.left() <= 0:
                         break
