@@ -105,3 +105,18 @@ def blender():
 @pytest.fixture
 def samples_dir():
     return SAMPLES
+
+
+@pytest.fixture
+def toy_fit_volume(tmp_path):
+    """A small smooth volume .npz (a 20^3 Gaussian with ripples) that an auto fit meets a
+    3 % target on in well under a second: for the fit benchmarks' end-to-end tests."""
+    import numpy as np
+
+    from qnet_addon import Volume
+    g = np.stack(np.meshgrid(*[np.arange(20.0)] * 3, indexing="ij"), -1)
+    d = np.exp(-((g - 9.5) ** 2).sum(-1) / 18.0) * (1.0 + 0.3 * np.sin(g[..., 0]))
+    d[d < 1e-3] = 0.0
+    path = tmp_path / "v.npz"
+    Volume(density=d.astype(np.float32), index_to_world=np.diag([0.1, 0.1, 0.1, 1.0])).save(str(path))
+    return path

@@ -3,7 +3,6 @@ each with its reached error and stop rule, the speed-ups against the first count
 torch's thread count as it was."""
 import json
 
-import numpy as np
 import pytest
 
 from bench import bench_fit_threads
@@ -11,13 +10,8 @@ from bench import bench_fit_threads
 torch = pytest.importorskip("torch")
 
 
-def test_one_fit_per_thread_count_and_repeat(tmp_path):
-    from qnet_addon import Volume
-    g = np.stack(np.meshgrid(*[np.arange(20.0)] * 3, indexing="ij"), -1)
-    d = np.exp(-((g - 9.5) ** 2).sum(-1) / 18.0) * (1.0 + 0.3 * np.sin(g[..., 0]))
-    d[d < 1e-3] = 0.0
-    vol = tmp_path / "v.npz"
-    Volume(density=d.astype(np.float32), index_to_world=np.diag([0.1, 0.1, 0.1, 1.0])).save(str(vol))
+def test_one_fit_per_thread_count_and_repeat(tmp_path, toy_fit_volume):
+    vol = toy_fit_volume
     out = tmp_path / "threads.json"
     before = torch.get_num_threads()
     bench_fit_threads.main([str(vol), "--threads", "1,2", "--seconds", "10", "--repeats", "2", "--out", str(out)])
