@@ -745,7 +745,8 @@ class _Trainer:
 
         ``state``: what :meth:`project` of the current hidden layer left (``state=True``):
         its features, fit and Gram factor are this step's, so they are not computed again
-        (REUSE_PROJECTION; ``None`` computes everything here).
+        (``reuse_projection``; ``None`` computes everything here, G weighted by the float32
+        ``sqrt(w)`` squared rather than by ``w``, so the two agree to rounding only).
 
         With ``kaufman`` (variable projection): the output layer is re-solved after every
         step, so the residual's Jacobian is Kaufman's P J, P the projector off the span of
