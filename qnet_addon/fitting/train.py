@@ -809,7 +809,8 @@ class _Trainer:
         P = 5 * H + 1 if full else 4 * H
         chunk = max(256, (1 << 20) // max(1, B * P))
         mu = torch.full((B,), 1e-3, dtype=torch.float64, device=self.dev)
-        reuse = (not full) and self.kaufman and self.reuse_projection
+        kaufman = (not full) and self.kaufman
+        reuse = kaufman and self.reuse_projection
         state = None
         if full:
             loss = self.data_loss(self.W1, self.b1, self.w2, self.b2).double()
@@ -818,7 +819,6 @@ class _Trainer:
         else:
             self.w2, self.b2, loss = self.project(self.W1, self.b1)
         eye = torch.eye(P, dtype=torch.float64, device=self.dev)
-        kaufman = (not full) and self.kaufman
         with torch.no_grad():
             while True:
                 self.report(loss.sum())
