@@ -37,11 +37,11 @@ sys.path.insert(0, HERE)
 import report  # noqa: E402  (the commit and the machine the results name)
 
 
-def _problem(vol, seed):
+def _problem(vol, target, seed):
+    # the auto search's own problem for this target and the default float cap (its grid coarsened as there)
     d = np.asarray(vol.density)
-    offset, mask = train._tight(d)
-    edges = train._anchored_edges(offset, mask.shape, train.AUTO_BRICK_EDGE, train._lattice_anchor(vol.index_to_world))
-    return train._Problem(vol, None, train.AUTO_MAX_SAMPLES, np.random.default_rng(seed), corners=True, edges=edges)
+    return train._auto_problem(vol, "auto", target * float(np.max(np.abs(d))), max(1, d.size // train.AUTO_FLOAT_RATIO),
+                               train._net_floats(1), True, None, seed)
 
 
 def main(argv=None):
@@ -68,7 +68,7 @@ def main(argv=None):
     if a.threads:
         torch.set_num_threads(a.threads)
     peak = float(np.max(vol.density))
-    prob = _problem(vol, a.seed)
+    prob = _problem(vol, a.target, a.seed)
     dev = torch.device("cpu")
     runs = []
     try:

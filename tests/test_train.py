@@ -620,6 +620,40 @@ def test_render_cost_counts_units_along_axis_rays():
     assert train.render_cost((2, 1, 1), edges, [[[4]], [[8]]]) == pytest.approx((12 + 6 + 6) / 3)
 
 
+def _widths(prob):
+    return {int(w) for e in prob.edges for w in np.diff(e)}
+
+
+def _smallest_nets_floats(prob):
+    return len(prob.bricks) * train._net_floats(1) + train._lattice_floats(prob.grid)
+
+
+def test_the_auto_grid_coarsens_while_even_the_smallest_nets_miss_the_float_cap():
+    d = np.random.default_rng(3).uniform(0.5, 1.0, (32, 32, 32)).astype(np.float32)
+    vol = Volume(d, np.eye(4))
+    fl = train._net_floats(1)
+    roomy = train._auto_problem(vol, "auto", 0.03, 10 ** 6, fl, True, None, 0)
+    assert max(_widths(roomy)) == train.AUTO_BRICK_EDGE
+    cap = d.size // train.AUTO_FLOAT_RATIO          # 3,276: the 512 bricks of 4^3 need 3,613 with one unit each
+    assert _smallest_nets_floats(roomy) > cap
+    coarse = train._auto_problem(vol, "auto", 0.03, cap, fl, True, None, 0)
+    assert max(_widths(coarse)) > train.AUTO_BRICK_EDGE and _smallest_nets_floats(coarse) <= cap
+    # an explicit grid is never coarsened
+    assert train._auto_problem(vol, (8, 8, 8), 0.03, cap, fl, True, None, 0).grid == (8, 8, 8)
+
+
+def test_the_auto_grid_does_not_count_the_bricks_the_drop_rule_leaves_without_a_net():
+    # half the grid holds smoke, the other half a trace worth less than a net: dropped at the start
+    d = np.full((32, 32, 32), 1e-7, dtype=np.float32)
+    d[:16] = np.random.default_rng(4).uniform(0.5, 1.0, (16, 32, 32))
+    vol = Volume(d, np.eye(4))
+    cap, fl = d.size // train.AUTO_FLOAT_RATIO, train._net_floats(1)
+    counted = train._auto_problem(vol, "auto", 0.03, cap, fl, False, None, 0)
+    assert max(_widths(counted)) > train.AUTO_BRICK_EDGE        # every brick counted: 512 nets miss the cap
+    kept = train._auto_problem(vol, "auto", 0.03, cap, fl, True, None, 0)
+    assert max(_widths(kept)) == train.AUTO_BRICK_EDGE          # 256 nets and the drops fit it
+
+
 # ------------------------------------------------------------------ budget
 @pytest.mark.parametrize("kw", [dict(neurons=64, bricks=None, method="vp-lm"),
                                 dict(neurons=256, bricks=None),

@@ -1617,6 +1617,39 @@ def _nets_needed(mask, abs_d, sq_d, edges, budget_sse):
     return int(np.count_nonzero(occ)) - int(np.count_nonzero(drop))
 
 
+def _auto_problem(volume, bricks, target_rmse, cap, net_floats, drops, max_samples, seed):
+    """The auto search's problem: the brick grid ``bricks`` when given, else bricks of
+    AUTO_BRICK_EDGE voxels a side on a lattice anchored in world space, coarsened (counted
+    before anything is built) while even the smallest nets, ``net_floats`` each, would not
+    fit the float cap ``cap``.  With ``drops`` the bricks the drop rule leaves without a net
+    take no floats, so they are not counted.  Every voxel of a brick is sampled, with its
+    cell corners (``max_samples`` default AUTO_MAX_SAMPLES)."""
+    rng = np.random.default_rng(seed)
+    max_samples = max_samples or AUTO_MAX_SAMPLES
+    if bricks != "auto":
+        return _Problem(volume, bricks, max_samples, rng, corners=True)
+    d = np.asarray(volume.density)
+    offset, mask = _tight(d)
+    if drops:
+        tight_d = np.asarray(d[tuple(slice(o, o + n) for o, n in zip(offset, mask.shape))], dtype=np.float64)
+        abs_d, sq_d = np.abs(tight_d), tight_d * tight_d
+        del tight_d
+    anchor = _lattice_anchor(volume.index_to_world)
+    edge = AUTO_BRICK_EDGE
+    while True:
+        edges = _anchored_edges(offset, mask.shape, edge, anchor)
+        if all(len(x) <= 2 for x in edges):
+            break
+        nets = _nets_needed(mask, abs_d, sq_d, edges, target_rmse ** 2 * mask.size) if drops else \
+            _count_bricks(mask, edges)
+        if nets * net_floats + _lattice_floats(tuple(len(x) - 1 for x in edges)) <= cap:
+            break
+        edge = int(math.ceil(edge * 1.5))
+    if drops:
+        del abs_d, sq_d
+    return _Problem(volume, None, max_samples, rng, corners=True, edges=edges)
+
+
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
               warm=None, whole_budget=False, prob=None):
     """Adaptive search for the least render cost that meets the target.
@@ -1671,34 +1704,8 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     start = ladder.index(AUTO_START_UNITS) if neurons == "auto" else 0
     lowest = 1 if ladder[0] == 0 else 0        # the smallest real net
     fl = [0 if h == 0 else _net_floats(h) for h in ladder]
-    if prob is not None:
-        pass                     # the same volume's problem, built by a call before (a warm start given up)
-    elif bricks == "auto":
-        # bricks of `edge` voxels on a lattice anchored in world space, coarsened
-        # (counted before anything is built) while even the smallest nets miss the cap
-        # (the bricks the drop rule leaves without a net take no floats: they are not counted)
-        offset, mask = _tight(d)
-        if lowest:
-            tight_d = np.asarray(d[tuple(slice(o, o + n) for o, n in zip(offset, mask.shape))], dtype=np.float64)
-            abs_d, sq_d = np.abs(tight_d), tight_d * tight_d
-            del tight_d
-        anchor = _lattice_anchor(volume.index_to_world)
-        edge = AUTO_BRICK_EDGE
-        while True:
-            edges = _anchored_edges(offset, mask.shape, edge, anchor)
-            if all(len(x) <= 2 for x in edges):
-                break
-            nets = _nets_needed(mask, abs_d, sq_d, edges, target_rmse ** 2 * mask.size) if lowest else \
-                _count_bricks(mask, edges)
-            if nets * fl[lowest] + _lattice_floats(tuple(len(x) - 1 for x in edges)) <= cap:
-                break
-            edge = int(math.ceil(edge * 1.5))
-        if lowest:
-            del abs_d, sq_d
-        prob = _Problem(volume, None, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed),
-                        corners=True, edges=edges)
-    else:
-        prob = _Problem(volume, bricks, max_samples or AUTO_MAX_SAMPLES, np.random.default_rng(seed), corners=True)
+    if prob is None:      # (given: the same volume's problem, built by a call before, a warm start given up)
+        prob = _auto_problem(volume, bricks, target_rmse, cap, fl[lowest], bool(lowest), max_samples, seed)
     cap_total = cap
     cap = max(1, cap - _lattice_floats(prob.grid))     # what the nets may take
     B = len(prob.bricks)
