@@ -14,13 +14,14 @@ per frame = camera rays + integration, after one warm-up call, median of the
 repeats):
 
 1. **pareto**: time against error for one view.  Q-Net single nets, bricked
-   proxies, the exact DDA (trilinear = the reference, nearest), fixed-step
-   marching of the trilinear field (midpoint and jittered, N samples per
-   ray, :mod:`qnet_addon.integrators.raymarch`) and the DDA on grids down-sampled 2x and
-   4x.  Error against the exact trilinear DDA at full resolution: MRE with
+   proxies and auto fits (with the units each camera ray evaluates), the
+   exact DDA (trilinear = the reference, nearest), fixed-step marching of the
+   trilinear field (midpoint and jittered, N samples per ray,
+   :mod:`qnet_addon.integrators.raymarch`) and the DDA on grids down-sampled
+   2x and 4x.  Error against the exact trilinear DDA at full resolution: MRE with
    slack 0.1 and the 99th percentile of the transmittance error.
 2. **turntable**: time and error against view angle (axes X, Y, Z, ZSIN) for
-   the best-value single net (lowest MRE x time) and the trilinear DDA.
+   the best-value proxy (single net, bricked or auto; lowest MRE x time) and the trilinear DDA.
 3. **scaling**: time against image pixels; against voxel resolution at a fixed
    proxy (the volume upsampled 2x/4x by trilinear resampling); against worker
    count and schedule (:mod:`qnet_addon.pool`).
@@ -29,7 +30,7 @@ repeats):
    frame, when ``torch.cuda.is_available()``; otherwise recorded as absent.
 6. **blender**: Cycles (CPU, absorption only, via ``samples/render_reference.py``
    run in a scratch copy of the sample) at a ladder of samples/step-rate
-   settings, cheapest first, until it reaches the best-value net's error; wall
+   settings, cheapest first, until it reaches the best-value proxy's error; wall
    time of the subprocess and Cycles' own render time.  Skipped with a note
    when no ``blender`` binary is on PATH.
 
@@ -71,13 +72,14 @@ MODES = {
         bricks=[((2, 2, 2), 16), ((2, 2, 2), 32), ((2, 2, 2), 64), ((4, 4, 4), 16), ((4, 4, 4), 32),
                 ((4, 4, 4), 64)],
         brick_seconds=35, max_iter=None,
+        autos=[(0.03, 60), (0.015, 120)],
         fixed_n=[8, 16, 32, 64, 128], down=[2, 4],
         tt_step=2.5, tt_repeats=3, tt_resolution=(160, 120), tt_axes=["X", "Y", "Z", "ZSIN"],
         pixels=[(80, 60), (160, 120), (320, 240), (640, 480), (1280, 960)],
         voxel_up=[1, 2, 4], workers=[1, 2, 4], schedules=["static", "dynamic"], pool_resolution=(640, 480),
         chunks=[4096, 32768],
         gpu_resolution=(1920, 1080),
-        blender_ladder=[(1, 64.0), (1, 32.0), (1, 16.0), (1, 4.0), (1, 1.0), (4, 1.0), (16, 0.5)], blender_max=6,
+        blender_ladder=[(1, 64.0), (1, 32.0), (1, 16.0), (1, 4.0), (1, 1.0), (4, 1.0), (16, 0.5)], blender_max=7,
         blender_min=5,
     ),
     "quick": dict(
@@ -86,6 +88,7 @@ MODES = {
         net_seconds={16: 6, 64: 8, 256: 12},
         bricks=[((2, 2, 2), 16), ((4, 4, 4), 16)],
         brick_seconds=8, max_iter=None,
+        autos=[(0.03, 20)],
         fixed_n=[8, 16, 32, 64, 128], down=[2, 4],
         tt_step=30.0, tt_repeats=2, tt_resolution=(80, 60), tt_axes=["X", "Y", "Z", "ZSIN"],
         pixels=[(80, 60), (160, 120), (320, 240)],
@@ -100,6 +103,7 @@ MODES = {
         net_seconds={2: 5, 4: 5},
         bricks=[((2, 2, 2), 2)],
         brick_seconds=5, max_iter=3, max_samples=4096,
+        autos=[(0.1, 3)],
         fixed_n=[8, 16], down=[2],
         tt_step=180.0, tt_repeats=1, tt_resolution=(32, 24), tt_axes=["X", "ZSIN"],
         pixels=[(16, 12), (32, 24)],
@@ -231,6 +235,12 @@ def load_sample(name="plume", frame=40):
 
 
 def _proxy_label(p):
+    search = p.meta.get("auto_search")
+    if search:                 # an auto fit: named by its density target, as in bench_production
+        peak = float(p.meta.get("training", {}).get("max_density") or 0.0)
+        if peak > 0:
+            return f"Q-Net auto {100 * search['target_rmse'] / peak:.3g} %"
+        return "Q-Net auto"
     grid = p.brick_grid or p.meta.get("bricks")
     h = max(p.hidden)
     if grid and tuple(grid) != (1, 1, 1):
@@ -249,14 +259,21 @@ def fit_models(vol, cfg, quiet=False):
     out = []
     jobs = [("qnet", n, None, cfg["net_seconds"][n]) for n in cfg["nets"]]
     jobs += [("qnet_bricked", n, grid, cfg["brick_seconds"]) for grid, n in cfg["bricks"]]
+    # the auto mode (what the CLI and the Fit button do by default): a density target x the peak, a budget
+    jobs += [("qnet_bricked", "auto", target, secs) for target, secs in cfg.get("autos", ())]
+    peak = float(np.max(vol.density))
     for kind, n, grid, secs in jobs:
-        kw = dict(neurons=n, max_iter=cfg["max_iter"], max_samples=cfg.get("max_samples"))
-        if grid is not None:
-            kw["bricks"] = grid
+        if n == "auto":
+            kw = dict(neurons="auto", bricks="auto", target_rmse=float(grid) * peak)
+            params = {"neurons": "auto", "bricks": "auto", "target_fraction": float(grid)}
+        else:
+            kw = dict(neurons=n, max_iter=cfg["max_iter"], max_samples=cfg.get("max_samples"))
+            if grid is not None:
+                kw["bricks"] = grid
+            params = {"neurons": n, "bricks": list(grid) if grid else [1, 1, 1]}
         t0 = time.perf_counter()
         p = fit(vol, seconds=secs, seed=0, **kw)
         wall = time.perf_counter() - t0
-        params = {"neurons": n, "bricks": list(grid) if grid else [1, 1, 1]}
         out.append((kind, params, p, wall))
         _log(f"fit {kind} {params}: {wall:.1f} s, rmse {p.meta['training']['rmse']:.4f}", quiet)
     return out
@@ -317,6 +334,9 @@ def run_pareto(vol, cam, cfg, models, quiet=False):
                 return integrate(method, vol, rays(), n_samples=n, seed=0)
             specs.append(dict(family=f"march_{method}", label=f"{integrators.get(method).label} N={n}",
                               params={"n_samples": n, "method": method}, fn=f, floats=n_vox))
+    from bench.bench_kernels import sampled_work_units   # units per ray, counted by the reference's slab tests
+
+    qnet_backend = integrators.get("qnet").backend          # the one integrate("qnet", ...) runs here
     for kind, params, p, fit_s in models:
         def f(p=p):
             return integrate("qnet", p, rays())
@@ -324,14 +344,21 @@ def run_pareto(vol, cam, cfg, models, quiet=False):
         fit = {"seconds_wall": fit_s, "seconds_budget": p.meta.get("seconds_budget"),
                "rmse": tr.get("rmse"), "rmse_rel": tr.get("rmse_rel"), "max_abs": tr.get("max_abs"),
                "method": p.meta.get("method"), "iterations": p.meta.get("iterations")}
-        specs.append(dict(family=kind, label=_proxy_label(p), params=params, fn=f, floats=int(p.n_floats()), fit=fit))
+        if p.meta.get("auto_search"):
+            fit.update(target_rmse=p.meta["auto_search"]["target_rmse"], target_met=p.meta.get("target_met"),
+                       stopped=p.meta["auto_search"].get("stopped"))
+        units, _ = sampled_work_units(p, *rays())
+        hit = units > 0
+        specs.append(dict(family=kind, label=_proxy_label(p), params=params, fn=f, floats=int(p.n_floats()), fit=fit,
+                          extra={"backend": qnet_backend, "nets": len(p.nets),
+                                 "units_per_ray": float(units[hit].mean()) if hit.any() else 0.0}))
     _log(f"timing {len(specs)} methods at {w}x{h}, {rep} rounds", quiet)
     results = timed_many([s_["fn"] for s_ in specs], rep)
     tau_ref = results[0][0]
     points = []
     for s_, (tau, t, ts) in zip(specs, results):
         points.append(_point(s_["family"], s_["label"], s_["params"], tau, tau_ref, t, ts, floats=s_["floats"],
-                             fit=s_.get("fit"), extra={"time_min_s": min(ts)}))
+                             fit=s_.get("fit"), extra={"time_min_s": min(ts), **s_.get("extra", {})}))
         _log(f"{s_['label']}: {t * 1e3:.1f} ms, mre {points[-1]['error']['mre_0.1']:.4g}", quiet)
     t_ref = points[0]["time_s"]
     for pt in points:
@@ -356,8 +383,9 @@ def front(points, key):
 
 
 def best_value(points):
-    """The single net with the lowest MRE(0.1) x time: the turntable's and Blender's comparison point."""
-    nets = [p for p in points if p["family"] == "qnet"]
+    """The proxy (single net, bricked or auto) with the lowest MRE(0.1) x time: the turntable's,
+    the scaling sections' and Blender's comparison point."""
+    nets = [p for p in points if p["family"].startswith("qnet")]
     return min(nets, key=lambda p: p["error"]["mre_0.1"] * p["time_s"])
 
 
@@ -830,16 +858,25 @@ def _steps(a, key):
 
 
 def headline_table(pareto):
-    lines = ["| method | floats | fit s (budget) | train RMSE | frame ms | vs exact DDA | MRE 0.1 | T err p99 |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| method | floats | fit s (budget) | train RMSE | units / ray | frame ms | vs exact DDA | MRE 0.1 "
+             "| T err p99 |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for p in pareto["points"]:
         fit = p.get("fit")
         fit_s = f"{fit['seconds_wall']:.1f} ({_g(fit['seconds_budget'])})" if fit else "–"
         rmse = _g(fit["rmse"]) if fit else "–"
+        if fit and fit.get("target_met") is False:
+            rmse += " (target missed)"
+        units = f"{p['units_per_ray']:.1f}" if p.get("units_per_ray") is not None else "–"
         sp = p.get("speedup_vs_exact_dda")
-        lines.append(f"| {p['label']} | {p['floats']} | {fit_s} | {rmse} | {_ms(p['time_s'])} | "
+        lines.append(f"| {p['label']} | {p['floats']} | {fit_s} | {rmse} | {units} | {_ms(p['time_s'])} | "
                      f"{sp:.2f}x | {_g(p['error']['mre_0.1'])} | {_g(p['error']['T_err_p99'])} |")
     return "\n".join(lines)
+
+
+def _qnet_backends(pareto):
+    names = sorted({p.get("backend") for p in pareto["points"] if p["family"].startswith("qnet") and p.get("backend")})
+    return " / ".join(names) if names else "default"
 
 
 def _bundled_cycles(sample, frame):
@@ -899,9 +936,9 @@ def findings(fig):
     if b.get("available") and b.get("matching"):
         mt = b["matching"]
         bv = fig["best_value"]
-        out.append(f"Cycles (CPU) reaches the best-value net's MRE ({_g(bv['error']['mre_0.1'])}) at {mt['samples']} "
+        out.append(f"Cycles (CPU) reaches the best-value proxy's MRE ({_g(bv['error']['mre_0.1'])}) at {mt['samples']} "
                    f"spp, step rate {mt['step_rate']:g}: {mt['render_s']} s render, {mt['wall_s']:.1f} s wall, "
-                   f"against {_ms(bv['time_s'])} ms for the net.")
+                   f"against {_ms(bv['time_s'])} ms for the proxy.")
     g = fig.get("gpu") or {}
     if not g.get("available"):
         out.append("No GPU here: no GPU figures.")
@@ -925,11 +962,16 @@ def write_summary(fig, out_dir):
              "## Time against error (headline)", "", headline_table(p), "",
              f"Pareto front (time vs MRE 0.1): {', '.join(fig['pareto_front']['mre_0.1'])}.", "",
              "What the numbers say (computed from this run):", ""] + [f"* {t}" for t in findings(fig)] + ["",
-             f"Best-value single net (lowest MRE x time): **{bv['label']}**, {_ms(bv['time_s'])} ms, "
+             f"Best-value proxy (lowest MRE x time): **{bv['label']}**, {_ms(bv['time_s'])} ms, "
              f"MRE {_g(bv['error']['mre_0.1'])}, {bv['speedup_vs_exact_dda']:.2f}x the exact DDA's speed.", "",
-             "Notes: the exact DDA runs in a compiled (numba) kernel; Q-Net's closed form and the fixed-step "
-             "marchers are vectorised NumPy (torch for the GPU section). Q-Net fit times are wall-clock budgets "
-             "(time-limited fits, seed 0), so the larger nets got fewer iterations per parameter.", "",
+             f"Notes: the exact DDA runs in a compiled (numba) kernel; Q-Net's closed form ran on its "
+             f"{_qnet_backends(p)} backend (the best one here; numba is the compiled kernel, numpy the reference) "
+             "and the fixed-step marchers are vectorised NumPy (torch for the GPU section). Units / ray: the hidden "
+             "units a camera ray that crosses a net evaluates, summed over the nets it crosses (what a frame pays "
+             "for). Q-Net fit times are wall-clock budgets (time-limited fits, seed 0), so the larger nets got "
+             "fewer iterations per parameter; the auto fits (`neurons='auto', bricks='auto'`, the CLI's and the "
+             "Fit button's default) search their own per-brick sizes for the density target named in their label "
+             "(% of the peak) and stop when it is met.", "",
              "![pareto](pareto.png)", "", "![pareto, transmittance p99](pareto_T_p99.png)", ""]
     tt = fig.get("turntable")
     if tt and tt.get("error"):
@@ -1023,10 +1065,10 @@ def write_summary(fig, out_dir):
                           f"{ref['render_seconds']} s of Cycles render time when it was made (not re-timed here)."]
         mt = b.get("matching")
         if mt:
-            lines += ["", f"Cycles reaches the net's error at {mt['samples']} spp, step rate {mt['step_rate']:g}: "
+            lines += ["", f"Cycles reaches the proxy's error at {mt['samples']} spp, step rate {mt['step_rate']:g}: "
                           f"{mt['render_s']} s render ({mt['wall_s']:.1f} s wall) against {_ms(bv['time_s'])} ms."]
         else:
-            lines += ["", "No Cycles setting tried reached the net's error."]
+            lines += ["", "No Cycles setting tried reached the proxy's error."]
     else:
         lines.append(b.get("note", "not run"))
     lines += ["", "Files: `figures.json` (every figure), " + ", ".join(f"`{f}`" for f in fig["files"]["png"]) + "."]
@@ -1097,7 +1139,7 @@ def run(mode="full", out="report", sample="plume", frame=40, blender=True, quiet
     fig["pareto_front"] = {k: front(pareto["points"], k) for k in HEADLINE_KEYS}
     bv = best_value(pareto["points"])
     fig["best_value"] = {k: bv[k] for k in ("label", "time_s", "error", "floats", "speedup_vs_exact_dda")}
-    proxy = next(p for kind, params, p, _ in models if kind == "qnet" and _proxy_label(p) == bv["label"])
+    proxy = next(p for kind, params, p, _ in models if _proxy_label(p) == bv["label"])
     pngs = list(plot_pareto(pareto, out).values())
     fig["turntable"] = section("turntable", lambda: run_turntables(vol, cam, proxy, cfg, out, quiet),
                                {"axes": {}, "plots": {}})

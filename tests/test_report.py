@@ -72,7 +72,8 @@ def test_pngs_exist_and_are_valid(tiny):
 def test_summary_has_headline_table_and_machine_line(tiny):
     out, fig = tiny
     text = (out / "summary.md").read_text(encoding="utf-8")
-    assert "| method | floats | fit s (budget) | train RMSE | frame ms | vs exact DDA | MRE 0.1 | T err p99 |" in text
+    assert ("| method | floats | fit s (budget) | train RMSE | units / ray | frame ms | vs exact DDA | MRE 0.1 "
+            "| T err p99 |") in text
     assert "| DDA trilinear (exact) |" in text
     assert "Machine: " in text and "cores" in text and "load average" in text
     assert fig["machine"]["cpu_model"] in text
@@ -100,13 +101,19 @@ def test_pareto_points_are_consistent(tiny):
         assert p["floats"] > 0
         if p["family"].startswith("qnet"):
             assert p["fit"]["rmse"] > 0 and p["fit"]["seconds_wall"] > 0
+            assert p["units_per_ray"] > 0 and p["nets"] >= 1 and p["backend"]
     others = [p for p in pts if p is not ref]
     assert all(p["error"]["mre_0.1"] > 0 for p in others)
     # the front starts with the fastest point and ends with an exact one
     front = fig["pareto_front"]["mre_0.1"]
     fastest = min(pts, key=lambda p: p["time_s"])
     assert front[0] == fastest["label"]
-    assert fig["best_value"]["label"] in {p["label"] for p in pts if p["family"] == "qnet"}
+    assert fig["best_value"]["label"] in {p["label"] for p in pts if p["family"].startswith("qnet")}
+    # the auto mode (the CLI's and the Fit button's default) is on the plot, named by its target
+    autos = [p for p in pts if p["params"].get("bricks") == "auto"]
+    assert [p["label"] for p in autos] == [f"Q-Net auto {100 * t:g} %" for t, _ in fig["config"]["autos"]]
+    for p in autos:
+        assert p["fit"]["target_rmse"] > 0 and isinstance(p["fit"]["target_met"], bool) and p["fit"]["stopped"]
 
 
 def test_other_sections(tiny):
@@ -143,6 +150,9 @@ def test_front_and_best_value_rules():
     pts = [pt("a", "qnet", 1.0, 0.5), pt("b", "qnet", 2.0, 0.1), pt("c", "dda", 3.0, 0.0), pt("d", "dda", 4.0, 0.2)]
     assert report.front(pts, "mre_0.1") == ["a", "b", "c"]
     assert report.best_value(pts)["label"] == "b"
+    # bricked and auto proxies compete too; the baselines never do
+    pts.append(pt("e", "qnet_bricked", 1.5, 0.05))
+    assert report.best_value(pts)["label"] == "e"
 
 
 def test_front_staircase_stops_at_the_exact_method():
