@@ -49,6 +49,14 @@ import sys
 import tempfile
 import time
 
+if __name__ == "__main__":
+    # One thread means one, BLAS included: OpenBLAS's helper threads spin for about 0.1 s after each
+    # threaded call (the rays' 3x3 transforms), and process_time counts them.  On a 2-core AMD EPYC
+    # that doubled the CPU time of one-thread kernels against their wall time.  (Set before numpy
+    # loads, and only when run as a script: the benches that import this module keep their threads.)
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -57,6 +65,7 @@ sys.path.insert(0, ROOT)
 sys.path.insert(0, HERE)
 
 from bench_dda import camera_rays, load_plume  # noqa: E402
+from report import cpu_model, cpu_vectors  # noqa: E402  (the machine the results name)
 
 from qnet_addon.integrators import dda  # noqa: E402
 from qnet_addon.metrics import mre  # noqa: E402
@@ -420,7 +429,8 @@ def main(argv=None):
     print("  cancellation sum|unit term| / |tau| per ray (smoke128 auto), quantiles 50/90/99/99.9 %: "
           + ", ".join(f"{v:.3g}" for v in cq) + " (a float32 unit, ~6e-8 relative, meets 1e-6 only below ~10)")
     load_after = os.getloadavg()
-    print(f"load average before {load_before[0]:.1f}, after {load_after[0]:.1f} on {os.cpu_count()} cores")
+    print(f"load average before {load_before[0]:.1f}, after {load_after[0]:.1f} on {os.cpu_count()} cores; "
+          f"{cpu_model()} ({cpu_vectors() or 'vector extensions unknown'})")
     report = {"source": source, "grid_shape": list(vol.shape), "image": [w, h], "proxy": proxy_how,
               "proxy_nets": len(proxy.nets), "proxy_units": proxy.hidden,
               "auto_source": asource, "auto_grid_shape": list(avol.shape), "auto_image": [aw, ah],
@@ -430,7 +440,8 @@ def main(argv=None):
               "mre_0.1_vs_trilinear_dda": err, "numba_vs_numpy_agreement": agree, "steps": steps,
               "zmm_instructions": zmm, "cancellation_quantiles_50_90_99_999": cq,
               "repeats": args.repeats, "rows": rows, "ratios": ratios,
-              "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "numpy": np.__version__,
+              "machine": {"cpu_model": cpu_model(), "cpu_vectors": cpu_vectors(),
+                          "platform": platform.platform(), "cpu_count": os.cpu_count(), "numpy": np.__version__,
                           "numba": numba.__version__, "load_before": load_before, "load_after": load_after}}
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     tmp = args.out + f".{os.getpid()}.tmp"

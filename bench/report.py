@@ -131,6 +131,20 @@ def cpu_model():
     return platform.processor() or platform.machine()
 
 
+def cpu_vectors():
+    """The widest x86 vector extension the CPU reports ("avx512f", "avx2", "sse2"), or None: the
+    kernels' and NumPy's transcendentals run 8, 4 or 2 float64 lanes wide on them."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if line.lower().startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return next((f for f in ("avx512f", "avx2", "sse2") if f in flags), None)
+    except OSError:
+        pass
+    return None
+
+
 def _load():
     try:
         return [round(v, 2) for v in os.getloadavg()]
@@ -139,7 +153,8 @@ def _load():
 
 
 def machine_info():
-    info = {"cpu_model": cpu_model(), "cores": os.cpu_count(), "platform": platform.platform(),
+    info = {"cpu_model": cpu_model(), "cpu_vectors": cpu_vectors(), "cores": os.cpu_count(),
+            "platform": platform.platform(),
             "python": platform.python_version(), "numpy": np.__version__, "load_average_start": _load()}
     try:
         import numba
@@ -178,7 +193,8 @@ def machine_line(m):
     if end:
         ls += f", {end[0]:.2f} / {end[1]:.2f} / {end[2]:.2f} at end"
     gpu = m.get("gpu") or "no GPU (torch.cuda.is_available() is False)"
-    return (f"Machine: {m['cpu_model']}, {m['cores']} cores, {ls}; {gpu}; Python {m['python']}, "
+    vec = f" ({m['cpu_vectors']})" if m.get("cpu_vectors") else ""
+    return (f"Machine: {m['cpu_model']}{vec}, {m['cores']} cores, {ls}; {gpu}; Python {m['python']}, "
             f"numpy {m['numpy']}, numba {m.get('numba')}, torch {m.get('torch')}, {m['platform']}.")
 
 
