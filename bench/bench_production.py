@@ -79,7 +79,11 @@ MODES = {
         # samples (max_samples 524288), 60 s: 0.94 %.  So every fit gets that sample budget.
         proxies=[((8, 8, 8), 4, 45), ((4, 4, 4), 16, 60), ((8, 8, 8), 8, 60), ((8, 8, 8), 16, 100),
                  ("auto", 0.03, 120), ("auto", 0.06, 120)],
-        # per rung below smoke256 (smoke256 reuses the Pareto fits of the same (bricks, neurons))
+        # per rung below smoke256 (smoke256 reuses the Pareto fits of the same (bricks, neurons)).  Tried: an
+        # auto rung at 12 % of the peak as well, for a cheaper proxy at MRE <= 1 %.  On an AVX2 EPYC it
+        # changed no choice: on smoke64 it is the 6 % fit (both at the smallest nets), and on smoke256 its
+        # 30 units per ray on 4-voxel bricks rendered in 61.0 ms at MRE 0.32 %, slower than 8^3 x 8's 53
+        # units in 43.7 ms: there the auto fit's many small nets cost lattice steps and segments, not units.
         candidates=[((4, 4, 4), 16), ((8, 8, 8), 8), ((8, 8, 8), 16), ("auto", 0.03), ("auto", 0.06)],
         fixed=((8, 8, 8), 8),
         rung_seconds={"smoke64": 45, "smoke128": 45},
