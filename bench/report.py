@@ -275,7 +275,8 @@ def fit_models(vol, cfg, quiet=False):
     out = []
     jobs = [("qnet", n, None, cfg["net_seconds"][n]) for n in cfg["nets"]]
     jobs += [("qnet_bricked", n, grid, cfg["brick_seconds"]) for grid, n in cfg["bricks"]]
-    # the auto mode (what the CLI and the Fit button do by default): a density target x the peak, a budget
+    # the auto mode (what the CLI and the Fit button do by default): its job carries the density target
+    # (a fraction of the peak) where the others carry their brick grid
     jobs += [("qnet_bricked", "auto", target, secs) for target, secs in cfg.get("autos", ())]
     peak = float(np.max(vol.density))
     for kind, n, grid, secs in jobs:
