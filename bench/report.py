@@ -1029,9 +1029,13 @@ def write_summary(fig, out_dir):
         if pool.get("available"):
             lines += ["", f"Pool ({pool['resolution'][0]}x{pool['resolution'][1]}; {pool['note']})", "",
                       "| method | workers | schedule | chunk | wall ms | render ms |", "|---|---|---|---|---|---|"]
+            cores = int(m.get("cores") or 0)
             for r in pool["rows"]:
+                # with more workers than cores the first ones render while the last still start, so the
+                # time after "every worker ready" misses most of the render: only the wall time means much
+                over = " (more workers than cores: see wall)" if cores and r["workers"] > cores else ""
                 lines.append(f"| {r['method']} | {r['workers']} | {r['schedule']} | {r.get('chunk') or '–'} | "
-                             f"{_ms(r['wall_s'])} | {_ms(r['render_s'])} |")
+                             f"{_ms(r['wall_s'])} | {_ms(r['render_s'])}{over} |")
         else:
             lines += ["", f"Pool: {pool.get('note', 'pending')}"]
         lines += ["", "![pixels](scaling_pixels.png)", "", "![voxels](scaling_voxels.png)", ""]

@@ -144,6 +144,19 @@ def test_other_sections(tiny):
         assert not b["available"] and "blender" in b["note"].lower()
 
 
+def test_pool_rows_with_more_workers_than_cores_point_at_the_wall_time(tiny, tmp_path):
+    """render_s starts when every worker is ready, so with more workers than cores it misses most of the render."""
+    out, fig = tiny
+    fig = json.loads(json.dumps(fig))
+    cores = fig["machine"]["cores"]
+    rows = fig["scaling"]["pool"]["rows"]
+    rows.append(dict(rows[-1], workers=cores + 1))
+    text = report.write_summary(fig, str(tmp_path))
+    flagged = [ln for ln in text.splitlines() if "more workers than cores" in ln]
+    assert len(flagged) == sum(1 for r in rows if r["workers"] > cores) == 1
+    assert f"| {cores + 1} |" in flagged[0]
+
+
 def test_front_and_best_value_rules():
     def pt(label, fam, t, e):
         return {"label": label, "family": fam, "time_s": t, "error": {"mre_0.1": e}}
