@@ -37,11 +37,10 @@ sys.path.insert(0, HERE)
 import report  # noqa: E402  (the commit and the machine the results name)
 
 
-def _problem(vol, target, seed):
+def _problem(vol, target_rmse, seed):
     # the auto search's own problem for this target and the default float cap (its grid coarsened as there)
-    d = np.asarray(vol.density)
-    return train._auto_problem(vol, "auto", target * float(np.max(np.abs(d))), max(1, d.size // train.AUTO_FLOAT_RATIO),
-                               train._net_floats(1), True, None, seed)
+    return train._auto_problem(vol, "auto", target_rmse, train._float_cap(vol.density.size), train._net_floats(1),
+                               True, None, seed)
 
 
 def main(argv=None):
@@ -68,7 +67,7 @@ def main(argv=None):
     if a.threads:
         torch.set_num_threads(a.threads)
     peak = float(np.max(vol.density))
-    prob = _problem(vol, a.target, a.seed)
+    prob = _problem(vol, a.target * peak, a.seed)
     dev = torch.device("cpu")
     runs = []
     try:

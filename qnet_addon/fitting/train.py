@@ -1321,6 +1321,11 @@ def _net_floats(neurons):
     return 5 * int(neurons) + 1 + 1
 
 
+def _float_cap(voxels, max_floats=None):
+    # the most floats an auto fit may store: max_floats when asked, else the grid's voxels / AUTO_FLOAT_RATIO
+    return int(max_floats) if max_floats is not None else max(1, int(voxels) // AUTO_FLOAT_RATIO)
+
+
 def _lattice_floats(grid):
     # the lattice planes (n + 1 per axis) and the shared y_scale / y_shift
     return int(sum(int(n) + 1 for n in grid)) + 2
@@ -1369,7 +1374,7 @@ def _check_fit_size(volume, neurons, bricks, max_samples, max_floats):
         nets = _count_bricks(mask, [_edges(n, b) for n, b in zip(mask.shape, grid)])
         floats = nets * _net_floats(units)
         if auto_n:
-            cap = int(max_floats) if max_floats is not None else max(1, voxels // AUTO_FLOAT_RATIO)
+            cap = _float_cap(voxels, max_floats)
             why = f"the float cap of {cap} (max_floats; default voxels / {AUTO_FLOAT_RATIO})"
         else:
             cap = MAX_FLOATS_PER_VOXEL * voxels
@@ -1699,7 +1704,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         peak = float(np.max(np.abs(d))) if d.size else 0.0
         target_rmse = AUTO_TARGET_FRACTION * peak
     voxels = int(d.size)
-    cap = int(max_floats) if max_floats is not None else max(1, voxels // AUTO_FLOAT_RATIO)
+    cap = _float_cap(voxels, max_floats)
     ladder = (0,) + AUTO_UNITS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),)
     start = ladder.index(AUTO_START_UNITS) if neurons == "auto" else 0
     lowest = 1 if ladder[0] == 0 else 0        # the smallest real net
