@@ -333,6 +333,11 @@ def _fit_closing(proxy, vol):
     rmse = float(t.get("rmse", float("nan")))
     size = (f"{proxy.n_floats()} floats ({vol.density.size / max(proxy.n_floats(), 1):.1f}x fewer than the "
             f"{vol.density.size} voxels), {m.get('render_cost', 0):.1f} units per ray, {m.get('seconds', 0):.1f} s")
+    a = m.get("auto_search") or {}
+    if a.get("brick_edge"):
+        trial = a.get("coarse_trial") or {}
+        size += f", bricks of {a['brick_edge']} voxels" + (
+            f" (a coarser lattice than {trial['first_brick_edge']}, fewer cells per ray)" if trial.get("kept") else "")
     target = m.get("target_rmse")
     if target is None:
         return f"density RMSE {rmse:.4g} ({100 * rmse / peak:.2f} % of peak), {size}."

@@ -246,6 +246,7 @@ def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
     assert m["target_met"] is True and m["training"]["rmse"] <= m["target_rmse"]
     assert m["floats"] <= d.size // 10 and m["render_cost"] > 0
     assert "met" in json.loads(r.stdout)["closing"]
+    assert "bricks of" in json.loads(r.stdout)["closing"]       # the lattice the auto mode chose
     # an unreachable target in a tiny budget: exit 0, but said on stderr and in the JSON
     r = cli("fit", vol, "-o", tmp_path / "m2.npz", "--seconds", 2, "--target-rmse", 1e-7, "--json", "--quiet")
     assert r.returncode == 0, r.stderr

@@ -969,3 +969,63 @@ def test_slope_cap_keeps_each_units_plane():
         if b1[0, h] != 0:
             torch.testing.assert_close(W[0, h], W1[0, h] * f[0, h])
             assert f[0, h] > 0
+
+
+def test_walk_cost_counts_units_segments_and_cells_over_every_column():
+    # 2x1x1 bricks of 2 voxels along x, 3 along y, 5 along z, with 4 and 0 units
+    edges = [[0, 2, 4], [0, 3], [0, 5]]
+    w = train.walk_cost((2, 1, 1), edges, [[[4]], [[0]]])
+    # x rays: every column crosses the 4-unit net (one segment) over 2 cells; y and z rays:
+    # half the columns (by voxels) cross it, the other half nothing, over 1 cell each
+    assert w == pytest.approx(dict(units=(4 + 2 + 2) / 3, segments=(1 + 0.5 + 0.5) / 3, cells=(2 + 1 + 1) / 3))
+    k = train.kernel_cost((2, 1, 1), edges, [[[4]], [[0]]])
+    assert k == pytest.approx(w["units"] + train.SEGMENT_UNITS * w["segments"] + train.CELL_UNITS * w["cells"])
+
+
+def _smooth_blob(n=32):
+    return _blob(n, centre=(15.5, 15.0, 16.0), sigma=7.0, cut=0.02)
+
+
+def test_the_auto_mode_keeps_a_coarser_lattice_where_the_target_leaves_room(monkeypatch):
+    # a smooth blob on a lattice of 8 fine bricks across; the trial lattice has 4 across (8 voxels)
+    monkeypatch.setattr(train, "AUTO_COARSE_CELLS", 4)
+    vol = _volume(_smooth_blob())
+    t0 = time.perf_counter()
+    p = fit(vol, neurons="auto", bricks="auto", target_rmse=0.1 * float(vol.density.max()), seconds=30, seed=0,
+            max_floats=10000)       # room for 4-voxel bricks (the default cap would coarsen them to 6)
+    assert time.perf_counter() - t0 <= 1.1 * 30 + train.SETUP_S
+    a = p.meta["auto_search"]
+    trial = a["coarse_trial"]
+    assert trial["kept"] and trial["first_brick_edge"] == train.AUTO_BRICK_EDGE and a["brick_edge"] == 8
+    assert a["target_met"] and p.meta["training"]["rmse"] <= a["target_rmse"]
+    assert trial["kernel_cost"] < train.AUTO_COARSE_GAIN * trial["first_kernel_cost"]
+    assert a["kernel_cost"] == trial["kernel_cost"]
+    assert {int(w) for e in p.lattice()[0] for w in np.diff(e)} <= set(range(1, 9))
+    assert max(int(w) for e in p.lattice()[0] for w in np.diff(e)) == 8
+    # a warm start keeps the lattice it starts from, and tries no other
+    q = fit(vol, neurons="auto", bricks="auto", target_rmse=0.1 * float(vol.density.max()), seconds=30, seed=0,
+            max_floats=10000, warm_start=p)
+    assert q.meta["auto_search"]["brick_edge"] == 8 and "coarse_trial" not in q.meta["auto_search"]
+
+
+def test_the_auto_mode_keeps_the_fine_lattice_when_the_coarse_one_renders_no_cheaper(monkeypatch):
+    monkeypatch.setattr(train, "AUTO_COARSE_CELLS", 4)
+    monkeypatch.setattr(train, "AUTO_COARSE_GAIN", 1e-6)       # nothing is cheap enough
+    vol = _volume(_smooth_blob())
+    p = fit(vol, neurons="auto", bricks="auto", target_rmse=0.1 * float(vol.density.max()), seconds=30, seed=0,
+            max_floats=10000)
+    a = p.meta["auto_search"]
+    assert a["brick_edge"] == train.AUTO_BRICK_EDGE and not a["coarse_trial"]["kept"]
+    assert a["target_met"] and a["kernel_cost"] == a["coarse_trial"]["first_kernel_cost"]
+
+
+def test_the_coarse_trial_is_not_tried_on_small_lattices_missed_targets_or_explicit_bricks():
+    prob = type("P", (), {"brick_edge": 4, "shape": (40, 30, 20)})()
+    met = dict(target_met=True)
+    assert train._coarse_trial_edge(prob, "auto", None, False, met) is None       # 10 cells across: small
+    prob.shape = (130, 30, 20)
+    assert train._coarse_trial_edge(prob, "auto", None, False, met) == 9           # ceil(130 / 16)
+    assert train._coarse_trial_edge(prob, "auto", None, False, dict(target_met=False)) is None
+    assert train._coarse_trial_edge(prob, (8, 8, 8), None, False, met) is None
+    assert train._coarse_trial_edge(prob, "auto", object(), False, met) is None    # a warm start
+    assert train._coarse_trial_edge(prob, "auto", None, True, met) is None         # whole_budget

@@ -100,6 +100,10 @@ AUTO_FLOAT_RATIO = 10         # never more floats than grid voxels / this, unles
 AUTO_TARGET_FRACTION = 0.03   # default target: 3 % of the peak density
 AUTO_SMOOTH = 0.25            # bricks under this x target^2 per voxel try fewer units
 AUTO_RESTART = True
+AUTO_COARSE_CELLS = 16        # the coarse-lattice trial: about this many bricks across the longest side
+AUTO_COARSE_MIN_RATIO = 2     # ... tried where its edge is at least this x the first search's
+AUTO_COARSE_SHARE = 0.25      # ... in what the first search took, at least this share of the budget
+AUTO_COARSE_GAIN = 0.9        # ... and kept below this x the first's kernel cost
 AUTO_RESTART_EVERY = 2
 # A warm-started auto fit: round 1 measures the previous frame's nets on this frame (about 2x the
 # target), round 2 trains them as they are, and only then are steps planned, as in a cold search,
@@ -1350,6 +1354,43 @@ def render_cost(grid_shape, edges, units):
     return float(np.mean(vals)) if vals else 0.0
 
 
+def walk_cost(grid_shape, edges, units):
+    """What the compiled kernel pays per ray, over the axis-aligned rays of every voxel column
+    of the tight bounds (the three axes averaged), as mean counts: ``units`` (hidden units
+    evaluated), ``segments`` (net sub-domains: one gather and one record load each) and ``cells``
+    (lattice cells walked).  Unlike :func:`render_cost` every column counts, those that cross no
+    net too, so two lattices over the same bounds compare on the same rays.
+
+    ``units``: (nx, ny, nz) array of units per brick cell (0 = empty)."""
+    units = np.asarray(units, dtype=np.float64).reshape(grid_shape)
+    widths = [np.diff(e).astype(np.float64) for e in edges]
+    out = np.zeros(3)
+    for axis in range(3):
+        o = [w for i, w in enumerate(widths) if i != axis]
+        rays = np.outer(o[0], o[1])
+        per = np.stack([units.sum(axis=axis), (units > 0).sum(axis=axis)])
+        out += [float((per[0] * rays).sum() / rays.sum()), float((per[1] * rays).sum() / rays.sum()),
+                float(grid_shape[axis])]
+    return dict(zip(("units", "segments", "cells"), (out / 3).tolist()))
+
+
+#: The kernel's cost of a net entered (a segment) and of a lattice cell walked, in units
+#: (walk_cost).  Fitted to the frame times of nine auto fits of smoke128 and smoke256 with 4-,
+#: 8- and 16-voxel bricks, one core of an AVX2 EPYC (bench/results/issue10_auto_edges.json):
+#: with cells at 0.08 (the kernel's rdtsc breakdown: 0.66 ns a cell against ~8.5 ns a unit),
+#: least squares gives 4.1 units a segment; 3 and 4 both order every fit of each sample as its
+#: frame time does (correlation 0.95-1.0).
+SEGMENT_UNITS = 3.0
+CELL_UNITS = 0.08
+
+
+def kernel_cost(grid_shape, edges, units):
+    """One number for the kernel's work per ray: units + SEGMENT_UNITS x segments + CELL_UNITS x cells
+    (:func:`walk_cost`); what the auto mode's coarse-lattice trial is judged by."""
+    w = walk_cost(grid_shape, edges, units)
+    return w["units"] + SEGMENT_UNITS * w["segments"] + CELL_UNITS * w["cells"]
+
+
 #: Explicit neurons and bricks may ask for a model of up to this many floats per voxel of the grid.
 MAX_FLOATS_PER_VOXEL = 4
 
@@ -1400,7 +1441,7 @@ def _check_fit_size(volume, neurons, bricks, max_samples, max_floats):
 
 def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, device="cpu", seed=0,
         dtype=None, progress=None, cancel=None, method=None, max_samples=None, max_iter=None, max_floats=None,
-        warm_start=None, whole_budget=False):
+        warm_start=None, whole_budget=False, coarse_trial=True):
     """Fit a neural density proxy to ``volume`` and return a ``Proxy``.
 
     neurons: hidden units per net (default 256 single / 24 per brick), or "auto".
@@ -1421,6 +1462,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
              DEFAULT_MAX_SAMPLES["single"] for one net, ["bricked"] for bricks.
     max_floats: auto mode only: the most floats the proxy may store (default
              the voxel count of the grid / AUTO_FLOAT_RATIO).
+    coarse_trial: auto bricks only: after a search that met its target early,
+             try a coarser lattice and keep the model the kernel renders
+             cheaper (see _coarse_trial); False keeps the first search's.
     warm_start: a Proxy (the previous frame's) whose hidden units start the
              fit: each brick takes the units of the warm net holding its centre
              (see _warm_units); in auto mode also its unit count (see
@@ -1510,6 +1554,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
             else:
                 prob, params, info, search = cold
             search["warm_start_given_up"] = given_up
+        elif coarse_trial and _coarse_trial_edge(prob, bricks, warm_start, whole_budget, search) is not None:
+            prob, params, info, search = _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock,
+                                                       method, max_floats, seconds, prob, params, info, search)
         target_rmse = search["target_rmse"]
     units = [0 if p is None else len(p[1]) for p in params]    # None: a brick auto mode left without a net
     extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
@@ -1527,11 +1574,74 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
     return _build_proxy(volume, prob, params, info, extra)
 
 
-def _prob_render_cost(prob, units):
+def _coarse_trial_edge(prob, bricks, warm, whole_budget, search):
+    """The brick edge of the auto mode's coarse-lattice trial (see _coarse_trial), or None where it
+    is not tried: explicit bricks, a warm start (it keeps its lattice), ``whole_budget``, a missed
+    target, or a lattice already within AUTO_COARSE_CELLS x AUTO_COARSE_MIN_RATIO cells across."""
+    edge = getattr(prob, "brick_edge", None)
+    if bricks != "auto" or warm is not None or whole_budget or not search["target_met"] or not edge:
+        return None
+    coarse = int(math.ceil(max(prob.shape) / AUTO_COARSE_CELLS))
+    return coarse if coarse >= AUTO_COARSE_MIN_RATIO * edge else None
+
+
+def _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock, method, max_floats, seconds,
+                  prob, params, info, search):
+    """After an auto search met its target early on a fine lattice of many cells: the same search
+    on a lattice of about AUTO_COARSE_CELLS bricks across, in at most the time the first took
+    (at least AUTO_COARSE_SHARE of the budget, never past it); the coarse model stands if it meets
+    the target too at a :func:`kernel_cost` below AUTO_COARSE_GAIN x the first's.
+
+    Why: the fine lattice's many small nets are the cheapest in units and floats at tight targets,
+    but each lattice cell a ray walks and each net it enters costs the kernel as well; where the
+    target leaves room, fewer, larger bricks render faster.  Measured on one core of a 2-core AVX2
+    EPYC (bench/results/issue10_auto_edges.json): on smoke256 at a 12 % target the 4-voxel search
+    met it in 41 s at a kernel cost of 82, the 16-voxel trial in 38 s at 44, and the frame took
+    34.7 ms at MRE 0.86 %; on a fresh 256-across bake (s227 frame 30) 19.5 ms against the 4-voxel
+    model's 36.4 ms, at MRE 0.74 against 0.33 %.  At 3 % and 6 % on smoke256 the 16-voxel lattice
+    missed the target in the whole 120 s (6.0 and 6.2 %): there the fine lattice stands.
+    ``search["coarse_trial"]`` records the trial either way."""
+    edge = _coarse_trial_edge(prob, "auto", None, False, search)
+    t0 = clock.elapsed()
+    allowed = min(clock.left(), max(t0, AUTO_COARSE_SHARE * float(seconds)))
+    trial = dict(brick_edge=edge, seconds_allowed=round(float(allowed), 3), first_kernel_cost=search["kernel_cost"])
+    if allowed < AUTO_MIN_ROUND_S * 4:
+        search["coarse_trial"] = dict(trial, kept=False, why="no time left")
+        return prob, params, info, search
+    deadline, strict = clock.deadline, clock.strict
+    clock.deadline = time.perf_counter() + allowed
+    clock.stage = "coarser bricks (fewer cells per ray)"
+    try:
+        cap = _float_cap(int(np.asarray(volume.density).size), max_floats)
+        lowest = 1 if neurons == "auto" else 0
+        coarse_prob = _auto_problem(volume, "auto", search["target_rmse"], cap,
+                                    _net_floats(AUTO_UNITS[0] if lowest else int(neurons or DEFAULT_NEURONS_BRICK)),
+                                    bool(lowest), max_samples, seed, edge=edge)
+        coarse = _auto_fit(torch, volume, neurons, "auto", search["target_rmse"], max_samples, dev, seed, dt, clock,
+                           method, max_floats, None, prob=coarse_prob)
+    finally:
+        clock.deadline, clock.strict = deadline, strict
+    c = coarse[3]
+    kept = bool(c["target_met"] and c["kernel_cost"] < AUTO_COARSE_GAIN * search["kernel_cost"])
+    trial.update(kept=kept, brick_edge=c["brick_edge"], kernel_cost=c["kernel_cost"], target_met=c["target_met"],
+                 reached_rmse=c["reached_rmse"], seconds=round(clock.elapsed() - t0, 3), rounds=len(c["rounds"]))
+    if kept:
+        coarse[3]["coarse_trial"] = dict(trial, first_brick_edge=search["brick_edge"],
+                                         first_reached_rmse=search["reached_rmse"])
+        return coarse
+    search["coarse_trial"] = trial
+    return prob, params, info, search
+
+
+def _unit_cells(prob, units):
     cells = np.zeros(prob.grid)
     for b, h in zip(prob.bricks, units):
         cells[b["index"]] = h
-    return render_cost(prob.grid, prob.edges, cells)
+    return cells
+
+
+def _prob_render_cost(prob, units):
+    return render_cost(prob.grid, prob.edges, _unit_cells(prob, units))
 
 
 def _auto_grid(shape, edge):
@@ -1622,9 +1732,9 @@ def _nets_needed(mask, abs_d, sq_d, edges, budget_sse):
     return int(np.count_nonzero(occ)) - int(np.count_nonzero(drop))
 
 
-def _auto_problem(volume, bricks, target_rmse, cap, net_floats, drops, max_samples, seed):
+def _auto_problem(volume, bricks, target_rmse, cap, net_floats, drops, max_samples, seed, edge=None):
     """The auto search's problem: the brick grid ``bricks`` when given, else bricks of
-    AUTO_BRICK_EDGE voxels a side on a lattice anchored in world space, coarsened (counted
+    ``edge`` (default AUTO_BRICK_EDGE) voxels a side on a lattice anchored in world space, coarsened (counted
     before anything is built) while even the smallest nets, ``net_floats`` each, would not
     fit the float cap ``cap``.  With ``drops`` the bricks the drop rule leaves without a net
     take no floats, so they are not counted.  Every voxel of a brick is sampled, with its
@@ -1640,7 +1750,7 @@ def _auto_problem(volume, bricks, target_rmse, cap, net_floats, drops, max_sampl
         abs_d, sq_d = np.abs(tight_d), tight_d * tight_d
         del tight_d
     anchor = _lattice_anchor(volume.index_to_world)
-    edge = AUTO_BRICK_EDGE
+    edge = int(edge or AUTO_BRICK_EDGE)
     while True:
         edges = _anchored_edges(offset, mask.shape, edge, anchor)
         if all(len(x) <= 2 for x in edges):
@@ -1652,7 +1762,9 @@ def _auto_problem(volume, bricks, target_rmse, cap, net_floats, drops, max_sampl
         edge = int(math.ceil(edge * 1.5))
     if drops:
         del abs_d, sq_d
-    return _Problem(volume, None, max_samples, rng, corners=True, edges=edges)
+    prob = _Problem(volume, None, max_samples, rng, corners=True, edges=edges)
+    prob.brick_edge = edge
+    return prob
 
 
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
@@ -1697,7 +1809,11 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     points higher.  The target was missed either way; ``whole_budget=True``
     trains on to the end instead.)  The result says the reached RMSE, the target and why
     it stopped (``stopped``: "target met", "budget", "float cap" or "no
-    progress") either way.
+    progress") either way, its brick edge and its :func:`kernel_cost`.
+
+    When this search meets the target early on a lattice of many cells,
+    :func:`fit` runs it once more on a lattice about AUTO_COARSE_CELLS bricks
+    across and keeps whichever renders cheaper (:func:`_coarse_trial`).
     """
     d = np.asarray(volume.density)
     if target_rmse is None:
@@ -1710,7 +1826,10 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     lowest = 1 if ladder[0] == 0 else 0        # the smallest real net
     fl = [0 if h == 0 else _net_floats(h) for h in ladder]
     if prob is None:      # (given: the same volume's problem, built by a call before, a warm start given up)
-        prob = _auto_problem(volume, bricks, target_rmse, cap, fl[lowest], bool(lowest), max_samples, seed)
+        # a warm start keeps its lattice (the previous frame's brick edge, coarse if its trial won)
+        edge = (warm.meta.get("auto_search") or {}).get("brick_edge") if warm is not None else None
+        prob = _auto_problem(volume, bricks, target_rmse, cap, fl[lowest], bool(lowest), max_samples, seed,
+                             edge=edge)
     cap_total = cap
     cap = max(1, cap - _lattice_floats(prob.grid))     # what the nets may take
     B = len(prob.bricks)
@@ -1911,7 +2030,8 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     elif stopped is None:
         stopped = "budget" if clock.left() <= AUTO_MIN_ROUND_S else "no progress"
     search = dict(target_rmse=float(target_rmse), reached_rmse=rmse, target_met=met, max_floats=int(cap_total),
-                  stopped=stopped,
+                  stopped=stopped, brick_edge=getattr(prob, "brick_edge", None),
+                  kernel_cost=kernel_cost(prob.grid, prob.edges, _unit_cells(prob, units)),
                   rounds=rounds, units_ladder=list(ladder), dropped_at_start=int(dropped),
                   rule="per-brick units: up where the error misses (paid for at the float cap by steps down "
                        "where they cost least), down where smooth, none where the density is worth less "
