@@ -78,13 +78,14 @@ MODES = {
         # (the fit had converged on its samples), 8^3 x 16, 40 s: 1.18 %; 8^3 x 8 with 4x the default
         # samples (max_samples 524288), 60 s: 0.94 %.  So every fit gets that sample budget.
         proxies=[((8, 8, 8), 4, 45), ((4, 4, 4), 16, 60), ((8, 8, 8), 8, 60), ((8, 8, 8), 16, 100),
-                 ("auto", 0.03, 120), ("auto", 0.06, 120)],
-        # per rung below smoke256 (smoke256 reuses the Pareto fits of the same (bricks, neurons)).  Tried: an
-        # auto rung at 12 % of the peak as well, for a cheaper proxy at MRE <= 1 %.  On an AVX2 EPYC it
-        # changed no choice: on smoke64 it is the 6 % fit (both at the smallest nets), and on smoke256 its
-        # 30 units per ray on 4-voxel bricks rendered in 61.0 ms at MRE 0.32 %, slower than 8^3 x 8's 53
-        # units in 43.7 ms: there the auto fit's many small nets cost lattice steps and segments, not units.
-        candidates=[((4, 4, 4), 16), ((8, 8, 8), 8), ((8, 8, 8), 16), ("auto", 0.03), ("auto", 0.06)],
+                 ("auto", 0.03, 120), ("auto", 0.06, 120), ("auto", 0.12, 120)],
+        # per rung below smoke256 (smoke256 reuses the Pareto fits of the same (bricks, neurons)).  The auto
+        # rung at 12 % of the peak: before the auto mode's coarse-lattice trial (train._coarse_trial) it
+        # changed no choice (on smoke256 its 30 units per ray on 4-voxel bricks rendered in 61.0 ms at MRE
+        # 0.32 %, slower than 8^3 x 8's 53 units in 43.7 ms: the many small nets cost lattice steps and
+        # segments, not units); with it, smoke256 keeps 16-voxel bricks there.
+        candidates=[((4, 4, 4), 16), ((8, 8, 8), 8), ((8, 8, 8), 16), ("auto", 0.03), ("auto", 0.06),
+                    ("auto", 0.12)],
         fixed=((8, 8, 8), 8),
         rung_seconds={"smoke64": 45, "smoke128": 45},
         max_iter=None, max_samples=524288, lanes=4096, loop_repeats=400,
@@ -224,6 +225,10 @@ class Rung:
                "units_per_crossing_ray": float(units[crossing].mean()) if crossing.any() else 0.0,
                "units_counted_on_every": every,
                "mre_0.1": s["mre_0.1"], "T_err_p99": s["T_err_p99"]}
+        a = p.meta.get("auto_search") or {}
+        if auto:       # the lattice the auto mode kept, and its coarse-lattice trial (train._coarse_trial)
+            rec.update(brick_edge=a.get("brick_edge"), kernel_cost=a.get("kernel_cost"),
+                       coarse_trial=a.get("coarse_trial"))
         self.proxies[key] = (p, rec)
         _log(f"{self.name}: fit {label(bricks, neurons)} in {wall:.0f} s (budget {seconds} s): "
              f"MRE {s['mre_0.1']:.4f}, {rec['units_per_crossing_ray']:.0f} units/ray, {rec['floats']} floats", quiet)
