@@ -2,7 +2,7 @@
 volumes that are not in samples/, measured the way a user would see it.
 
     python bench/bench_auto.py SCENE.blend --frame 30 [--seconds 120] [--target 0.03]
-                               [--resolution WxH] [--out results.json]
+                               [--resolution WxH] [--no-coarse-trial] [--out results.json]
     python bench/bench_auto.py VOLUME.npz --camera-json camera.json ...
 
 Bake a fresh volume with Blender's Mantaflow first (noise on):
@@ -80,6 +80,8 @@ def main(argv=None):
     ap.add_argument("--target", type=float, default=0.03, help="target RMSE as a fraction of the peak")
     ap.add_argument("--resolution", default=None, help="WxH (default: the camera's own size)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-coarse-trial", action="store_true",
+                    help="keep the first search's lattice (fit(coarse_trial=False)), for a side-by-side")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
     from qnet_addon.cli import load_input
@@ -90,11 +92,13 @@ def main(argv=None):
     peak = float(np.max(vol.density))
     load0 = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), time.process_time()
-    p = fit(vol, neurons="auto", bricks="auto", seconds=a.seconds, target_rmse=a.target * peak, seed=a.seed)
+    p = fit(vol, neurons="auto", bricks="auto", seconds=a.seconds, target_rmse=a.target * peak, seed=a.seed,
+            coarse_trial=not a.no_coarse_trial)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     r = measure(p, vol, camera, res, wall, cpu)
     r.update(input=a.input, frame=a.frame, resolution=list(res), commit=report.commit(), seconds_budget=a.seconds,
-             loadavg_at_start=load0,
+             loadavg_at_start=load0, coarse_trial_allowed=not a.no_coarse_trial,
+             **{k: p.meta["auto_search"].get(k) for k in ("brick_edge", "kernel_cost", "stopped", "coarse_trial")},
              rounds=p.meta["auto_search"]["rounds"])
     print(json.dumps({k: v for k, v in r.items() if k != "rounds"}, indent=1))
     if a.out:
