@@ -1375,11 +1375,12 @@ def walk_cost(grid_shape, edges, units):
 
 
 #: The kernel's cost of a net entered (a segment) and of a lattice cell walked, in units
-#: (walk_cost).  Fitted to the frame times of nine auto fits of smoke128 and smoke256 with 4-,
-#: 8- and 16-voxel bricks, one core of an AVX2 EPYC (bench/results/issue10_auto_edges.json):
-#: with cells at 0.08 (the kernel's rdtsc breakdown: 0.66 ns a cell against ~8.5 ns a unit),
-#: least squares gives 4.1 units a segment; 3 and 4 both order every fit of each sample as its
-#: frame time does (correlation 0.95-1.0).
+#: (walk_cost).  From the frame times of nine auto fits of smoke128 and smoke256 with 4-, 8- and
+#: 16-voxel bricks, one core of an AVX2 EPYC (bench/bench_auto_edges.py,
+#: bench/results/issue10_auto_edges.json): with cells at 0.08 (the kernel's rdtsc breakdown:
+#: 0.66 ns a cell against ~8.5 ns a unit), least squares puts a segment at 5.0 units (rms
+#: residual 1.9 ms; 4.1 in an earlier run of the same fits); 3 orders every sample's fits as
+#: their frame times do in both runs, 5 did not in the earlier one.
 SEGMENT_UNITS = 3.0
 CELL_UNITS = 0.08
 
