@@ -3,6 +3,7 @@
 Tiny grids, short fits, fixed seeds; iteration caps (max_iter) wherever a
 result must not depend on the machine's speed.
 """
+import math
 import sys
 import threading
 import time
@@ -707,6 +708,7 @@ def test_missing_torch_gives_install_sentence(monkeypatch):
 
 # ------------------------------------------------------------------ no hang
 _HANG_SCRIPT = r"""
+import math
 import sys
 import numpy as np
 import torch
@@ -1029,3 +1031,25 @@ def test_the_coarse_trial_is_not_tried_on_small_lattices_missed_targets_or_expli
     assert train._coarse_trial_edge(prob, (8, 8, 8), None, False, met) is None
     assert train._coarse_trial_edge(prob, "auto", object(), False, met) is None    # a warm start
     assert train._coarse_trial_edge(prob, "auto", None, True, met) is None         # whole_budget
+
+
+def test_a_coarse_trial_out_of_reach_stops_early_and_the_first_model_stands(monkeypatch):
+    # a smooth blob with a sharp one in it, every net starting at one unit: the 16-voxel trial needs
+    # several rounds to meet 1 %.  Left alone it gets there and is kept; when the pace test says
+    # "out of reach" it stops after its first round and the 4-voxel model stands.
+    monkeypatch.setattr(train, "AUTO_COARSE_CELLS", 2)
+    monkeypatch.setattr(train, "AUTO_START_UNITS", 1)
+    vol = _volume(_smooth_blob() + _blob(32, centre=(9.0, 20.0, 11.0), sigma=1.0, amp=0.8, cut=0.02))
+
+    def run():
+        return fit(vol, neurons="auto", bricks="auto", target_rmse=0.01 * float(vol.density.max()), seconds=30,
+                   seed=0, max_floats=10000).meta["auto_search"]
+
+    a = run()
+    assert a["coarse_trial"]["kept"] and a["coarse_trial"]["rounds"] > 1 and a["brick_edge"] == 16
+    monkeypatch.setattr(train, "_reachable_rmse", lambda rounds, seconds_left: math.inf)
+    a = run()
+    trial = a["coarse_trial"]
+    assert trial["stopped"] == "out of reach" and trial["rounds"] == 1 and not trial["kept"]
+    assert trial["seconds"] < trial["seconds_allowed"]
+    assert a["brick_edge"] == train.AUTO_BRICK_EDGE and a["target_met"]

@@ -1591,7 +1591,9 @@ def _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock, met
     """After an auto search met its target early on a fine lattice of many cells: the same search
     on a lattice of about AUTO_COARSE_CELLS bricks across, in at most the time the first took
     (at least AUTO_COARSE_SHARE of the budget, never past it); the coarse model stands if it meets
-    the target too at a :func:`kernel_cost` below AUTO_COARSE_GAIN x the first's.
+    the target too at a :func:`kernel_cost` below AUTO_COARSE_GAIN x the first's.  The trial stops
+    early ("out of reach") once even its best pace of the last two rounds, held for the time it has
+    left, would not reach the target (:func:`_reachable_rmse`, the float-cap stop's test).
 
     Why: the fine lattice's many small nets are the cheapest in units and floats at tight targets,
     but each lattice cell a ray walks and each net it enters costs the kernel as well; where the
@@ -1619,13 +1621,14 @@ def _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock, met
                                     _net_floats(AUTO_UNITS[0] if lowest else int(neurons or DEFAULT_NEURONS_BRICK)),
                                     bool(lowest), max_samples, seed, edge=edge)
         coarse = _auto_fit(torch, volume, neurons, "auto", search["target_rmse"], max_samples, dev, seed, dt, clock,
-                           method, max_floats, None, prob=coarse_prob)
+                           method, max_floats, None, prob=coarse_prob, pace_stop=True)
     finally:
         clock.deadline, clock.strict = deadline, strict
     c = coarse[3]
     kept = bool(c["target_met"] and c["kernel_cost"] < AUTO_COARSE_GAIN * search["kernel_cost"])
     trial.update(kept=kept, brick_edge=c["brick_edge"], kernel_cost=c["kernel_cost"], target_met=c["target_met"],
-                 reached_rmse=c["reached_rmse"], seconds=round(clock.elapsed() - t0, 3), rounds=len(c["rounds"]))
+                 reached_rmse=c["reached_rmse"], stopped=c["stopped"], seconds=round(clock.elapsed() - t0, 3),
+                 rounds=len(c["rounds"]))
     if kept:
         coarse[3]["coarse_trial"] = dict(trial, first_brick_edge=search["brick_edge"],
                                          first_reached_rmse=search["reached_rmse"])
@@ -1769,7 +1772,7 @@ def _auto_problem(volume, bricks, target_rmse, cap, net_floats, drops, max_sampl
 
 
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
-              warm=None, whole_budget=False, prob=None):
+              warm=None, whole_budget=False, prob=None, pace_stop=False):
     """Adaptive search for the least render cost that meets the target.
 
     The grid: ``bricks`` when given, else bricks of about AUTO_BRICK_EDGE
@@ -1810,7 +1813,8 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     points higher.  The target was missed either way; ``whole_budget=True``
     trains on to the end instead.)  The result says the reached RMSE, the target and why
     it stopped (``stopped``: "target met", "budget", "float cap" or "no
-    progress") either way, its brick edge and its :func:`kernel_cost`.
+    progress"; with ``pace_stop``, the coarse trial's, also "out of reach") either way, its brick
+    edge and its :func:`kernel_cost`.
 
     When this search meets the target early on a lattice of many cells,
     :func:`fit` runs it once more on a lattice about AUTO_COARSE_CELLS bricks
@@ -1989,6 +1993,9 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
             if reach > target_rmse:
                 stopped = "float cap"
                 break              # at the cap, and even the best recent pace would not get there in time
+        if pace_stop and total > budget_sse and _reachable_rmse(rounds, clock.left()) > target_rmse:
+            stopped = "out of reach"
+            break                  # (a coarse trial) even the best recent pace would not get there in time
         # next round
         trial = level.copy()
         todo = np.zeros(B, dtype=bool)
