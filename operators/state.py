@@ -138,7 +138,8 @@ class QNET_PG_settings(PropertyGroup):
     fit_frame_start: IntProperty(name="First", default=1, min=0, description="First frame of the fit's custom range")
     fit_frame_end: IntProperty(name="Last", default=250, min=0, description="Last frame of the fit's custom range")
     target_error: FloatProperty(name="Target Error", default=3.0, min=0.001, max=100.0, subtype='PERCENTAGE',
-                                description="Target density RMSE, in percent of the maximum density")
+                                description="Target density RMSE, in percent of the maximum density. A looser "
+                                            "target lets the auto mode keep larger bricks, which render faster")
     # ---------------------------------------------------------------- render
     method: EnumProperty(name="Method", default='BOTH', items=METHOD_ITEMS,
                          description="How to render the optical depth")

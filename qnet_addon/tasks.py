@@ -145,6 +145,7 @@ def model_summary(proxy):
         "seconds": m.get("seconds"), "floats": floats, "voxel_floats": voxels,
         "compression": (voxels / floats) if floats else 0.0,
         "shortfall": shortfall_text(m), "stopped": (m.get("auto_search") or {}).get("stopped"),
+        "brick_edge": (m.get("auto_search") or {}).get("brick_edge"),
     }
 
 

@@ -1004,6 +1004,8 @@ def test_the_auto_mode_keeps_a_coarser_lattice_where_the_target_leaves_room(monk
     assert a["kernel_cost"] == trial["kernel_cost"]
     assert {int(w) for e in p.lattice()[0] for w in np.diff(e)} <= set(range(1, 9))
     assert max(int(w) for e in p.lattice()[0] for w in np.diff(e)) == 8
+    from qnet_addon import tasks
+    assert tasks.model_summary(p)["brick_edge"] == 8          # what the panel shows
     # a warm start keeps the lattice it starts from, and tries no other
     q = fit(vol, neurons="auto", bricks="auto", target_rmse=0.1 * float(vol.density.max()), seconds=30, seed=0,
             max_floats=10000, warm_start=p)

@@ -252,7 +252,8 @@ class QNET_PT_results(_Sub):
                 col.label(text=f"Target {fit.get('target_rmse') or 0:.4g} missed: {why}", icon='ERROR')
             col.label(text=f"{fit.get('floats')} floats vs {fit.get('voxel_floats')} voxels "
                            f"({fit.get('compression', 0):.1f}x smaller)")
-            col.label(text=f"{fit.get('nets')} net(s) of {fit.get('neurons')} neurons, "
+            edge = f" on {fit['brick_edge']}-voxel bricks" if fit.get("brick_edge") else ""
+            col.label(text=f"{fit.get('nets')} net(s) of {fit.get('neurons')} neurons{edge}, "
                            f"{fit.get('method')}, {fit.get('seconds') or 0:.1f} s")
         else:
             col.label(text="No model yet", icon='INFO')
