@@ -1055,3 +1055,22 @@ def test_a_coarse_trial_out_of_reach_stops_early_and_the_first_model_stands(monk
     assert trial["stopped"] == "out of reach" and trial["rounds"] == 1 and not trial["kept"]
     assert trial["seconds"] < trial["seconds_allowed"]
     assert a["brick_edge"] == train.AUTO_BRICK_EDGE and a["target_met"]
+
+
+def test_the_coarse_trial_reports_its_stage_and_a_cancel_in_it_stops_the_fit(monkeypatch):
+    monkeypatch.setattr(train, "AUTO_COARSE_CELLS", 4)
+    vol = _volume(_smooth_blob())
+    stop = threading.Event()
+    stages = []
+
+    def progress(p):
+        stages.append(p["stage"])
+        if p["stage"].startswith("coarser bricks"):
+            stop.set()
+
+    t0 = time.perf_counter()
+    with pytest.raises(FitCancelled):
+        fit(vol, neurons="auto", bricks="auto", target_rmse=0.1 * float(vol.density.max()), seconds=30, seed=0,
+            max_floats=10000, progress=progress, cancel=stop)
+    assert any(s.startswith("coarser bricks") for s in stages)
+    assert time.perf_counter() - t0 < 30                          # it did not run the trial out

@@ -281,6 +281,7 @@ class _Clock:
         self.cancelled = cancel_test(cancel)
         self.last = -1e9
         self.stage = "prepare"
+        self.prefix = ""          # put before the trainers' stages (the coarse trial's)
         self.iteration = 0
         self.loss = float("nan")
         self.rmse = float("nan")
@@ -683,7 +684,7 @@ class _Trainer:
         self.stall_window = STALL_WINDOW * (20 if method == "adam" else 1)
         self.stalled = False
         self.reached = False
-        self.clock.stage = "training"
+        self.clock.stage = self.clock.prefix + "training"
         self.clock.iteration = 0
         self.clock.tick(force=True)
         if max_iter is not None and max_iter <= 0:
@@ -1143,7 +1144,7 @@ def _parallel(torch, clock, prob, tasks, workers):
                     with lock:
                         running = [clocks[j] for j in clocks if out[j] is None]
                     if running:
-                        clock.stage = running[0].stage
+                        clock.stage = clock.prefix + running[0].stage
                         clock.iteration = max(c.iteration for c in running)
                         clock.loss = float(sum(c.loss for c in running))
                         clock.rmse = math.sqrt(max(clock.loss, 0.0)) * prob.y_scale
@@ -1613,7 +1614,7 @@ def _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock, met
         return prob, params, info, search
     deadline, strict = clock.deadline, clock.strict
     clock.deadline = time.perf_counter() + allowed
-    clock.stage = "coarser bricks (fewer cells per ray)"
+    clock.stage = clock.prefix = f"coarser bricks ({edge} voxels, fewer cells per ray): "
     try:
         cap = _float_cap(int(np.asarray(volume.density).size), max_floats)
         lowest = 1 if neurons == "auto" else 0
@@ -1623,7 +1624,7 @@ def _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock, met
         coarse = _auto_fit(torch, volume, neurons, "auto", search["target_rmse"], max_samples, dev, seed, dt, clock,
                            method, max_floats, None, prob=coarse_prob, pace_stop=True)
     finally:
-        clock.deadline, clock.strict = deadline, strict
+        clock.deadline, clock.strict, clock.prefix = deadline, strict, ""
     c = coarse[3]
     kept = bool(c["target_met"] and c["kernel_cost"] < AUTO_COARSE_GAIN * search["kernel_cost"])
     trial.update(kept=kept, brick_edge=c["brick_edge"], kernel_cost=c["kernel_cost"], target_met=c["target_met"],
@@ -1941,7 +1942,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         # The round's batches (a group of one unit count each, a large one in shards) run side
         # by side on torch's threads, the longest time share first; each keeps its own share.
         flat = sorted(((t, secs) for _, _, ts, _, secs in batches for t in ts), key=lambda ts: -ts[1])
-        clock.stage = f"auto round {rnd}: {len(idx)} bricks in {len(batches)} groups"
+        clock.stage = f"{clock.prefix}auto round {rnd}: {len(idx)} bricks in {len(batches)} groups"
         res = _parallel(torch, clock, prob, [t for t, _ in flat], _workers(torch, dev)) if flat else []
         by_task = {id(t): r for (t, _), r in zip(flat, res)}
         for lv, members, tasks, join, _ in batches:
