@@ -1336,19 +1336,26 @@ def _lattice_floats(grid):
     return int(sum(int(n) + 1 for n in grid)) + 2
 
 
+def _columns(grid_shape, edges, units):
+    """Per axis, the brick columns along it: (units summed along each, nets along each, voxel
+    columns in each), the axis-aligned rays that render_cost and walk_cost average over.
+
+    ``units``: (nx, ny, nz) array of units per brick cell (0 = empty)."""
+    units = np.asarray(units, dtype=np.float64).reshape(grid_shape)
+    widths = [np.diff(e).astype(np.float64) for e in edges]
+    for axis in range(3):
+        o = [w for i, w in enumerate(widths) if i != axis]
+        yield units.sum(axis=axis), (units > 0).sum(axis=axis), np.outer(o[0], o[1])
+
+
 def render_cost(grid_shape, edges, units):
     """Mean hidden units a ray evaluates, summed over the bricks it crosses,
     over the axis-aligned rays through the tight bounds that cross a brick
     with units (one ray per voxel column, the three axes averaged).
 
     ``units``: (nx, ny, nz) array of units per brick cell (0 = empty)."""
-    units = np.asarray(units, dtype=np.float64).reshape(grid_shape)
-    widths = [np.diff(e).astype(np.float64) for e in edges]
     vals = []
-    for axis in range(3):
-        per_ray = units.sum(axis=axis)                      # units along a ray of this brick column
-        o = [w for i, w in enumerate(widths) if i != axis]
-        rays = np.outer(o[0], o[1])                         # voxel columns in each brick column
+    for per_ray, _, rays in _columns(grid_shape, edges, units):
         hit = per_ray > 0
         if hit.any():
             vals.append(float((per_ray[hit] * rays[hit]).sum() / rays[hit].sum()))
@@ -1363,14 +1370,9 @@ def walk_cost(grid_shape, edges, units):
     net too, so two lattices over the same bounds compare on the same rays.
 
     ``units``: (nx, ny, nz) array of units per brick cell (0 = empty)."""
-    units = np.asarray(units, dtype=np.float64).reshape(grid_shape)
-    widths = [np.diff(e).astype(np.float64) for e in edges]
     out = np.zeros(3)
-    for axis in range(3):
-        o = [w for i, w in enumerate(widths) if i != axis]
-        rays = np.outer(o[0], o[1])
-        per = np.stack([units.sum(axis=axis), (units > 0).sum(axis=axis)])
-        out += [float((per[0] * rays).sum() / rays.sum()), float((per[1] * rays).sum() / rays.sum()),
+    for axis, (per_ray, nets, rays) in enumerate(_columns(grid_shape, edges, units)):
+        out += [float((per_ray * rays).sum() / rays.sum()), float((nets * rays).sum() / rays.sum()),
                 float(grid_shape[axis])]
     return dict(zip(("units", "segments", "cells"), (out / 3).tolist()))
 
@@ -1556,9 +1558,9 @@ def fit(volume, neurons=None, bricks=None, seconds=60.0, target_rmse=None, devic
             else:
                 prob, params, info, search = cold
             search["warm_start_given_up"] = given_up
-        elif coarse_trial and _coarse_trial_edge(prob, bricks, warm_start, whole_budget, search) is not None:
+        elif coarse_trial and (edge := _coarse_trial_edge(prob, bricks, warm_start, whole_budget, search)):
             prob, params, info, search = _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock,
-                                                       method, max_floats, seconds, prob, params, info, search)
+                                                       method, max_floats, seconds, edge, prob, params, info, search)
         target_rmse = search["target_rmse"]
     units = [0 if p is None else len(p[1]) for p in params]    # None: a brick auto mode left without a net
     extra = dict(seed=int(seed), dtype=str(dt).replace("torch.", ""), device=str(dev), torch_threads=threads,
@@ -1588,7 +1590,7 @@ def _coarse_trial_edge(prob, bricks, warm, whole_budget, search):
 
 
 def _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock, method, max_floats, seconds,
-                  prob, params, info, search):
+                  edge, prob, params, info, search):
     """After an auto search met its target early on a fine lattice of many cells: the same search
     on a lattice of about AUTO_COARSE_CELLS bricks across, in at most the time the first took
     (at least AUTO_COARSE_SHARE of the budget, never past it); the coarse model stands if it meets
@@ -1604,8 +1606,8 @@ def _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock, met
     34.7 ms at MRE 0.86 %; on a fresh 256-across bake (s227 frame 30) 19.5 ms against the 4-voxel
     model's 36.4 ms, at MRE 0.74 against 0.33 %.  At 3 % and 6 % on smoke256 the 16-voxel lattice
     missed the target in the whole 120 s (6.0 and 6.2 %): there the fine lattice stands.
-    ``search["coarse_trial"]`` records the trial either way."""
-    edge = _coarse_trial_edge(prob, "auto", None, False, search)
+    ``search["coarse_trial"]`` records the trial either way.  ``edge``: its brick edge
+    (:func:`_coarse_trial_edge`)."""
     t0 = clock.elapsed()
     allowed = min(clock.left(), max(t0, AUTO_COARSE_SHARE * float(seconds)))
     trial = dict(brick_edge=edge, seconds_allowed=round(float(allowed), 3), first_kernel_cost=search["kernel_cost"])
@@ -1616,13 +1618,8 @@ def _coarse_trial(torch, volume, neurons, max_samples, dev, seed, dt, clock, met
     clock.deadline = time.perf_counter() + allowed
     clock.stage = clock.prefix = f"coarser bricks ({edge} voxels, fewer cells per ray): "
     try:
-        cap = _float_cap(int(np.asarray(volume.density).size), max_floats)
-        lowest = 1 if neurons == "auto" else 0
-        coarse_prob = _auto_problem(volume, "auto", search["target_rmse"], cap,
-                                    _net_floats(AUTO_UNITS[0] if lowest else int(neurons or DEFAULT_NEURONS_BRICK)),
-                                    bool(lowest), max_samples, seed, edge=edge)
         coarse = _auto_fit(torch, volume, neurons, "auto", search["target_rmse"], max_samples, dev, seed, dt, clock,
-                           method, max_floats, None, prob=coarse_prob, pace_stop=True)
+                           method, max_floats, None, edge=edge, pace_stop=True)
     finally:
         clock.deadline, clock.strict, clock.prefix = deadline, strict, ""
     c = coarse[3]
@@ -1773,11 +1770,11 @@ def _auto_problem(volume, bricks, target_rmse, cap, net_floats, drops, max_sampl
 
 
 def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, seed, dt, clock, method, max_floats,
-              warm=None, whole_budget=False, prob=None, pace_stop=False):
+              warm=None, whole_budget=False, prob=None, pace_stop=False, edge=None):
     """Adaptive search for the least render cost that meets the target.
 
-    The grid: ``bricks`` when given, else bricks of about AUTO_BRICK_EDGE
-    voxels a side over the tight bounds (coarsened while even the smallest nets
+    The grid: ``bricks`` when given, else bricks of about ``edge`` (default: a
+    warm start's, else AUTO_BRICK_EDGE) voxels a side over the tight bounds (coarsened while even the smallest nets
     would not fit the float cap).  Empty bricks get nothing.  With
     ``neurons="auto"`` the unit ladder starts at 0 (no net): a brick whose
     whole density is worth less than its net is dropped, its error known
@@ -1832,8 +1829,10 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     lowest = 1 if ladder[0] == 0 else 0        # the smallest real net
     fl = [0 if h == 0 else _net_floats(h) for h in ladder]
     if prob is None:      # (given: the same volume's problem, built by a call before, a warm start given up)
-        # a warm start keeps its lattice (the previous frame's brick edge, coarse if its trial won)
-        edge = (warm.meta.get("auto_search") or {}).get("brick_edge") if warm is not None else None
+        # ``edge`` (a coarse trial's), else a warm start keeps its lattice (the previous frame's
+        # brick edge, coarse if its trial won), else AUTO_BRICK_EDGE
+        if edge is None and warm is not None:
+            edge = (warm.meta.get("auto_search") or {}).get("brick_edge")
         prob = _auto_problem(volume, bricks, target_rmse, cap, fl[lowest], bool(lowest), max_samples, seed,
                              edge=edge)
     cap_total = cap
