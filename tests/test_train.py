@@ -129,7 +129,7 @@ def test_fitted_proxy_output_layer_is_least_squares_for_its_hidden_layer():
 
 
 
-def test_kaufman_gauss_newton_matrix_is_j_transpose_p_j():
+def test_kaufman_gauss_newton_matrix_is_j_transpose_p_j(monkeypatch):
     """J^T J - M^T G^-1 M, formed chunk by chunk, is J^T P J with P = I - Phi G^-1 Phi^T the
     explicit projector off the weighted features' span (G with the output layer's ridge); the
     gradient is J^T r either way."""
@@ -137,10 +137,13 @@ def test_kaufman_gauss_newton_matrix_is_j_transpose_p_j():
     prob = train._Problem(vol, None, 1 << 20, np.random.default_rng(0))
     tr = train._Trainer(torch, prob, 6, torch.float64, torch.device("cpu"), 0, train._Clock(60, None, None))
     tr.w2, tr.b2, _ = tr.project(tr.W1, tr.b1)
-    JtJ_k, g_k = tr._normal_equations(False, True, chunk=300)      # several chunks
-    JtJ_p, g_p = tr._normal_equations(False, False, chunk=300)
+    monkeypatch.setattr(train, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(train, "BLOCK_ELEMS", 300 * 4 * 6)       # chunks of 300 samples
+    assert tr._blocks(4 * 6)[1] == 300 < tr.U.shape[1]
+    JtJ_k, g_k = tr._normal_equations(False, True)      # several chunks
+    JtJ_p, g_p = tr._normal_equations(False, False)
     S = tr.feats(tr.W1, tr.b1)
-    J = tr._jac(S, slice(None), tr.w2, False)[0].numpy()
+    J = tr._jac(S, tr.U, tr.sw, tr.w2, False)[0].numpy()
     sw = tr.sw[0].numpy()
     Phi = np.hstack([S[0].numpy(), np.ones((S.shape[1], 1))]) * sw[:, None]
     G = Phi.T @ Phi
@@ -157,31 +160,82 @@ def test_kaufman_gauss_newton_matrix_is_j_transpose_p_j():
     assert np.trace(JtJ_k[0].numpy()) < np.trace(JtJ_p[0].numpy())
 
 
-def test_lm_steps_start_from_their_hidden_layers_own_projection():
+def test_tiles_leave_each_bricks_sums_as_they_are(monkeypatch):
+    """The trainer's products run tile by tile (runs of bricks x sample chunks, _blocks): a
+    brick's projection and Gauss-Newton system are the same, to rounding, whether it trains
+    in a batch of one or of many, in chunks of its samples or in tiles of several bricks."""
+    rng = np.random.default_rng(5)
+    d = sum(_blob(20, centre=tuple(c), sigma=1.5, amp=0.6, cut=1e-2) for c in rng.uniform(3, 17, (12, 3)))
+    prob = train._Problem(_volume(d), 4, 1 << 20, np.random.default_rng(0), corners=True)
+    clock = train._Clock(60, None, None)
+    batch = train._Trainer(torch, prob, 6, torch.float32, torch.device("cpu"), 0, clock)
+    N, P = batch.U.shape[1], 4 * 6
+    assert batch.B > 8
+
+    def systems(tr, k=slice(None)):
+        if k != slice(None):       # a lone brick, with the batch's initial units (they are drawn per batch)
+            tr.W1, tr.b1 = batch.W1[k].clone(), batch.b1[k].clone()
+        w2, b2, loss, st = tr.project(tr.W1, tr.b1, state=True)
+        tr.w2, tr.b2 = w2, b2
+        return (w2, loss) + tr._normal_equations(False, True, st)
+
+    monkeypatch.setattr(train, "BLOCK_MIN_ROWS", 1)
+    results = []
+    for elems, per, chunk in ((50 * P, 1, 50), (3 * N * P, 3, 3 * N)):     # chunks of samples; 3 bricks a tile
+        monkeypatch.setattr(train, "BLOCK_ELEMS", elems)
+        blocks, c = batch._blocks(P)
+        assert c == chunk and blocks[0] == slice(0, per) and len(blocks) == -(-batch.B // per)
+        whole = systems(batch)
+        results.append(whole)
+        for k in (0, 5, batch.B - 1):
+            lone = train._Trainer(torch, prob, 6, torch.float32, torch.device("cpu"), 0, clock,
+                                  bricks=[prob.bricks[k]])
+            for a, b in zip(systems(lone, slice(k, k + 1)), whole):
+                _close_per_brick(a, b[k:k + 1])
+    for a, b in zip(*results):
+        _close_per_brick(a, b)
+
+
+def _close_per_brick(a, b, rel=1e-3):
+    # per brick, to 1e-3 of its largest entry (the gradient J^T r near a fit cancels: float32 residuals)
+    a, b = a.reshape(len(a), -1), b.reshape(len(b), -1)
+    assert bool(((a - b).abs().amax(dim=1) <= rel * b.abs().amax(dim=1)).all())
+
+
+@pytest.mark.parametrize("tile_elems", [None, 189 * 24])
+def test_lm_steps_start_from_their_hidden_layers_own_projection(monkeypatch, tile_elems):
     """vp-lm's Gauss-Newton system takes the features, fit and Gram factor its last accepted
     projection left (reuse_projection): at every step they are those of the current hidden
     layer, on steps that moved some bricks and rejected others too (the per-brick merge), and
-    the system equals the one computed afresh."""
+    the system equals the one computed afresh.  Also when a step runs in many tiles of a few
+    bricks each, updated in place one after the other (``tile_elems``)."""
+    if tile_elems is not None:
+        monkeypatch.setattr(train, "BLOCK_ELEMS", tile_elems)
     rng = np.random.default_rng(4)
     d = sum(_blob(20, centre=tuple(c), sigma=1.5, amp=0.6, cut=1e-2) for c in rng.uniform(3, 17, (12, 3)))
     prob = train._Problem(_volume(d), 4, 1 << 20, np.random.default_rng(0), corners=True)
     seen = dict(steps=0, partial=0, prev=None)
 
     class Checked(train._Trainer):
-        def _normal_equations(self, full, kaufman, chunk, state=None):
+        def _normal_equations(self, full, kaufman, state=None, bs=slice(None)):
             assert state is not None and kaufman
             S = self.feats(self.W1, self.b1)
-            assert torch.equal(state["S"], S)
+            assert torch.allclose(state["S"], S, rtol=1e-6, atol=1e-7)     # (tiles of one brick: another gemm path)
             f = self.predict(S, self.w2, self.b2)
-            assert torch.allclose(state["f"], f, rtol=1e-6, atol=1e-7)
+            assert torch.allclose(state["f"], f, rtol=1e-6, atol=1e-6)
             _, _, _, fresh = self.project(self.W1, self.b1, state=True)
             assert torch.allclose(state["L"], fresh["L"], rtol=1e-9, atol=1e-12)
             assert torch.equal(state["ok"], fresh["ok"])
-            reused = super()._normal_equations(full, kaufman, chunk, state)
-            again = super()._normal_equations(full, kaufman, chunk, None)
+            reused = super()._normal_equations(full, kaufman, state, bs)
+            again = super()._normal_equations(full, kaufman, None, bs)
             scale = float(again[0].abs().max())
             assert torch.allclose(reused[0], again[0], rtol=0, atol=1e-3 * scale)
-            assert torch.allclose(reused[1], again[1], rtol=1e-6, atol=1e-12)
+            # the gradients J^T r, from float32 fits and features of the same layer (tiles of one brick
+            # take another gemm path): |dg_i| <= |J_i| |dr| with |dr| a few float32 roundings x
+            # sqrt(sum w), far below what a stale state would give
+            J_norm = torch.diagonal(super()._normal_equations(full, False, state, bs)[0], dim1=1, dim2=2).sqrt()
+            dr = 1e-5 * (self.sw[bs].double() ** 2).sum(dim=1).sqrt()
+            assert bool(((reused[1] - again[1]).abs() <= J_norm * dr[:, None] + 1e-30).all())
             if seen["prev"] is not None:
                 moved = (self.W1 != seen["prev"]).flatten(1).any(dim=1)
                 seen["partial"] += bool(moved.any() and not moved.all())
@@ -190,9 +244,11 @@ def test_lm_steps_start_from_their_hidden_layers_own_projection():
 
     tr = Checked(torch, prob, 6, torch.float32, torch.device("cpu"), 0, train._Clock(60, None, None))
     assert tr.B > 8 and tr.reuse_projection
+    tiles = len(tr._blocks(4 * 6, elems=train.STEP_TILE * train.BLOCK_ELEMS)[0])
+    assert (tiles == 1) == (tile_elems is None) and tiles < tr.B
     loss0 = float(tr.project(tr.W1, tr.b1)[2].sum())
     tr.run("vp-lm", None, max_iter=20)
-    assert seen["steps"] == 20 and seen["partial"] >= 1
+    assert tr.iterations == 20 and seen["steps"] == 20 * tiles and seen["partial"] >= 1
     assert float(tr.project(tr.W1, tr.b1)[2].sum()) < 0.5 * loss0
 
 

@@ -82,6 +82,11 @@ DEFAULT_MAX_SAMPLES = {"single": 32768, "bricked": 131072}
 DILATION = 2
 PROGRESS_INTERVAL = 0.1
 SMALL_WORK = 1_000_000      # samples x neurons below which CPU fits use one thread
+# The trainer's batched products run tile by tile: runs of bricks x sample chunks whose temporaries
+# hold about BLOCK_ELEMS numbers (rows of at least BLOCK_MIN_ROWS samples; see _Trainer._blocks).
+BLOCK_ELEMS = 1 << 18
+BLOCK_MIN_ROWS = 256
+STEP_TILE = 16                # an LM step's tiles: this many of the products' (see _Trainer._lm)
 SHARD_MIN_WORK = 100_000    # training samples x units per thread, at least, before a batch of bricks is split
 STALL_WINDOW = 25
 STALL_REL = 1e-4
@@ -559,6 +564,16 @@ class _Trainer:
         U = self.U if U is None else U
         return torch.sigmoid(torch.baddbmm(b1[:, None, :], U, W1.transpose(1, 2)))
 
+    def _all_feats(self, W1, b1, U):
+        """feats() of every sample of U, tile by tile into one array (no batch-sized temporaries)."""
+        torch = self.torch
+        S = torch.empty(U.shape[:2] + (W1.shape[1],), dtype=U.dtype, device=U.device)
+        for ts in self._blocks(W1.shape[1], len(U))[0]:
+            self.clock.tick()
+            torch.baddbmm(b1[ts, None, :], U[ts], W1[ts].transpose(1, 2), out=S[ts])
+            torch.sigmoid(S[ts], out=S[ts])
+        return S
+
     def predict(self, S, w2, b2):
         return self.torch.bmm(S, w2[:, :, None])[:, :, 0] + b2[:, None]
 
@@ -569,16 +584,32 @@ class _Trainer:
         lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
         return G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device), lam
 
-    def project(self, W1, b1, S=None, state=False):
+    def _blocks(self, width, bricks=None, elems=None):
+        """The batched products' tiles, (brick slices, sample chunk): runs of bricks and of
+        their samples whose temporaries of ``width`` columns hold about BLOCK_ELEMS numbers,
+        so that they stay in cache however many bricks the batch has (a batch-wide float64
+        Jacobian of 41,513 bricks x 189 samples x 32 columns is 2 GB, and its pages, faulted
+        in afresh at every step, took more system time than the products took)."""
+        N = self.U.shape[1]
+        B = self.B if bricks is None else int(bricks)
+        elems = BLOCK_ELEMS if elems is None else int(elems)
+        chunk = max(BLOCK_MIN_ROWS, elems // max(1, width))
+        per = max(1, elems // (min(N, chunk) * max(1, width)))
+        return [slice(b0, b0 + per) for b0 in range(0, B, per)], chunk
+
+    def project(self, W1, b1, S=None, state=False, bs=slice(None)):
         """Exact ridge least-squares output layer for the hidden layer (W1, b1).
 
         Returns (w2, b2, per-brick loss) where loss = weighted SSE + ridge term; with
         ``state``, also what the next LM step needs of it (see _normal_equations): the
-        features S, the fit f, and the Cholesky factor of the ridged Gram matrix."""
+        features S, the fit f, and the Cholesky factor of the ridged Gram matrix.
+        ``bs``: a run of the bricks (default all); W1, b1 and S are then those bricks',
+        and so is what it returns."""
         torch = self.torch
+        Y, Wt = self.Y[bs], self.Wt[bs]
         with torch.no_grad():
             if S is None:
-                S = self.feats(W1, b1)
+                S = self._all_feats(W1, b1, self.U[bs])
             # The normal equations are formed in float64 whatever the training
             # dtype: the sigmoid features are strongly collinear, and a float32
             # Gram matrix would need a ridge large enough to spoil the fit.
@@ -586,25 +617,27 @@ class _Trainer:
             # The Gram matrix and the right-hand side are one product: Phi^T W [Phi, y].
             B, N, H = S.shape
             Gr = torch.zeros((B, H + 1, H + 2), dtype=torch.float64, device=S.device)
-            step = max(256, (1 << 21) // max(1, B * (H + 1)))
-            for s0 in range(0, N, step):
-                self.clock.tick()
-                Sc = S[:, s0:s0 + step].double()
-                K = torch.cat([Sc, torch.ones_like(Sc[:, :, :1]), self.Y[:, s0:s0 + step, None].double()], dim=2)
-                Pw = K[:, :, :H + 1] * self.Wt[:, s0:s0 + step, None].double()
-                Gr += torch.bmm(Pw.transpose(1, 2), K)
+            tiles, step = self._blocks(H + 2, B)
+            for ts in tiles:
+                for s0 in range(0, N, step):
+                    self.clock.tick()
+                    sl = slice(s0, s0 + step)
+                    Sc = S[ts, sl].double()
+                    K = torch.cat([Sc, torch.ones_like(Sc[:, :, :1]), Y[ts, sl, None].double()], dim=2)
+                    Pw = K[:, :, :H + 1] * Wt[ts, sl, None].double()
+                    Gr[ts] += torch.bmm(Pw.transpose(1, 2), K)
             G, lam = self._ridged(Gr[:, :, :H + 1])
             L, ok = _spd_factor(torch, G)
             c = _spd_apply(torch, L, ok, Gr[:, :, H + 1:])[:, :, 0]
             c_t = c.to(self.dtype)
             f = self.predict(S, c_t[:, :-1], c_t[:, -1])
-            loss = ((f - self.Y) ** 2 * self.Wt).sum(dim=1).double() + lam * (c * c).sum(dim=1)
+            loss = ((f - Y) ** 2 * Wt).sum(dim=1).double() + lam * (c * c).sum(dim=1)
         out = (c_t[:, :-1].contiguous(), c_t[:, -1].contiguous(), loss)
         return out + (dict(S=S, f=f, L=L, ok=ok),) if state else out
 
-    def data_loss(self, W1, b1, w2, b2):
-        S = self.feats(W1, b1)
-        return ((self.predict(S, w2, b2) - self.Y) ** 2 * self.Wt).sum(dim=1)
+    def data_loss(self, W1, b1, w2, b2, bs=slice(None)):
+        S = self.feats(W1, b1, self.U[bs])
+        return ((self.predict(S, w2, b2) - self.Y[bs]) ** 2 * self.Wt[bs]).sum(dim=1)
 
     def report(self, loss_total):
         c = self.clock
@@ -724,12 +757,12 @@ class _Trainer:
         return False
 
     # J columns for the hidden parameters, ordered [W1[:,:,0], W1[:,:,1], W1[:,:,2], b1].
-    def _jac(self, S, sl, w2, full, f64=False):
-        """J (B, n, P) for the samples ``sl``; with ``f64`` (vp-lm's float64 system) written
-        as float64 straight into one array, without a float32 copy to convert."""
+    def _jac(self, S, U, sw, w2, full, f64=False):
+        """J (b, n, P) for the samples U (b, n, 3) with features S, square-root weights
+        sw (b, n) and output weights w2 (b, H); with ``f64`` (vp-lm's float64 system)
+        written as float64 straight into one array, without a float32 copy to convert."""
         torch = self.torch
-        U = self.U[:, sl]
-        sw = self.sw[:, sl, None]
+        sw = sw[:, :, None]
         A = S * (1 - S) * w2[:, None, :] * sw
         if f64 and not full:
             H = A.shape[2]
@@ -744,9 +777,10 @@ class _Trainer:
             cols += [S * sw, sw]
         return torch.cat(cols, dim=2)
 
-    def _normal_equations(self, full, kaufman, chunk, state=None):
+    def _normal_equations(self, full, kaufman, state=None, bs=slice(None)):
         """The Gauss-Newton system of one LM step, (J^T J (B, P, P), J^T r (B, P)) in float64,
-        accumulated over sample chunks; None when the time ran out meanwhile.
+        accumulated over sample chunks; None when the time ran out meanwhile.  ``bs``: for
+        that run of the bricks only (``state`` is still the whole batch's).
 
         ``state``: what :meth:`project` of the current hidden layer left (``state=True``):
         its features, fit and Gram factor are this step's, so they are not computed again
@@ -767,8 +801,12 @@ class _Trainer:
         the fresh bake s157 frame 30 met 3 % in 55.9 s against 35.3 s, and s131 reached 3.70
         against 3.66 % at the float cap."""
         torch = self.torch
-        B, H = self.B, self.H
-        N = self.U.shape[1]
+        H = self.H
+        U, Y, sw_b = self.U[bs], self.Y[bs], self.sw[bs]
+        W1, b1, w2, b2 = self.W1[bs], self.b1[bs], self.w2[bs], self.b2[bs]
+        if state is not None:
+            S_b, f_b = state["S"][bs], state["f"][bs]
+        B, N = U.shape[:2]
         P = 5 * H + 1 if full else 4 * H
         f64 = torch.float64
         JtJ = torch.zeros((B, P, P), dtype=f64, device=self.dev)
@@ -777,42 +815,50 @@ class _Trainer:
             if state is None:
                 G = torch.zeros((B, H + 1, H + 1), dtype=f64, device=self.dev)
             M = torch.zeros((B, H + 1, P), dtype=f64, device=self.dev)
-        for s in range(0, N, chunk):
-            self.clock.tick()
-            if self.clock.left() <= 0:
-                return None
-            sl = slice(s, s + chunk)
-            if state is None:
-                S = self.feats(self.W1, self.b1, self.U[:, sl])
-                r = (self.predict(S, self.w2, self.b2) - self.Y[:, sl]) * self.sw[:, sl]
-            else:
-                S = state["S"][:, sl]
-                r = (state["f"][:, sl] - self.Y[:, sl]) * self.sw[:, sl]
-            # float64 products with Kaufman's form: J^T J - M^T G^-1 M cancels where J lies
-            # near the features' span
-            J = self._jac(S, sl, self.w2, full, f64=kaufman)
-            if kaufman:
-                Phi = torch.cat([S, torch.ones_like(S[:, :, :1])], dim=2).double() * self.sw[:, sl, None].double()
+        tiles, chunk = self._blocks(P, B)
+        for ts in tiles:
+            for s in range(0, N, chunk):
+                self.clock.tick()
+                if self.clock.left() <= 0:
+                    return None
+                sl = slice(s, s + chunk)
+                sw = sw_b[ts, sl]
                 if state is None:
-                    G += torch.bmm(Phi.transpose(1, 2), Phi)
-                M += torch.bmm(Phi.transpose(1, 2), J)
-            JtJ += torch.bmm(J.transpose(1, 2), J).double()
-            g += torch.bmm(J.transpose(1, 2), r[:, :, None].to(J.dtype))[:, :, 0].double()
+                    S = self.feats(W1[ts], b1[ts], U[ts, sl])
+                    r = (self.predict(S, w2[ts], b2[ts]) - Y[ts, sl]) * sw
+                else:
+                    S = S_b[ts, sl]
+                    r = (f_b[ts, sl] - Y[ts, sl]) * sw
+                # float64 products with Kaufman's form: J^T J - M^T G^-1 M cancels where J lies
+                # near the features' span
+                J = self._jac(S, U[ts, sl], sw, w2[ts], full, f64=kaufman)
+                if kaufman:
+                    Phi = torch.cat([S, torch.ones_like(S[:, :, :1])], dim=2).double() * sw[:, :, None].double()
+                    if state is None:
+                        G[ts] += torch.bmm(Phi.transpose(1, 2), Phi)
+                    M[ts] += torch.bmm(Phi.transpose(1, 2), J)
+                Jt = J.transpose(1, 2)
+                JtJ[ts] += torch.bmm(Jt, J).double()
+                g[ts] += torch.bmm(Jt, r[:, :, None].to(J.dtype))[:, :, 0].double()
         if kaufman:
             if state is None:
                 G, _ = self._ridged(G)
                 X, _ = _spd_solve(torch, G, M)
             else:
-                X = _spd_apply(torch, state["L"], state["ok"], M)
+                X = _spd_apply(torch, state["L"][bs], state["ok"][bs], M)
             JtJ = JtJ - torch.bmm(M.transpose(1, 2), X)
             JtJ = 0.5 * (JtJ + JtJ.transpose(1, 2))
         return JtJ, g
 
     def _lm(self, full):
+        """Levenberg-Marquardt, one damping per brick.  Each step runs tile by tile over the
+        batch (runs of bricks, ``_blocks``; the bricks' problems are independent): a tile's
+        system, its damped solves and its trial projection, and the bricks whose error fell
+        take their step in place, so no step allocates batch-sized temporaries.  A tile tries
+        up to 8 dampings, until one of its bricks improves."""
         torch = self.torch
         B, H = self.B, self.H
         P = 5 * H + 1 if full else 4 * H
-        chunk = max(256, (1 << 20) // max(1, B * P))
         mu = torch.full((B,), 1e-3, dtype=torch.float64, device=self.dev)
         kaufman = (not full) and self.kaufman
         reuse = kaufman and self.reuse_projection
@@ -823,57 +869,73 @@ class _Trainer:
             self.w2, self.b2, loss, state = self.project(self.W1, self.b1, state=True)
         else:
             self.w2, self.b2, loss = self.project(self.W1, self.b1)
+        # in-place updates below: the trainer's own copies (a caller's tensors stay as they were)
+        self.W1, self.b1, self.w2, self.b2 = (t.clone() for t in (self.W1, self.b1, self.w2, self.b2))
         eye = torch.eye(P, dtype=torch.float64, device=self.dev)
+        tiles = self._blocks(P, elems=STEP_TILE * BLOCK_ELEMS)[0]
         with torch.no_grad():
             while True:
                 self.report(loss.sum())
                 if self._stop(loss.sum()):
                     return
-                normal = self._normal_equations(full, kaufman, chunk, state)
-                if normal is None:
-                    return             # out of time while forming them
-                JtJ, g = normal
-                diag = torch.diagonal(JtJ, dim1=1, dim2=2)
-                dmean = diag.mean(dim=1, keepdim=True).clamp_min(1e-30)
-                # Try damping until some brick improves (at most a few solves per J).
-                for _ in range(8):
-                    self.clock.tick()
-                    A = JtJ + (mu[:, None, None] * (diag + 1e-6 * dmean)[:, :, None]) * eye
-                    x, solved = _spd_solve(torch, A, g[:, :, None])
-                    if not bool(solved.any()):
-                        mu *= 10
-                        continue
-                    delta = (-x[:, :, 0]).to(self.dtype)
-                    W1n = self.W1 + torch.stack([delta[:, 0:H], delta[:, H:2 * H], delta[:, 2 * H:3 * H]], dim=2)
-                    b1n = self.b1 + delta[:, 3 * H:4 * H]
-                    if self.max_slope is not None:
-                        W1n, b1n = self._cap_slope(W1n, b1n)
-                    if full:
-                        w2n = self.w2 + delta[:, 4 * H:5 * H]
-                        b2n = self.b2 + delta[:, 5 * H]
-                        lossn = self.data_loss(W1n, b1n, w2n, b2n).double()
-                    elif reuse:
-                        w2n, b2n, lossn, state_n = self.project(W1n, b1n, state=True)
-                    else:
-                        w2n, b2n, lossn = self.project(W1n, b1n)
-                    ok = solved & torch.isfinite(lossn) & (lossn < loss)
-                    mu = torch.where(ok, (mu / 3).clamp_min(1e-12), (mu * 4).clamp_max(1e12))
-                    if ok.any():
-                        self.W1 = torch.where(ok[:, None, None], W1n, self.W1)
-                        self.b1 = torch.where(ok[:, None], b1n, self.b1)
-                        self.w2 = torch.where(ok[:, None], w2n, self.w2)
-                        self.b2 = torch.where(ok, b2n, self.b2)
-                        loss = torch.where(ok, lossn, loss)
-                        if reuse:
-                            state = state_n if bool(ok.all()) else {
-                                k: torch.where(ok.view((-1,) + (1,) * (v.dim() - 1)), state_n[k], v)
-                                for k, v in state.items()}
-                        break
-                    if self.clock.left() <= 0:
-                        break
+                for bs in tiles:
+                    if not self._lm_tile(bs, full, kaufman, reuse, state, mu, loss, eye):
+                        return             # out of time
                 self.iterations += 1
 
-    def _cap_slope(self, W1, b1):
+    def _lm_tile(self, bs, full, kaufman, reuse, state, mu, loss, eye):
+        """One LM step of the bricks ``bs``, in place (W1, b1, w2, b2, ``mu``, ``loss`` and
+        ``state``); False when the time ran out."""
+        torch = self.torch
+        H = self.H
+        normal = self._normal_equations(full, kaufman, state, bs)
+        if normal is None:
+            return False           # out of time while forming them
+        JtJ, g = normal
+        diag = torch.diagonal(JtJ, dim1=1, dim2=2)
+        dmean = diag.mean(dim=1, keepdim=True).clamp_min(1e-30)
+        mu_t, loss_t = mu[bs], loss[bs]
+        W1, b1 = self.W1[bs], self.b1[bs]
+        # Try damping until some brick improves (at most a few solves per J).
+        for _ in range(8):
+            self.clock.tick()
+            A = JtJ + (mu_t[:, None, None] * (diag + 1e-6 * dmean)[:, :, None]) * eye
+            x, solved = _spd_solve(torch, A, g[:, :, None])
+            if not bool(solved.any()):
+                mu_t *= 10
+                continue
+            delta = (-x[:, :, 0]).to(self.dtype)
+            W1n = W1 + torch.stack([delta[:, 0:H], delta[:, H:2 * H], delta[:, 2 * H:3 * H]], dim=2)
+            b1n = b1 + delta[:, 3 * H:4 * H]
+            if self.max_slope is not None:
+                W1n, b1n = self._cap_slope(W1n, b1n, bs)
+            if full:
+                w2n = self.w2[bs] + delta[:, 4 * H:5 * H]
+                b2n = self.b2[bs] + delta[:, 5 * H]
+                lossn = self.data_loss(W1n, b1n, w2n, b2n, bs).double()
+            elif reuse:
+                w2n, b2n, lossn, state_n = self.project(W1n, b1n, state=True, bs=bs)
+            else:
+                w2n, b2n, lossn = self.project(W1n, b1n, bs=bs)
+            ok = solved & torch.isfinite(lossn) & (lossn < loss_t)
+            mu_t = torch.where(ok, (mu_t / 3).clamp_min(1e-12), (mu_t * 4).clamp_max(1e12))
+            if ok.any():
+                # the step's values, brick by brick, and nothing that can time out between them
+                self.W1[bs] = torch.where(ok[:, None, None], W1n, W1)
+                self.b1[bs] = torch.where(ok[:, None], b1n, b1)
+                self.w2[bs] = torch.where(ok[:, None], w2n, self.w2[bs])
+                self.b2[bs] = torch.where(ok, b2n, self.b2[bs])
+                loss[bs] = torch.where(ok, lossn, loss_t)
+                if reuse:
+                    for k, v in state.items():
+                        v[bs] = torch.where(ok.view((-1,) + (1,) * (v.dim() - 1)), state_n[k], v[bs])
+                break
+            if self.clock.left() <= 0:
+                break
+        mu[bs] = mu_t
+        return True
+
+    def _cap_slope(self, W1, b1, bs=slice(None)):
         """(W1, b1) with every unit whose steepness per voxel |W1 . (2 / extent)| exceeds
         max_slope scaled down to it, W1 and b1 by the same factor: its plane w.u + b = 0 stays
         where it is, and only the width of its rise grows.
@@ -888,7 +950,7 @@ class _Trainer:
         s83 frame 30, auto at 3 %: T error p99 over the camera 0.0156 -> 0.0135, MRE
         0.48 % -> 0.42 %, same floats and fit time; caps 8 / 3 / 2 / 1.5 per voxel gave
         0.0150 / 0.0132 / 0.0131 / 0.0121 at 34 / 36 / 40 / 46 units per ray against 35.)"""
-        f = (self.max_slope / (W1 * self.to_voxel).norm(dim=2).clamp_min(1e-30)).clamp_max(1.0)
+        f = (self.max_slope / (W1 * self.to_voxel[bs]).norm(dim=2).clamp_min(1e-30)).clamp_max(1.0)
         return W1 * f[:, :, None], b1 * f
 
     def _lm_vp(self):
