@@ -64,6 +64,7 @@ needed: the sampled loss and the full-grid error agree to a few per cent.)
 """
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -357,6 +358,25 @@ def _dilate(mask, r):
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _brick_points(shape, corner_weight=None):
+    """A brick's sample points in its normalised coordinates, shared by every brick of that
+    shape (read-only): its voxel centres u (n, 3); with a ``corner_weight``, [u; its cell
+    corners] and their weights [1 ...; corner_weight ...] (else u and ones)."""
+    shape = tuple(int(v) for v in shape)
+    ext = np.array(shape, dtype=np.float64)
+    u = 2.0 * (np.indices(shape).reshape(3, -1).T + 0.5) / ext - 1.0
+    w = np.ones(len(u))
+    u_all = u
+    if corner_weight is not None:
+        cu = 2.0 * np.indices(tuple(n + 1 for n in shape)).reshape(3, -1).T / ext - 1.0
+        u_all = np.concatenate([u, cu])
+        w = np.concatenate([w, np.full(len(cu), float(corner_weight))])
+    for a in (u, u_all, w):
+        a.setflags(write=False)
+    return u, u_all, w
+
+
 class _Problem:
     """Tight-bounds data, brick partition and (weighted) training samples."""
 
@@ -400,11 +420,14 @@ class _Problem:
         self.bricks = []   # dicts for the non-empty bricks
         self.empty = 0
         sizes = []
+        # which bricks hold smoke, in one pass (edges that repeat, empty bricks, take the slow test)
+        occupied = (_brick_occupancy(tmask, e).reshape(self.grid)
+                    if all(np.all(np.diff(x) > 0) for x in e) else None)
         for bi in range(self.grid[0]):
             for bj in range(self.grid[1]):
                 for bk in range(self.grid[2]):
                     sl = (slice(e[0][bi], e[0][bi + 1]), slice(e[1][bj], e[1][bj + 1]), slice(e[2][bk], e[2][bk + 1]))
-                    if not tmask[sl].any():
+                    if not (tmask[sl].any() if occupied is None else occupied[bi, bj, bk]):
                         self.empty += 1
                         continue
                     start = np.array([s.start for s in sl])
@@ -421,24 +444,21 @@ class _Problem:
             tp = np.pad(t / self.y_scale, 1)
             corner_vals = sum(tp[i:i + self.shape[0] + 1, j:j + self.shape[1] + 1, k:k + self.shape[2] + 1]
                               for i in (0, 1) for j in (0, 1) for k in (0, 1)) * 0.125
+        # the gradient's length once for the whole grid (per brick it was 6 % of an auto fit's setup)
+        g_len = np.sqrt(sum(gr * gr for gr in grads))
         for b, n_b in zip(self.bricks, sizes):
             sl = b["sl"]
             vals = t[sl] / self.y_scale
-            idx = np.indices(vals.shape).reshape(3, -1).T.astype(np.float64)
-            u = 2.0 * (idx + 0.5) / np.array(vals.shape, dtype=np.float64) - 1.0
+            u, u_corners, w_corners = _brick_points(vals.shape, CORNER_WEIGHT if corners else None)
             y = vals.reshape(-1)
             b["u_full"], b["y_full"] = u, y
             cap = n_b if total_nonempty <= budget else max(64, int(budget * n_b / total_nonempty))
             if cap >= n_b:
-                b["u"], b["y"], b["w"] = u, y, np.ones(n_b)
+                b["u"], b["y"], b["w"] = u, y, w_corners[:n_b]
                 if corners:
                     cs = tuple(slice(q.start, q.stop + 1) for q in sl)
-                    cv = corner_vals[cs]
-                    ci = np.indices(cv.shape).reshape(3, -1).T.astype(np.float64)
-                    cu = 2.0 * ci / np.array(vals.shape, dtype=np.float64) - 1.0
-                    b["u"] = np.concatenate([u, cu])
-                    b["y"] = np.concatenate([y, cv.reshape(-1)])
-                    b["w"] = np.concatenate([b["w"], np.full(cv.size, CORNER_WEIGHT)])
+                    b["u"], b["w"] = u_corners, w_corners
+                    b["y"] = np.concatenate([y, corner_vals[cs].reshape(-1)])
             else:
                 nm = near[sl].reshape(-1)
                 i_near = np.flatnonzero(nm)
@@ -453,11 +473,11 @@ class _Problem:
                 b["u"], b["y"], b["w"] = u[sel], y[sel], w
             occ = np.flatnonzero(tmask[sl].reshape(-1))
             b["occ_u"] = u[occ]
-            g = np.stack([gr[sl].reshape(-1) for gr in grads], axis=1)
-            gn = np.linalg.norm(g, axis=1)
+            gn = g_len[sl].reshape(-1)
             sel = np.flatnonzero(gn > 1e-3 * max(gn.max(), 1e-30))
+            g = np.stack([gr[sl].reshape(-1)[sel] for gr in grads], axis=1)
             b["grad_u"] = u[sel]
-            b["grad_v"] = g[sel] / gn[sel, None]         # unit normals in index space
+            b["grad_v"] = g / gn[sel, None]               # unit normals in index space
             b["grad_p"] = gn[sel] / gn[sel].sum() if len(sel) else gn[sel]
             b["extent"] = np.array(vals.shape, dtype=np.float64)
 
