@@ -668,7 +668,7 @@ class _Trainer:
         c.tick()
 
     # ------------------------------------------------------ full-grid error
-    def full_error(self, W1=None, b1=None, w2=None, b2=None, chunk_elems=1 << 22, per_brick=False):
+    def full_error(self, W1=None, b1=None, w2=None, b2=None, chunk_elems=1 << 20, per_brick=False):
         """(sse, max_abs) over every voxel of the trained bricks, ORIGINAL units
         (with ``per_brick``: sse and max_abs as arrays, one entry per brick).
 
