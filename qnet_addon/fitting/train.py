@@ -7,9 +7,10 @@ the density is ``y_shift + y_scale * f(u)``: both normalisations live inside
 the proxy, so the fitted proxy speaks the volume's original units (the
 dissertation's section 3.2.3 rescaling bug cannot happen).
 
-Training (all full-batch, all bricks of a bricked proxy batched together; on
-CPU an auto round's batches, large ones split into shards of bricks, train side
-by side, one per torch thread, :func:`_parallel`):
+Training (all full-batch, all bricks of a bricked proxy batched together, their
+products run in cache-sized tiles of bricks, :meth:`_Trainer._blocks`; on CPU an
+auto round's batches, large ones split into shards of bricks, train side by
+side, one per torch thread, :func:`_parallel`):
 
 * ``"vp-lm"``    variable projection + Levenberg-Marquardt: the linear output
   layer (w2, b2) is solved exactly by ridge-regularised weighted least squares
