@@ -194,6 +194,10 @@ def test_tiles_leave_each_bricks_sums_as_they_are(monkeypatch):
                 _close_per_brick(a, b[k:k + 1])
     for a, b in zip(*results):
         _close_per_brick(a, b)
+    # on a GPU the tiles are few and large (each is a few kernel launches)
+    batch.dev = torch.device("cuda")          # (only read by _blocks here: nothing is allocated)
+    tiles, chunk = batch._blocks(P)
+    assert len(tiles) == 1 and tiles[0].start == 0 and tiles[0].stop >= batch.B and chunk == train.BLOCK_ELEMS_GPU // P
 
 
 def _close_per_brick(a, b, rel=1e-3):

@@ -87,6 +87,7 @@ SMALL_WORK = 1_000_000      # samples x neurons below which CPU fits use one thr
 # The trainer's batched products run tile by tile: runs of bricks x sample chunks whose temporaries
 # hold about BLOCK_ELEMS numbers (rows of at least BLOCK_MIN_ROWS samples; see _Trainer._blocks).
 BLOCK_ELEMS = 1 << 18
+BLOCK_ELEMS_GPU = 1 << 24     # (on a GPU, few and large: each tile is a few kernel launches)
 BLOCK_MIN_ROWS = 256
 STEP_TILE = 16                # an LM step's tiles: this many of the products' (see _Trainer._lm)
 SHARD_MIN_WORK = 100_000    # training samples x units per thread, at least, before a batch of bricks is split
@@ -605,15 +606,19 @@ class _Trainer:
         lam = self.ridge * torch.diagonal(G, dim1=1, dim2=2).mean(dim=1).clamp_min(1e-30)
         return G + lam[:, None, None] * torch.eye(G.shape[1], dtype=G.dtype, device=G.device), lam
 
+    def _tile_elems(self):
+        return BLOCK_ELEMS if self.dev.type == "cpu" else BLOCK_ELEMS_GPU
+
     def _blocks(self, width, bricks=None, elems=None):
         """The batched products' tiles, (brick slices, sample chunk): runs of bricks and of
-        their samples whose temporaries of ``width`` columns hold about BLOCK_ELEMS numbers,
-        so that they stay in cache however many bricks the batch has (a batch-wide float64
+        their samples whose temporaries of ``width`` columns hold about ``elems`` numbers
+        (default BLOCK_ELEMS on CPU, BLOCK_ELEMS_GPU on a GPU), so that they stay in cache however many bricks the batch has (a batch-wide float64
         Jacobian of 41,513 bricks x 189 samples x 32 columns is 2 GB, and its pages, faulted
         in afresh at every step, took more system time than the products took)."""
         N = self.U.shape[1]
         B = self.B if bricks is None else int(bricks)
-        elems = BLOCK_ELEMS if elems is None else int(elems)
+        if elems is None:
+            elems = self._tile_elems()
         chunk = max(BLOCK_MIN_ROWS, elems // max(1, width))
         per = max(1, elems // (min(N, chunk) * max(1, width)))
         return [slice(b0, b0 + per) for b0 in range(0, B, per)], chunk
@@ -893,7 +898,7 @@ class _Trainer:
         # in-place updates below: the trainer's own copies (a caller's tensors stay as they were)
         self.W1, self.b1, self.w2, self.b2 = (t.clone() for t in (self.W1, self.b1, self.w2, self.b2))
         eye = torch.eye(P, dtype=torch.float64, device=self.dev)
-        tiles = self._blocks(P, elems=STEP_TILE * BLOCK_ELEMS)[0]
+        tiles = self._blocks(P, elems=STEP_TILE * self._tile_elems())[0]
         with torch.no_grad():
             while True:
                 self.report(loss.sum())
