@@ -29,3 +29,25 @@ def test_both_paths_for_both_fits_and_each_repeat(tmp_path, toy_fit_volume):
                for r in doc["runs"] if r["kind"] == "auto")
     assert set(doc["speedup"]) == {"steps", "auto"} and all(v > 0 for v in doc["speedup"].values())
     assert doc["best_wall_s"]["steps/on"] == min(r["wall_s"] for r in steps if r["reuse"])
+
+
+def test_the_tiles_switch_runs_one_tile_against_the_default_and_restores_it(tmp_path, toy_fit_volume, monkeypatch):
+    out = tmp_path / "tiles.json"
+    monkeypatch.setattr(train, "BLOCK_ELEMS", 4096)         # tiles of a few bricks on the toy volume
+    seen = {True: [], False: []}
+    real = train._Trainer._blocks
+
+    def spy(self, width, bricks=None, elems=None):
+        tiles, chunk = real(self, width, bricks, elems)
+        seen[train.BLOCK_ELEMS == 4096].append(len(tiles) == 1 and chunk >= self.U.shape[1])
+        return tiles, chunk
+
+    monkeypatch.setattr(train._Trainer, "_blocks", spy)
+    bench_lm_step.main([str(toy_fit_volume), "--iters", "3", "--seconds", "10", "--repeats", "1", "--threads", "1",
+                        "--kinds", "steps", "--switch", "tiles", "--out", str(out)])
+    assert train.BLOCK_ELEMS == 4096 and train._Trainer.reuse_projection is True
+    doc = json.loads(out.read_text())
+    assert doc["switch"] == "tiles" and [r["reuse"] for r in doc["runs"]] == [False, True]
+    assert all(r["user_s"] >= 0 and r["sys_s"] >= 0 and r["iterations"] == 3 for r in doc["runs"])
+    assert seen[False] and all(seen[False])       # off: one tile over every sample of the batch
+    assert seen[True] and not any(seen[True])     # on: the module's tiles, several here
