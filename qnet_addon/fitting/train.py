@@ -612,9 +612,10 @@ class _Trainer:
     def _blocks(self, width, bricks=None, elems=None):
         """The batched products' tiles, (brick slices, sample chunk): runs of bricks and of
         their samples whose temporaries of ``width`` columns hold about ``elems`` numbers
-        (default BLOCK_ELEMS on CPU, BLOCK_ELEMS_GPU on a GPU), so that they stay in cache however many bricks the batch has (a batch-wide float64
-        Jacobian of 41,513 bricks x 189 samples x 32 columns is 2 GB, and its pages, faulted
-        in afresh at every step, took more system time than the products took)."""
+        (default BLOCK_ELEMS on CPU, BLOCK_ELEMS_GPU on a GPU), so that they stay in cache
+        however many bricks the batch has (a batch-wide float64 Jacobian of 41,513 bricks x
+        189 samples x 32 columns is 2 GB, and its pages, faulted in afresh at every step,
+        took more system time than the products took)."""
         N = self.U.shape[1]
         B = self.B if bricks is None else int(bricks)
         if elems is None:
