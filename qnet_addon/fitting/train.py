@@ -826,7 +826,10 @@ class _Trainer:
         (P J = J - Phi G^-1 Phi^T J, then (P J)^T P J: no subtraction of near-equal matrices,
         and its batched products 3-4x faster than these float64 ones).  Its steps were worse:
         the fresh bake s157 frame 30 met 3 % in 55.9 s against 35.3 s, and s131 reached 3.70
-        against 3.66 % at the float cap."""
+        against 3.66 % at the float cap.  Also dropped: J^T J assembled from its ten distinct
+        H x H blocks, A^T diag(u_i u_j) A with A = J's bias block (1.6x fewer flops in the
+        product, but six more column blocks to write and a gather): 0.75-0.8x the speed at 4
+        and 8 units, 1.05x at 16 (s211, all 3,413 bricks, one thread)."""
         torch = self.torch
         H = self.H
         U, Y, sw_b = self.U[bs], self.Y[bs], self.sw[bs]
