@@ -155,7 +155,10 @@ WARM_MARGIN = 2.0             # sigmoid(+-2) = 0.12 / 0.88: still a live unit in
 # from the call (torch's first import included).  SETUP_S covers what runs
 # after the deadline: the last optimiser step's final float64 evaluation and
 # building the Proxy (measured under 0.5 s for a 475k-voxel grid on the loaded
-# 2-core machine; 2 s leaves a margin for a machine 4x busier).
+# 2-core machine; 2 s leaves a margin for a machine 4x busier).  On the 7.9 M-voxel
+# s227 (31,292 nets) building the Proxy took 3.9 s, and seconds=10 returned after
+# 14.9 s; with Net's checks made cheap, 11.5 s (and 6.8 s for seconds=5, whose
+# samples alone take 4.5 s of it).
 SETUP_S = 2.0
 
 

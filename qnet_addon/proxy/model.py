@@ -33,6 +33,7 @@ import contextlib
 import hashlib
 import io
 import json
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -103,24 +104,28 @@ class Net:
         Net._edits += 1
 
     def __post_init__(self):
-        self.W1 = np.ascontiguousarray(np.asarray(self.W1, dtype=np.float64))
-        if self.W1.ndim != 2 or self.W1.shape[1] != 3:
-            raise ProxyError(f"A net's W1 must have shape (H, 3), got {self.W1.shape}.")
-        h = self.W1.shape[0]
-        self.b1 = np.ascontiguousarray(np.asarray(self.b1, dtype=np.float64).reshape(-1))
-        self.w2 = np.ascontiguousarray(np.asarray(self.w2, dtype=np.float64).reshape(-1))
-        if self.b1.shape != (h,) or self.w2.shape != (h,):
-            raise ProxyError(f"A net with {h} hidden units needs b1 and w2 of shape ({h},), got {self.b1.shape} and {self.w2.shape}.")
-        self.b2 = float(self.b2)
-        self.lo = np.asarray(self.lo, dtype=np.float64).reshape(3).copy()
-        self.hi = np.asarray(self.hi, dtype=np.float64).reshape(3).copy()
-        self.y_scale = float(self.y_scale)
-        self.y_shift = float(self.y_shift)
-        if not (np.all(self.hi > self.lo) and np.all(np.isfinite(self.lo)) and np.all(np.isfinite(self.hi))):
-            raise ProxyError(f"A net's box must satisfy lo < hi on every axis, got lo={self.lo.tolist()} hi={self.hi.tolist()}.")
-        finite = [np.all(np.isfinite(a)) for a in (self.W1, self.b1, self.w2)]
-        if not all(finite) or not np.isfinite([self.b2, self.y_scale, self.y_shift]).all():
+        # Checked and converted once, then set without the edit count (the dataclass __init__
+        # counted these fields already): a fit's 31,292 nets took 3.2 s here, most of it in
+        # np.all's wrapper and the counting __setattr__, past the fit's budget.
+        W1 = np.ascontiguousarray(self.W1, dtype=np.float64)
+        if W1.ndim != 2 or W1.shape[1] != 3:
+            raise ProxyError(f"A net's W1 must have shape (H, 3), got {W1.shape}.")
+        h = W1.shape[0]
+        b1 = np.ascontiguousarray(self.b1, dtype=np.float64).reshape(-1)
+        w2 = np.ascontiguousarray(self.w2, dtype=np.float64).reshape(-1)
+        if b1.shape != (h,) or w2.shape != (h,):
+            raise ProxyError(f"A net with {h} hidden units needs b1 and w2 of shape ({h},), got {b1.shape} and {w2.shape}.")
+        b2, y_scale, y_shift = float(self.b2), float(self.y_scale), float(self.y_shift)
+        lo = np.array(self.lo, dtype=np.float64).reshape(3)
+        hi = np.array(self.hi, dtype=np.float64).reshape(3)
+        if not ((hi > lo).all() and np.isfinite(lo).all() and np.isfinite(hi).all()):
+            raise ProxyError(f"A net's box must satisfy lo < hi on every axis, got lo={lo.tolist()} hi={hi.tolist()}.")
+        if not (np.isfinite(W1).all() and np.isfinite(b1).all() and np.isfinite(w2).all()
+                and math.isfinite(b2) and math.isfinite(y_scale) and math.isfinite(y_shift)):
             raise ProxyError("A net has NaN or infinite weights; retrain it (lower the learning rate).")
+        for name, value in (("W1", W1), ("b1", b1), ("w2", w2), ("b2", b2), ("lo", lo), ("hi", hi),
+                            ("y_scale", y_scale), ("y_shift", y_shift)):
+            object.__setattr__(self, name, value)
 
     @property
     def hidden(self) -> int:
