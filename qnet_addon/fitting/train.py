@@ -612,18 +612,19 @@ class _Trainer:
     def _tile_elems(self):
         return BLOCK_ELEMS if self.dev.type == "cpu" else BLOCK_ELEMS_GPU
 
-    def _blocks(self, width, bricks=None, elems=None):
+    def _blocks(self, width, bricks=None, elems=None, samples=None, min_rows=None):
         """The batched products' tiles, (brick slices, sample chunk): runs of bricks and of
         their samples whose temporaries of ``width`` columns hold about ``elems`` numbers
         (default BLOCK_ELEMS on CPU, BLOCK_ELEMS_GPU on a GPU), so that they stay in cache
         however many bricks the batch has (a batch-wide float64 Jacobian of 41,513 bricks x
         189 samples x 32 columns is 2 GB, and its pages, faulted in afresh at every step,
-        took more system time than the products took)."""
-        N = self.U.shape[1]
+        took more system time than the products took).  ``samples``: the padded samples per
+        brick (default the training samples'); ``min_rows``: the least chunk (BLOCK_MIN_ROWS)."""
+        N = self.U.shape[1] if samples is None else int(samples)
         B = self.B if bricks is None else int(bricks)
         if elems is None:
             elems = self._tile_elems()
-        chunk = max(BLOCK_MIN_ROWS, elems // max(1, width))
+        chunk = max(BLOCK_MIN_ROWS if min_rows is None else int(min_rows), elems // max(1, width))
         per = max(1, elems // (min(N, chunk) * max(1, width)))
         return [slice(b0, b0 + per) for b0 in range(0, B, per)], chunk
 
@@ -696,12 +697,10 @@ class _Trainer:
         mx = np.zeros(self.B)
         U, Y, M = self._full_samples()
         n = U.shape[1]
-        step = max(1, min(n, chunk_elems // max(1, self.H)))       # voxels per brick and chunk
-        per = max(1, chunk_elems // (step * max(1, self.H)))        # bricks per chunk
+        tiles, step = self._blocks(self.H, elems=chunk_elems, samples=n, min_rows=1)
         ys = self.prob.y_scale
         with torch.no_grad():
-            for s in range(0, self.B, per):
-                sl = slice(s, s + per)
+            for sl in tiles:
                 for v in range(0, n, step):
                     self.clock.tick()
                     vs = slice(v, v + step)
