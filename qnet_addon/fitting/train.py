@@ -2082,14 +2082,13 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
                 and clock.left() > AUTO_MIN_ROUND_S):
             stopped = "warm start given up"
             break                  # the warm units crawl: a cold search gets there sooner (see fit)
-        if not whole_budget and total > budget_sse and floats >= AUTO_CAP_BOUND * cap:
-            reach = _reachable_rmse(rounds, clock.left())
-            if reach > target_rmse:
-                stopped = "float cap"
-                break              # at the cap, and even the best recent pace would not get there in time
-        if pace_stop and total > budget_sse and _reachable_rmse(rounds, clock.left()) > target_rmse:
-            stopped = "out of reach"
-            break                  # (a coarse trial) even the best recent pace would not get there in time
+        at_cap = floats >= AUTO_CAP_BOUND * cap
+        if (not whole_budget and total > budget_sse and (at_cap or pace_stop)
+                and _reachable_rmse(rounds, clock.left()) > target_rmse):
+            # at the cap (or in a coarse trial, anywhere), and even the best recent pace would
+            # not get there in time
+            stopped = "float cap" if at_cap else "out of reach"
+            break
         # next round
         trial = level.copy()
         todo = np.zeros(B, dtype=bool)
