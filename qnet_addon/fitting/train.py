@@ -425,14 +425,14 @@ class _Problem:
         self.bricks = []   # dicts for the non-empty bricks
         self.empty = 0
         sizes = []
-        # which bricks hold smoke, in one pass (edges that repeat, empty bricks, take the slow test)
-        occupied = (_brick_occupancy(tmask, e).reshape(self.grid)
-                    if all(np.all(np.diff(x) > 0) for x in e) else None)
+        # which bricks hold smoke, in one pass (the edges strictly increase: _edges with at most
+        # one brick per voxel, _anchored_edges a sorted set)
+        occupied = _brick_occupancy(tmask, e).reshape(self.grid)
         for bi in range(self.grid[0]):
             for bj in range(self.grid[1]):
                 for bk in range(self.grid[2]):
                     sl = (slice(e[0][bi], e[0][bi + 1]), slice(e[1][bj], e[1][bj + 1]), slice(e[2][bk], e[2][bk + 1]))
-                    if not (tmask[sl].any() if occupied is None else occupied[bi, bj, bk]):
+                    if not occupied[bi, bj, bk]:
                         self.empty += 1
                         continue
                     start = np.array([s.start for s in sl])
