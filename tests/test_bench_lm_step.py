@@ -37,9 +37,10 @@ def test_the_tiles_switch_runs_one_tile_against_the_default_and_restores_it(tmp_
     seen = {True: [], False: []}
     real = train._Trainer._blocks
 
-    def spy(self, width, bricks=None, elems=None):
-        tiles, chunk = real(self, width, bricks, elems)
-        seen[train.BLOCK_ELEMS == 4096].append(len(tiles) == 1 and chunk >= self.U.shape[1])
+    def spy(self, width, bricks=None, elems=None, **kw):
+        tiles, chunk = real(self, width, bricks, elems, **kw)
+        if kw.get("samples") is None:         # the training products' tiles (not full_error's, sized apart)
+            seen[train.BLOCK_ELEMS == 4096].append(len(tiles) == 1 and chunk >= self.U.shape[1])
         return tiles, chunk
 
     monkeypatch.setattr(train._Trainer, "_blocks", spy)
