@@ -64,27 +64,66 @@ def test_bricked_density_picks_the_brick_containing_the_point():
         assert g == pytest.approx(owners[0].raw(owners[0].to_unit(xi[None]))[0], rel=1e-14, abs=1e-14)
 
 
+def _file_words(a):
+    """What a proxy's arrays store for its nets, in 8-byte words: every float64 one word, the integer
+    layout arrays (unit counts, occupancy bits) their bytes / 8 rounded up."""
+    floats = [k for k in ("W1", "b1", "w2", "b2", "lo", "hi", "y_scale", "y_shift", "edges_x", "edges_y", "edges_z")
+              if k in a]
+    assert all(np.asarray(a[k]).dtype == np.float64 for k in floats)
+    ints = [k for k in ("hidden", "occupied", "cell") if k in a]
+    return sum(int(np.asarray(a[k]).size) for k in floats) + sum(-(-np.asarray(a[k]).nbytes // 8) for k in ints)
+
+
 def test_n_floats_counts_what_the_file_stores():
     rng = np.random.default_rng(3)
     p = _bricked(rng)
-    # a lattice (2 x 2 x 2 cells, 3 planes an axis) with shared scales: weights,
-    # one cell index per net, the 9 planes and the 2 scales
+    # a lattice (2 x 2 x 2 cells, 3 planes an axis) with shared scales: weights, the 8 unit
+    # counts (one byte each: one word), the 8 occupancy bits (one word), the 9 planes and the 2 scales
     assert p.lattice() is not None
-    assert p.n_floats() == sum(5 * n.hidden + 1 + 1 for n in p.nets) + 9 + 2
+    assert p.n_floats() == sum(5 * n.hidden + 1 for n in p.nets) + 1 + 1 + 9 + 2
     single = Proxy(np.eye(4), (4, 4, 4), [_net(rng, 128, [-0.5] * 3, [3.5] * 3)])
-    assert single.n_floats() == 5 * 128 + 1 + 1 + 6 + 2
+    assert single.n_floats() == 5 * 128 + 1 + 1 + 1 + 6 + 2
+    # a net of more than 255 units: two bytes for each unit count
+    wide = Proxy(np.eye(4), (8, 8, 8), [_net(rng, 300, [-0.5] * 3, [3.5, 7.5, 7.5]),
+                                        _net(rng, 2, [3.5, -0.5, -0.5], [7.5, 7.5, 7.5])])
+    assert wide._arrays()["hidden"].dtype == np.uint16
+    assert wide.n_floats() == (1501 + 11) + 1 + 1 + (3 + 2 + 2) + 2
     # boxes that are not one lattice cell each (or scales that differ) store a box and scales per net
     loose = Proxy(np.eye(4), (8, 8, 8), [_net(rng, 3, [-0.5] * 3, [3.5] * 3), _net(rng, 4, [3.5, -0.5, -0.5], [7.5, 1.5, 7.5])])
-    assert loose.lattice() is None and loose.n_floats() == (15 + 1 + 8) + (20 + 1 + 8)
+    assert loose.lattice() is None and loose.n_floats() == (15 + 1 + 8) + (20 + 1 + 8) + 1
     scaled = Proxy(np.eye(4), (8, 8, 8), [_net(rng, 3, [-0.5] * 3, [3.5] * 3, scale=1.0),
                                           _net(rng, 3, [3.5, -0.5, -0.5], [7.5, 3.5, 3.5], scale=2.0)])
-    assert scaled.lattice() is None and scaled.n_floats() == 2 * (15 + 1 + 8)
-    # files store exactly that many numbers for the nets
-    for q in (p, single, loose, scaled):
-        a = q._arrays()
-        keys = [k for k in ("W1", "b1", "w2", "b2", "lo", "hi", "y_scale", "y_shift", "edges_x", "edges_y", "edges_z", "cell")
-                if k in a]
-        assert sum(int(np.asarray(a[k]).size) for k in keys) == q.n_floats()
+    assert scaled.lattice() is None and scaled.n_floats() == 2 * (15 + 1 + 8) + 1
+    # files store exactly that many words for the nets
+    for q in (p, single, wide, loose, scaled):
+        assert _file_words(q._arrays()) == q.n_floats()
+
+
+def test_the_fitters_float_accounting_is_the_files():
+    """train's per-net and lattice counts (what the auto search holds under its float cap) add
+    up to Proxy.n_floats for any mix of unit counts, on lattices of any size (empty cells included;
+    a proxy's lattice is the planes its nets touch, so where the outer cells are empty it counts less)."""
+    from qnet_addon.fitting import train
+    rng = np.random.default_rng(5)
+    for cells, units in (((2, 2, 2), [1, 2, 3, 4, 6, 8, 12, 16]), ((3, 1, 1), [300, 0, 2]), ((3, 1, 1), [2, 3, 0]),
+                         ((4, 5, 7), list(rng.choice([0, 1, 2, 3, 4, 6, 8], size=140)))):
+        edges = [np.arange(n + 1) * 4.0 - 0.5 for n in cells]
+        nets = []
+        for c, h in enumerate(units):
+            if h == 0:
+                continue
+            i = np.unravel_index(c, cells)
+            lo = [e[j] for e, j in zip(edges, i)]
+            hi = [e[j + 1] for e, j in zip(edges, i)]
+            nets.append(_net(rng, int(h), lo, hi))
+        p = Proxy(np.eye(4), tuple(4 * n for n in cells), nets)
+        lat = p.lattice()
+        assert lat is not None and p.n_floats() == _file_words(p._arrays())
+        fitter = train._nets_floats(units) + train._lattice_floats(cells)
+        if tuple(len(e) - 1 for e in lat[0]) == cells:
+            assert p.n_floats() == fitter
+        else:
+            assert units[-1] == 0 and p.n_floats() < fitter
 
 
 def test_save_load_round_trips_exactly(tmp_path):
@@ -108,7 +147,8 @@ def test_save_load_round_trips_exactly(tmp_path):
     # and the file has no pickled objects
     with np.load(path, allow_pickle=False) as z:
         assert str(z["qnet_format"]) == "qnet-proxy"
-        assert int(z["qnet_format_version"]) == 2 and str(z["layout"]) == "lattice"
+        assert int(z["qnet_format_version"]) == 3 and str(z["layout"]) == "lattice"
+        assert z["hidden"].dtype == np.uint8 and z["occupied"].dtype == np.uint8
         assert str(z["library_version"]) == qnet_addon.__version__
         assert "lo" not in z.files and "hi" not in z.files
 
@@ -116,10 +156,43 @@ def test_save_load_round_trips_exactly(tmp_path):
 def _v1_arrays(p):
     """The arrays a version 1 file held for proxy ``p`` (per-net boxes and scales)."""
     a = {k: v for k, v in p._arrays().items()
-         if k not in ("layout", "edges_x", "edges_y", "edges_z", "cell", "y_scale", "y_shift")}
-    a.update(qnet_format_version=np.array(1), lo=np.array([n.lo for n in p.nets]), hi=np.array([n.hi for n in p.nets]),
+         if k not in ("layout", "edges_x", "edges_y", "edges_z", "occupied", "y_scale", "y_shift")}
+    a.update(qnet_format_version=np.array(1), hidden=a["hidden"].astype(np.int64), lo=np.array([n.lo for n in p.nets]), hi=np.array([n.hi for n in p.nets]),
              y_scale=np.array([n.y_scale for n in p.nets]), y_shift=np.array([n.y_shift for n in p.nets]))
     return a
+
+
+def _v2_arrays(p):
+    """The arrays a version 2 file held for the lattice proxy ``p``: int64 unit counts, one int64 cell per net."""
+    a = {k: v for k, v in p._arrays().items() if k != "occupied"}
+    nets = p.nets      # in the proxy's own order (version 3 files list them in cell order)
+    a.update(qnet_format_version=np.array(2), hidden=np.array([n.hidden for n in nets], dtype=np.int64),
+             cell=p.lattice()[1], W1=np.concatenate([n.W1 for n in nets]), b1=np.concatenate([n.b1 for n in nets]),
+             w2=np.concatenate([n.w2 for n in nets]), b2=np.array([n.b2 for n in nets]))
+    return a
+
+
+def test_version_2_files_still_load(tmp_path):
+    from qnet_addon.proxy import ProxySequence, load_model
+    rng = np.random.default_rng(43)
+    p = _bricked(rng)
+    # nets listed out of cell order, as a version 2 file could hold them
+    p = Proxy(p.index_to_world, p.shape, p.nets[::-1], brick_grid=p.brick_grid, meta=p.meta)
+    np.savez(tmp_path / "v2.npz", **_v2_arrays(p))
+    q = load_proxy(tmp_path / "v2.npz")
+    x = rng.uniform(-1, 8, size=(300, 3))
+    assert np.array_equal(p.density_index(x), q.density_index(x)) and q.meta == p.meta
+    assert q.n_floats() == p.n_floats()
+    seq = {"qnet_format": np.array("qnet-proxy-sequence"), "qnet_format_version": np.array(2),
+           "frames": np.array([3]), "meta_json": np.array("{}")}
+    seq.update({f"frame3/{k}": v for k, v in _v2_arrays(p).items() if not k.startswith("qnet_format")})
+    np.savez(tmp_path / "seq2.npz", **seq)
+    s = load_model(tmp_path / "seq2.npz")
+    assert isinstance(s, ProxySequence) and np.array_equal(s.proxy_for(3).density_index(x), p.density_index(x))
+    # saved again, it is a version 3 file with its nets in cell order, the same density
+    q.save(tmp_path / "v3.npz")
+    r = load_proxy(tmp_path / "v3.npz")
+    assert np.array_equal(r.lattice()[1], np.arange(8)) and np.array_equal(r.density_index(x), p.density_index(x))
 
 
 def test_version_1_files_and_the_boxes_layout_still_load(tmp_path):
@@ -148,11 +221,18 @@ def test_version_1_files_and_the_boxes_layout_still_load(tmp_path):
 
 def test_a_damaged_lattice_is_refused(tmp_path):
     rng = np.random.default_rng(42)
-    a = _bricked(rng)._arrays()
-    for name, bad in {"cell out of range": dict(a, cell=a["cell"] + 100),
+    p = _bricked(rng)
+    a = p._arrays()
+    v2 = _v2_arrays(p)
+    occ = a["occupied"]
+    for name, bad in {"cell out of range (version 2)": dict(v2, cell=v2["cell"] + 100),
+                      "a cell too few": dict(a, occupied=occ & np.uint8(0x7F)),
+                      "bits past the lattice": dict(a, occupied=np.concatenate([occ, [np.uint8(1)]])),
+                      "occupancy not bytes": dict(a, occupied=occ.astype(np.int64)),
+                      "unit counts not integers": dict(a, hidden=a["hidden"].astype(np.float64)),
                       "unsorted planes": dict(a, edges_x=a["edges_x"][::-1]),
                       "layout": dict(a, layout=np.array("spiral")),
-                      "no cells": {k: v for k, v in a.items() if k != "cell"}}.items():
+                      "no cells": {k: v for k, v in a.items() if k != "occupied"}}.items():
         np.savez(tmp_path / "bad.npz", **bad)
         with pytest.raises(ProxyError, match="damaged Q-Net proxy file") as e:
             load_proxy(tmp_path / "bad.npz")

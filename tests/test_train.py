@@ -695,7 +695,7 @@ def test_the_auto_grid_coarsens_while_even_the_smallest_nets_miss_the_float_cap(
     fl = train._net_floats(1)
     roomy = train._auto_problem(vol, "auto", 0.03, 10 ** 6, fl, True, None, 0)
     assert max(_widths(roomy)) == train.AUTO_BRICK_EDGE
-    cap = d.size // train.AUTO_FLOAT_RATIO          # 3,276: the 512 bricks of 4^3 need 3,613 with one unit each
+    cap = d.size // 12          # 2,730: the 512 bricks of 4^3 need 3,173 with one unit each
     assert _smallest_nets_floats(roomy) > cap
     coarse = train._auto_problem(vol, "auto", 0.03, cap, fl, True, None, 0)
     assert max(_widths(coarse)) > train.AUTO_BRICK_EDGE and _smallest_nets_floats(coarse) <= cap
@@ -708,7 +708,7 @@ def test_the_auto_grid_does_not_count_the_bricks_the_drop_rule_leaves_without_a_
     d = np.full((32, 32, 32), 1e-7, dtype=np.float32)
     d[:16] = np.random.default_rng(4).uniform(0.5, 1.0, (16, 32, 32))
     vol = Volume(d, np.eye(4))
-    cap, fl = d.size // train.AUTO_FLOAT_RATIO, train._net_floats(1)
+    cap, fl = d.size // 12, train._net_floats(1)      # 2,730 floats: 512 nets of one unit need 3,173, 256 need 1,605
     counted = train._auto_problem(vol, "auto", 0.03, cap, fl, False, None, 0)
     assert max(_widths(counted)) > train.AUTO_BRICK_EDGE        # every brick counted: 512 nets miss the cap
     kept = train._auto_problem(vol, "auto", 0.03, cap, fl, True, None, 0)

@@ -73,6 +73,7 @@ import time
 import numpy as np
 
 from ..errors import FitCancelled, FitError, QNetError, cancel_test
+from ..proxy.model import layout_words, units_dtype
 
 METHODS = ("vp-lm", "lm", "vp-lbfgs", "lbfgs", "adam")
 DEFAULT_METHOD = "vp-lm"
@@ -1415,9 +1416,18 @@ def _build_proxy(volume, prob, params, info, extra_meta):
 
 
 def _net_floats(neurons):
-    # W1 (3H) + b1 (H) + w2 (H) + b2 + its lattice cell: what Proxy.n_floats counts
-    # per net of a fitted proxy (the lattice layout; see _lattice_floats for the rest)
-    return 5 * int(neurons) + 1 + 1
+    # what one more net of H units adds to Proxy.n_floats in the lattice layout (8-byte words): W1 (3H)
+    # + b1 (H) + w2 (H) + b2, and its unit count's byte or two (the planning estimate; _nets_floats is
+    # exact, and _lattice_floats counts the lattice's own words)
+    return 5 * int(neurons) + 1 + units_dtype(int(neurons)).itemsize / 8
+
+
+def _nets_floats(units):
+    # exactly what Proxy.n_floats counts for nets of these unit counts (0: no net), less the lattice's
+    units = [int(h) for h in units if h > 0]
+    if not units:
+        return 0
+    return int(sum(5 * h + 1 for h in units)) + layout_words(len(units), max(units))
 
 
 def _float_cap(voxels, max_floats=None):
@@ -1426,8 +1436,8 @@ def _float_cap(voxels, max_floats=None):
 
 
 def _lattice_floats(grid):
-    # the lattice planes (n + 1 per axis) and the shared y_scale / y_shift
-    return int(sum(int(n) + 1 for n in grid)) + 2
+    # the lattice planes (n + 1 per axis), the shared y_scale / y_shift, and one bit per cell (which hold a net)
+    return int(sum(int(n) + 1 for n in grid)) + 2 + layout_words(0, 0, int(np.prod([int(n) for n in grid])))
 
 
 def _columns(grid_shape, edges, units):
@@ -1511,7 +1521,7 @@ def _check_fit_size(volume, neurons, bricks, max_samples, max_floats):
     if grid != (1, 1, 1):
         # non-empty bricks, counted without building them (each axis split as _Problem splits it)
         nets = _count_bricks(mask, [_edges(n, b) for n, b in zip(mask.shape, grid)])
-        floats = nets * _net_floats(units)
+        floats = nets * (5 * units + 1) + layout_words(nets, units)
         if auto_n:
             cap = _float_cap(voxels, max_floats)
             why = f"the float cap of {cap} (max_floats; default voxels / {AUTO_FLOAT_RATIO})"
@@ -1941,7 +1951,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     level = np.full(B, start)
 
     def floats_of(lv):
-        return int(sum(fl[v] for v in lv))
+        return _nets_floats([ladder[v] for v in lv])
 
     while level.max() > lowest and floats_of(level) > cap:
         level = np.maximum(level - 1, lowest)

@@ -11,21 +11,26 @@ box ``[lo, hi]`` in INDEX coordinates::
 Optical depth along world rays is computed in closed form (see :mod:`.qnet`).
 
 File format (one ``.npz``, no pickle): ``qnet_format`` = "qnet-proxy",
-``qnet_format_version`` = 2, ``index_to_world`` (4,4), ``shape`` (3,),
-``brick_grid`` (3,) or (0,), per-net packed arrays ``hidden`` (n,),
+``qnet_format_version`` = 3, ``index_to_world`` (4,4), ``shape`` (3,),
+``brick_grid`` (3,) or (0,), per-net packed arrays ``hidden`` (n,) (the unit
+counts, in the smallest unsigned integer type that holds the largest),
 ``W1`` (sum H, 3), ``b1`` / ``w2`` (sum H,), ``b2`` (n,), ``meta_json`` (a JSON
 string), and the nets' boxes in one of two layouts (``layout``):
 
 * ``"lattice"``, when every net fills one cell of a rectilinear lattice and
   all nets share their scales (what the fitter writes): ``edges_x``,
-  ``edges_y``, ``edges_z`` (the lattice planes, index coordinates), ``cell``
-  (n,) (each net's cell, C order), ``y_scale`` / ``y_shift`` (1,);
+  ``edges_y``, ``edges_z`` (the lattice planes, index coordinates),
+  ``occupied`` (one bit per lattice cell in C order, ``np.packbits``: the
+  cells that hold a net, whose nets the file lists in that order),
+  ``y_scale`` / ``y_shift`` (1,);
 * ``"boxes"``, any other proxy: ``lo`` / ``hi`` (n, 3), ``y_scale`` /
   ``y_shift`` (n,).
 
-Version 1 files (always per-net ``lo``/``hi``/``y_scale``/``y_shift``, no
-``layout``) still load.  :meth:`Proxy.n_floats` counts what the file stores
-(a cell index counts as one number).
+Version 2 files (``hidden`` as int64, and in the lattice layout a ``cell``
+(n,) int64 index per net instead of ``occupied``) and version 1 files
+(always per-net ``lo``/``hi``/``y_scale``/``y_shift``, no ``layout``) still
+load.  :meth:`Proxy.n_floats` counts what the file stores for the nets, in
+8-byte words: a float64 is one, the integer arrays count their bytes / 8.
 """
 from __future__ import annotations
 
@@ -45,14 +50,39 @@ from ..io.volume import atomic_write
 from .closed_form import sigmoid
 
 FORMAT_MARKER = "qnet-proxy"
-FORMAT_VERSION = 2
-READ_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READ_VERSIONS = (1, 2, 3)
 _ARRAY_KEYS_V1 = ("index_to_world", "shape", "brick_grid", "hidden", "W1", "b1", "w2",
                   "b2", "lo", "hi", "y_scale", "y_shift", "meta_json")
 _ARRAY_KEYS_COMMON = ("index_to_world", "shape", "brick_grid", "hidden", "W1", "b1", "w2", "b2",
                       "y_scale", "y_shift", "meta_json", "layout")
-_ARRAY_KEYS_LAYOUT = {"lattice": ("edges_x", "edges_y", "edges_z", "cell"), "boxes": ("lo", "hi")}
-_ARRAY_KEYS = tuple(dict.fromkeys(_ARRAY_KEYS_V1 + _ARRAY_KEYS_COMMON + sum(_ARRAY_KEYS_LAYOUT.values(), ())))
+_ARRAY_KEYS_LAYOUT = {"lattice": ("edges_x", "edges_y", "edges_z", "occupied"), "boxes": ("lo", "hi")}
+_ARRAY_KEYS_LAYOUT_V2 = {"lattice": ("edges_x", "edges_y", "edges_z", "cell"), "boxes": ("lo", "hi")}
+_ARRAY_KEYS = tuple(dict.fromkeys(_ARRAY_KEYS_V1 + _ARRAY_KEYS_COMMON + sum(_ARRAY_KEYS_LAYOUT.values(), ())
+                                  + sum(_ARRAY_KEYS_LAYOUT_V2.values(), ())))
+
+
+def units_dtype(largest):
+    """The unsigned integer type a file stores the nets' unit counts in: the smallest that holds ``largest``."""
+    for t in (np.uint8, np.uint16, np.uint32):
+        if largest <= np.iinfo(t).max:
+            return np.dtype(t)
+    return np.dtype(np.uint64)
+
+
+def layout_words(nets, largest, cells=None):
+    """8-byte words of a file's integer layout arrays: the ``nets`` unit counts (in
+    :func:`units_dtype` of ``largest``) and, in the lattice layout, one bit for each of
+    ``cells`` lattice cells.  (The fitter's float accounting uses the same count.)"""
+    words = _ceil_div(int(nets) * units_dtype(largest).itemsize, 8)
+    if cells is not None:
+        words += _ceil_div(_ceil_div(int(cells), 8), 8)
+    return words
+
+
+def _ceil_div(a, b):
+    return -(-a // b)
+
 
 # Rays x hidden units processed at once (bounds temporaries to ~ a few MB each).
 _CHUNK_ELEMENTS = 1 << 20
@@ -271,10 +301,11 @@ class Proxy(_NpzWritable):
         return edges, cell.astype(np.int64)
 
     def n_floats(self) -> int:
-        """Numbers the file stores for the nets: per net 5H + 1 weights, and
-        the boxes: in the lattice layout one cell index per net plus the
-        lattice planes and the two shared scales; otherwise 6 box bounds and
-        2 scales per net."""
+        """What the file stores for the nets, in 8-byte words (see the file
+        format): per net 5H + 1 weights; the unit counts (one byte each while
+        no net has more than 255 units); and the boxes: in the lattice layout
+        one bit per lattice cell, the lattice planes and the two shared
+        scales, otherwise 6 box bounds and 2 scales per net."""
         key = self.nets_key()
         memo = getattr(self, "_floats_memo", None)
         if memo is not None and memo[0] == key:
@@ -285,10 +316,12 @@ class Proxy(_NpzWritable):
 
     def _count_floats(self) -> int:
         weights = int(sum(5 * n.hidden + 1 for n in self.nets))
+        largest = max(n.hidden for n in self.nets)
         lat = self.lattice()
         if lat is None:
-            return weights + 8 * len(self.nets)
-        return weights + len(self.nets) + int(sum(len(e) for e in lat[0])) + 2
+            return weights + 8 * len(self.nets) + layout_words(len(self.nets), largest)
+        cells = int(np.prod([len(e) - 1 for e in lat[0]]))
+        return weights + layout_words(len(self.nets), largest, cells) + int(sum(len(e) for e in lat[0])) + 2
 
     def check_matches(self, volume, frame=None):
         """Raise :class:`ProxyError` unless this proxy stands for ``volume`` (of ``frame``).
@@ -406,7 +439,13 @@ class Proxy(_NpzWritable):
     # ------------------------------------------------------------------ I/O
     def _arrays(self):
         nets = self.nets
+        lat = self.lattice()
+        if lat is not None:
+            edges, cell = lat
+            order = np.argsort(cell, kind="stable")      # the file lists a lattice's nets in cell order
+            nets, cell = [nets[i] for i in order], cell[order]
         meta_json = json.dumps(self.meta, sort_keys=True, default=_json_default)
+        hidden = [n.hidden for n in nets]
         out = {
             "qnet_format": np.array(FORMAT_MARKER),
             "qnet_format_version": np.array(FORMAT_VERSION, dtype=np.int64),
@@ -414,17 +453,18 @@ class Proxy(_NpzWritable):
             "index_to_world": self.index_to_world,
             "shape": np.array(self.shape, dtype=np.int64),
             "brick_grid": np.array(self.brick_grid if self.brick_grid is not None else [], dtype=np.int64),
-            "hidden": np.array([n.hidden for n in nets], dtype=np.int64),
+            "hidden": np.array(hidden, dtype=units_dtype(max(hidden))),
             "W1": np.concatenate([n.W1 for n in nets], axis=0),
             "b1": np.concatenate([n.b1 for n in nets]),
             "w2": np.concatenate([n.w2 for n in nets]),
             "b2": np.array([n.b2 for n in nets], dtype=np.float64),
             "meta_json": np.array(meta_json),
         }
-        lat = self.lattice()
         if lat is not None:
-            edges, cell = lat
-            out.update(layout=np.array("lattice"), edges_x=edges[0], edges_y=edges[1], edges_z=edges[2], cell=cell,
+            occupied = np.zeros(int(np.prod([len(e) - 1 for e in edges])), dtype=bool)
+            occupied[cell] = True
+            out.update(layout=np.array("lattice"), edges_x=edges[0], edges_y=edges[1], edges_z=edges[2],
+                       occupied=np.packbits(occupied),
                        y_scale=np.array([nets[0].y_scale]), y_shift=np.array([nets[0].y_shift]))
         else:
             out.update(layout=np.array("boxes"),
@@ -531,14 +571,17 @@ def _proxy_from_arrays(a, name, version=FORMAT_VERSION) -> Proxy:
     layout = "boxes"
     if version >= 2:
         layout = str(a["layout"][()]) if "layout" in a else "?"
-        if layout not in _ARRAY_KEYS_LAYOUT:
+        keys = _ARRAY_KEYS_LAYOUT if version >= 3 else _ARRAY_KEYS_LAYOUT_V2
+        if layout not in keys:
             raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (unknown box layout {layout!r}); {_FIT_HINT}")
-        want = _ARRAY_KEYS_COMMON + _ARRAY_KEYS_LAYOUT[layout]
+        want = _ARRAY_KEYS_COMMON + keys[layout]
     else:
         want = _ARRAY_KEYS_V1
     missing = [k for k in want if k not in a]
     if missing:
         raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (missing {', '.join(missing)}); {_FIT_HINT}")
+    if not np.issubdtype(a["hidden"].dtype, np.integer):
+        raise ProxyError(f"{name!r} is a damaged Q-Net proxy file (unit counts are not integers); {_FIT_HINT}")
     hidden = a["hidden"].astype(np.int64).reshape(-1)
     n = hidden.size
     total = int(hidden.sum())
@@ -551,11 +594,15 @@ def _proxy_from_arrays(a, name, version=FORMAT_VERSION) -> Proxy:
     elif ok:
         edges = [np.asarray(a[k], dtype=np.float64).reshape(-1) for k in ("edges_x", "edges_y", "edges_z")]
         cells = tuple(len(e) - 1 for e in edges)
-        cell = a["cell"]
-        ok = (a["y_scale"].shape == (1,) and a["y_shift"].shape == (1,) and min(cells) >= 1
-              and cell.shape == (n,) and np.issubdtype(cell.dtype, np.integer)
-              and bool(np.all((cell >= 0) & (cell < int(np.prod(cells)))))
-              and all(bool(np.all(np.diff(e) > 0)) for e in edges))
+        if version >= 3:
+            cell = _occupied_cells(a["occupied"], int(np.prod(cells)) if min(cells) >= 1 else 0)
+            ok = cell is not None
+        else:
+            cell = a["cell"]
+        ok = ok and (a["y_scale"].shape == (1,) and a["y_shift"].shape == (1,) and min(cells) >= 1
+                     and cell.shape == (n,) and np.issubdtype(cell.dtype, np.integer)
+                     and bool(np.all((cell >= 0) & (cell < int(np.prod(cells)))))
+                     and all(bool(np.all(np.diff(e) > 0)) for e in edges))
         if ok:
             ijk = np.unravel_index(cell.astype(np.int64), cells)
             a = dict(a, lo=np.stack([e[i] for e, i in zip(edges, ijk)], axis=1),
@@ -577,10 +624,22 @@ def _proxy_from_arrays(a, name, version=FORMAT_VERSION) -> Proxy:
                  nets=nets, brick_grid=brick_grid, meta=meta)
 
 
+def _occupied_cells(bits, cells):
+    """The C-order indices of the set bits of a lattice's ``occupied`` array, or None where it is
+    not ``cells`` bits packed by ``np.packbits`` (the wrong length or type, or bits set past the end)."""
+    bits = np.asarray(bits)
+    if bits.dtype != np.uint8 or bits.shape != (-(-cells // 8),):
+        return None
+    flags = np.unpackbits(bits)
+    if flags[cells:].any():
+        return None
+    return np.flatnonzero(flags[:cells]).astype(np.int64)
+
+
 # ------------------------------------------------------------ sequences
 SEQUENCE_MARKER = "qnet-proxy-sequence"
-SEQUENCE_VERSION = 2
-SEQUENCE_READ_VERSIONS = (1, 2)
+SEQUENCE_VERSION = 3
+SEQUENCE_READ_VERSIONS = (1, 2, 3)
 
 
 class ProxySequence(_NpzWritable):
