@@ -656,6 +656,60 @@ def test_auto_mode_stops_early_at_the_float_cap_when_the_target_is_out_of_reach(
     assert train.shortfall(q.meta) is None
 
 
+def test_restarts_alternate_fresh_draws_and_the_weakest_unit_redrawn(monkeypatch):
+    """A brick that stays at its unit count continues from its best units in even rounds; in odd
+    rounds from round 3 on it restarts: in rounds 3, 7, 11 ... from a fresh draw, in rounds 5, 9 ...
+    from its best units less the one of least |w2| (largest first), which a fresh draw replaces
+    (AUTO_RESTART_PARTIAL).  Whatever a round ends at, each brick keeps the lower error."""
+    train._import_torch()
+    monkeypatch.setattr(train, "AUTO_MIN_GAIN", -1.0)       # no "no progress" stop: rounds until the budget
+    calls = []
+    real = train._train_tasks
+
+    def spy(torch, prob, bricks, neurons, seconds, dev, seed, dt, method, max_iter, init, n):
+        tasks, join = real(torch, prob, bricks, neurons, seconds, dev, seed, dt, method, max_iter, init, n)
+        rec = dict(rnd=int(seed), H=int(neurons), keys=[id(b) for b in bricks], init=init)
+
+        def joined(res):
+            out = join(res)
+            rec["params"], rec["sse"] = out[0].brick_params(), np.asarray(out[1])
+            return out
+        calls.append(rec)
+        return tasks, joined
+
+    monkeypatch.setattr(train, "_train_tasks", spy)
+    vol = _volume(_detail_and_smooth())
+    p = fit(vol, neurons=4, bricks="auto", seconds=5, target_rmse=1e-6, seed=0, whole_budget=True)
+    # (a given unit count on auto bricks: every net has it; before, level 0 stood for it and nothing trained)
+    assert p.nets and {n.hidden for n in p.nets} == {4}
+    best = {}                       # brick -> (sse, params): what the search holds
+    kinds = set()
+    for rec in sorted(calls, key=lambda r: r["rnd"]):
+        rnd, H = rec["rnd"], rec["H"]
+        for j, key in enumerate(rec["keys"]):
+            if rnd > 1:
+                init = rec["init"][j]
+                W1, b1, w2, _ = best[key][1]
+                if rnd % 2 == 0:
+                    kind, want = "continue", train._shrink(best[key][1], H)     # its units, largest |w2| first
+                elif (rnd // 2) % 2 == 1:
+                    kind, want = "fresh", (np.zeros((0, 3)), np.zeros(0))
+                else:
+                    kind = "weakest redrawn"
+                    keep = np.argsort(-np.abs(w2))[:H - 1]
+                    want = (W1[keep], b1[keep])
+                    assert len(keep) == H - 1 and not np.any(np.all(W1[keep] == W1[np.argmin(np.abs(w2))], axis=1))
+                kinds.add(kind)
+                assert np.array_equal(init[0], want[0]) and np.array_equal(init[1], want[1]), (rnd, kind)
+            s_new = float(rec["sse"][j])
+            if key not in best or s_new < best[key][0]:
+                best[key] = (s_new, rec["params"][j])
+    assert kinds == {"continue", "fresh", "weakest redrawn"}
+    # no round, fresh or redrawn, ever loses what a brick had reached
+    r = [x["rmse"] for x in p.meta["auto_search"]["rounds"]]
+    assert len(r) >= 5 and all(b <= a * (1 + 1e-12) for a, b in zip(r, r[1:]))
+
+
 def test_reachable_rmse_is_the_best_recent_pace_held_to_the_end():
     r = [dict(rmse=1.0, seconds=1.0), dict(rmse=0.8, seconds=2.0), dict(rmse=0.75, seconds=4.0),
          dict(rmse=0.74, seconds=5.0)]

@@ -114,6 +114,12 @@ AUTO_COARSE_MIN_RATIO = 2     # ... tried where its edge is at least this x the 
 AUTO_COARSE_SHARE = 0.25      # ... in what the first search took, at least this share of the budget
 AUTO_COARSE_GAIN = 0.9        # ... and kept below this x the first's kernel cost
 AUTO_RESTART_EVERY = 2
+# Every other restart keeps a brick's best units but the one of least |w2|, which a fresh draw
+# replaces: near convergence a whole fresh draw seldom ends lower, one redrawn unit often does.
+# s239 frame 30 (3 %, 120 s, at the float cap; format 3 in both): at round 13, 5.834e-2 against
+# 5.889e-2, and the target met in round 14 at 50.7 s against round 19 at 58.9 s (every restart
+# partial instead: round 16 at 50.3 s, about the same).
+AUTO_RESTART_PARTIAL = True
 # A warm-started auto fit: round 1 measures the previous frame's nets on this frame (about 2x the
 # target), round 2 trains them as they are, and only then are steps planned, as in a cold search,
 # the shrinking ones included.  Planned from round 1's error (before fcd2750), the units only grew:
@@ -1879,8 +1885,8 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
 
     The grid: ``bricks`` when given, else bricks of about ``edge`` (default: a
     warm start's, else AUTO_BRICK_EDGE) voxels a side over the tight bounds (coarsened while even the smallest nets
-    would not fit the float cap).  Empty bricks get nothing.  With
-    ``neurons="auto"`` the unit ladder starts at 0 (no net): a brick whose
+    would not fit the float cap).  Empty bricks get nothing.  The unit ladder
+    (AUTO_UNITS with ``neurons="auto"``, else the given count alone) starts at 0 (no net): a brick whose
     whole density is worth less than its net is dropped, its error known
     exactly (the sum of its squared voxels), so before any training the
     faintest bricks, together at most AUTO_DROP_FRACTION of the error budget,
@@ -1928,16 +1934,19 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         target_rmse = AUTO_TARGET_FRACTION * peak
     voxels = int(d.size)
     cap = _float_cap(voxels, max_floats)
-    ladder = (0,) + AUTO_UNITS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),)
-    start = ladder.index(AUTO_START_UNITS) if neurons == "auto" else 0
-    lowest = 1 if ladder[0] == 0 else 0        # the smallest real net
+    # level 0 is no net, for a given unit count too (its ladder is that count alone: level 0 once
+    # meant its nets, which every "level > 0" below read as none, so a fit with neurons=N and
+    # bricks="auto" trained nothing and failed in building its proxy)
+    ladder = (0,) + (AUTO_UNITS if neurons == "auto" else (int(neurons or DEFAULT_NEURONS_BRICK),))
+    start = ladder.index(AUTO_START_UNITS) if neurons == "auto" else 1
+    lowest = 1                                 # the smallest real net
     fl = [0 if h == 0 else _net_floats(h) for h in ladder]
     if prob is None:      # (given: the same volume's problem, built by a call before, a warm start given up)
         # ``edge`` (a coarse trial's), else a warm start keeps its lattice (the previous frame's
         # brick edge, coarse if its trial won), else AUTO_BRICK_EDGE
         if edge is None and warm is not None:
             edge = (warm.meta.get("auto_search") or {}).get("brick_edge")
-        prob = _auto_problem(volume, bricks, target_rmse, cap, fl[lowest], bool(lowest), max_samples, seed,
+        prob = _auto_problem(volume, bricks, target_rmse, cap, fl[lowest], True, max_samples, seed,
                              edge=edge)
     cap_total = cap
     cap = max(1, cap - _lattice_floats(prob.grid))     # what the nets may take
@@ -1971,23 +1980,21 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
     sse = np.full(B, np.inf)
     mx = np.zeros(B)
     seen = [dict() for _ in range(B)]   # per brick: level -> (sse, max_abs, params), the best met there
-    dropped = 0
-    if lowest:
-        # Bricks that may go without a net: the faintest by mass, together at
-        # most AUTO_DROP_MASS of the mass (a dropped brick's density is missing
-        # from every ray through it, always the same sign, so tau feels its
-        # mass, not its squared error); the faintest of them, together at most
-        # AUTO_DROP_FRACTION of the error budget, go at once: exact, no training.
-        mass = np.array([float(np.abs(b["y_full"]).sum()) for b in prob.bricks])
-        may_drop, drop = _drop_plan(mass, zero_sse, budget_sse)
-        level[drop] = 0
-        dropped = int(np.count_nonzero(drop))
-        if warm is not None:
-            level[no_warm & may_drop] = 0      # empty or dropped in the frame before, and still faint
-        for k in np.flatnonzero(may_drop):
-            seen[k][0] = (float(zero_sse[k]), float(zero_mx[k]), None)
-            if level[k] == 0:
-                sse[k], mx[k] = zero_sse[k], zero_mx[k]
+    # Bricks that may go without a net: the faintest by mass, together at
+    # most AUTO_DROP_MASS of the mass (a dropped brick's density is missing
+    # from every ray through it, always the same sign, so tau feels its
+    # mass, not its squared error); the faintest of them, together at most
+    # AUTO_DROP_FRACTION of the error budget, go at once: exact, no training.
+    mass = np.array([float(np.abs(b["y_full"]).sum()) for b in prob.bricks])
+    may_drop, drop = _drop_plan(mass, zero_sse, budget_sse)
+    level[drop] = 0
+    dropped = int(np.count_nonzero(drop))
+    if warm is not None:
+        level[no_warm & may_drop] = 0      # empty or dropped in the frame before, and still faint
+    for k in np.flatnonzero(may_drop):
+        seen[k][0] = (float(zero_sse[k]), float(zero_mx[k]), None)
+        if level[k] == 0:
+            sse[k], mx[k] = zero_sse[k], zero_mx[k]
     if warm is not None:
         while level.max() > lowest and floats_of(level) > cap:
             # over the cap (the smoke grew): the biggest nets give a step first
@@ -2030,8 +2037,10 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
             # other round (AUTO_RESTART): small nets stall in local minima, and
             # the fresh start is kept only where it ends lower.
             restart = AUTO_RESTART and rnd % AUTO_RESTART_EVERY == 1 % AUTO_RESTART_EVERY
+            partial = AUTO_RESTART_PARTIAL and restart and (rnd // AUTO_RESTART_EVERY) % 2 == 0 and H > 1
             if any(params[i] is not None or warm_init[i] is not None for i in members):
-                init = [(np.zeros((0, 3)), np.zeros(0)) if restart and params[i] is not None and level[i] == lv else
+                init = [(_shrink(params[i], H - 1) if partial else (np.zeros((0, 3)), np.zeros(0)))
+                        if restart and params[i] is not None and level[i] == lv else
                         _shrink(params[i], H) if params[i] is not None else
                         (warm_init[i] if warm_init[i] is not None else (np.zeros((0, 3)), np.zeros(0)))
                         for i in members]
@@ -2083,7 +2092,7 @@ def _auto_fit(torch, volume, neurons, bricks, target_rmse, max_samples, dev, see
         level_prev = level.copy()
         rounds.append(dict(round=rnd, rmse=math.sqrt(total / prob.n_total), floats=int(floats),
                            render_cost=_prob_render_cost(prob, units), trained=int(len(moved)),
-                           dropped=int(np.count_nonzero(level == 0)) if lowest else 0,
+                           dropped=int(np.count_nonzero(level == 0)),
                            seconds=round(seconds0 - clock.left(), 3)))
         if not moved or (not changed and total > before * (1.0 - AUTO_MIN_GAIN)):
             stopped = "no progress"
