@@ -48,6 +48,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import time
 
@@ -644,6 +645,19 @@ def write_summary(fig, out_dir):
     os.replace(tmp, os.path.join(out_dir, "summary.md"))
 
 
+def spreads(rows, key):
+    """The crossover's spread for the proxy each row names under ``key`` ("chosen" or "fixed"): max / min - 1
+    of the frame times (each the min of its rounds), and the same within each round of the one round robin
+    (``per_round``: every rung timed in that round, so a change of load between rounds cancels), with its
+    median: how much of the spread is timing noise shows in the rounds' range."""
+    ps = [next(q for q in r["proxies"] if q["label"] == r[key]) for r in rows]
+    ts = [p["time_s"] for p in ps]
+    rounds = min(len(p["times_s"]) for p in ps)
+    per = [max(p["times_s"][i] for p in ps) / min(p["times_s"][i] for p in ps) - 1 for i in range(rounds)]
+    return {"times_s": ts, "spread": max(ts) / min(ts) - 1, "per_round": per,
+            "per_round_median": float(statistics.median(per))}
+
+
 def findings(fig):
     """The issue's done-means, checked against the figures (whichever way they fall)."""
     out = []
@@ -666,11 +680,13 @@ def findings(fig):
     rows = fig["crossover"]["rows"]
     if len(rows) > 1:
         for key, name in (("chosen", "the proxy at the error target"), ("fixed", "the proxy at fixed settings")):
-            ts = [next(q for q in r["proxies"] if q["label"] == r[key])["time_s"] for r in rows]
-            spread = max(ts) / min(ts) - 1
+            sp = spreads(rows, key)
+            ts, spread = sp["times_s"], sp["spread"]
+            per = sp["per_round"]
             out.append(f"Crossover, {name}: frame time {', '.join(_ms(t) for t in ts)} ms across "
                        f"{', '.join(str(r['voxels_across']) for r in rows)} voxels across: spread {spread * 100:.0f} % "
-                       f"(goal within 20 %: {'met' if spread <= 0.2 else 'not met'}).")
+                       f"(goal within 20 %: {'met' if spread <= 0.2 else 'not met'}); round by round "
+                       f"{sp['per_round_median'] * 100:.0f} % at the median, {min(per) * 100:.0f}–{max(per) * 100:.0f} %.")
         for key, name in (("chosen", "at the error target"), ("fixed", "at fixed settings")):
             us = [next(q for q in r["proxies"] if q["label"] == r[key])["units_total"] for r in rows]
             cells = [r["dda_cells"]["trilinear"] for r in rows]

@@ -65,6 +65,16 @@ def test_crossover_rows(tiny):
     assert r["dda_trilinear_s"] > 0 and r["dda_nearest_s"] > 0
 
 
+def test_spreads_of_the_min_and_round_by_round():
+    # three rungs, three rounds: rung 0's first round is a lucky 30 ms, the rest is load noise
+    times = [[0.030, 0.040, 0.044], [0.036, 0.042, 0.040], [0.033, 0.048, 0.040]]
+    rows = [dict(chosen="p", proxies=[dict(label="p", time_s=min(t), times_s=t)]) for t in times]
+    sp = bp.spreads(rows, "chosen")
+    assert sp["times_s"] == [0.030, 0.036, 0.033] and sp["spread"] == pytest.approx(0.2)
+    assert sp["per_round"] == pytest.approx([0.2, 0.048 / 0.040 - 1, 0.1])
+    assert sp["per_round_median"] == pytest.approx(0.2)
+
+
 def test_choose_fastest_at_target_else_most_accurate():
     recs = [dict(label="a", time_s=3.0, **{"mre_0.1": 0.005}), dict(label="b", time_s=1.0, **{"mre_0.1": 0.009}),
             dict(label="c", time_s=0.5, **{"mre_0.1": 0.02})]
