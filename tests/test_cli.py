@@ -258,6 +258,22 @@ def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
     assert "a larger target error (--target-rmse)" in out["closing"]
 
 
+def test_fit_with_given_units_on_auto_bricks(tmp_path):
+    # --neurons N --bricks auto: every net has N units (this once trained nothing and failed with
+    # "A proxy needs at least one Net")
+    x = np.stack(np.meshgrid(*[np.arange(20.0)] * 3, indexing="ij"), axis=-1)
+    d = np.exp(-((x - 9.5) ** 2).sum(-1) / 12.0).astype(np.float32)
+    d[d < 1e-3] = 0
+    vol = tmp_path / "v.npz"
+    np.savez(vol, density=d, index_to_world=np.eye(4))
+    r = cli("fit", vol, "-o", tmp_path / "m.npz", "--neurons", 3, "--bricks", "auto", "--seconds", 5, "--json", "--quiet")
+    assert r.returncode == 0, r.stderr
+    from qnet_addon.proxy import load_proxy
+    p = load_proxy(tmp_path / "m.npz")
+    assert len(p.nets) > 1 and {n.hidden for n in p.nets} == {3}
+    assert json.loads(r.stdout)["model"]["training"]["rmse"] < 0.1 * float(d.max())
+
+
 def test_fit_frames_writes_one_sequence_and_render_picks_the_frame(tmp_path):
     seq = tmp_path / "seq.npz"
     # 41 is not in the cache (36-40): said on stderr and in the JSON; the other frames are fitted
