@@ -232,13 +232,19 @@ def test_whole_budget_flag_reaches_the_fit():
     assert cli_mod._fit_kwargs(parse(["fit", "v.npz", "-o", "m.npz", "--whole-budget"]))["whole_budget"] is True
 
 
-def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
-    # no --neurons/--bricks: auto mode, target 3 % of the peak, the float cap
+def _blob_volume(tmp_path):
+    """A 20^3 Gaussian blob as a volume .npz: (its path, the density)."""
     x = np.stack(np.meshgrid(*[np.arange(20.0)] * 3, indexing="ij"), axis=-1)
     d = np.exp(-((x - 9.5) ** 2).sum(-1) / 12.0).astype(np.float32)
     d[d < 1e-3] = 0
     vol = tmp_path / "v.npz"
     np.savez(vol, density=d, index_to_world=np.eye(4))
+    return vol, d
+
+
+def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
+    # no --neurons/--bricks: auto mode, target 3 % of the peak, the float cap
+    vol, d = _blob_volume(tmp_path)
     r = cli("fit", vol, "-o", tmp_path / "m.npz", "--seconds", 20, "--json", "--quiet")
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)["model"]
@@ -261,11 +267,7 @@ def test_fit_defaults_to_auto_and_never_hides_a_shortfall(tmp_path):
 def test_fit_with_given_units_on_auto_bricks(tmp_path):
     # --neurons N --bricks auto: every net has N units (this once trained nothing and failed with
     # "A proxy needs at least one Net")
-    x = np.stack(np.meshgrid(*[np.arange(20.0)] * 3, indexing="ij"), axis=-1)
-    d = np.exp(-((x - 9.5) ** 2).sum(-1) / 12.0).astype(np.float32)
-    d[d < 1e-3] = 0
-    vol = tmp_path / "v.npz"
-    np.savez(vol, density=d, index_to_world=np.eye(4))
+    vol, d = _blob_volume(tmp_path)
     r = cli("fit", vol, "-o", tmp_path / "m.npz", "--neurons", 3, "--bricks", "auto", "--seconds", 5, "--json", "--quiet")
     assert r.returncode == 0, r.stderr
     from qnet_addon.proxy import load_proxy

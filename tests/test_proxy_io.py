@@ -162,6 +162,14 @@ def _v1_arrays(p):
     return a
 
 
+def _one_frame_sequence(path, version, frame, arrays):
+    """Write a proxy sequence file of format ``version`` holding ``frame``, whose proxy has ``arrays``."""
+    seq = {"qnet_format": np.array("qnet-proxy-sequence"), "qnet_format_version": np.array(version),
+           "frames": np.array([frame]), "meta_json": np.array("{}")}
+    seq.update({f"frame{frame}/{k}": v for k, v in arrays.items() if not k.startswith("qnet_format")})
+    np.savez(path, **seq)
+
+
 def _v2_arrays(p):
     """The arrays a version 2 file held for the lattice proxy ``p``: int64 unit counts, one int64 cell per net."""
     a = {k: v for k, v in p._arrays().items() if k != "occupied"}
@@ -183,10 +191,7 @@ def test_version_2_files_still_load(tmp_path):
     x = rng.uniform(-1, 8, size=(300, 3))
     assert np.array_equal(p.density_index(x), q.density_index(x)) and q.meta == p.meta
     assert q.n_floats() == p.n_floats()
-    seq = {"qnet_format": np.array("qnet-proxy-sequence"), "qnet_format_version": np.array(2),
-           "frames": np.array([3]), "meta_json": np.array("{}")}
-    seq.update({f"frame3/{k}": v for k, v in _v2_arrays(p).items() if not k.startswith("qnet_format")})
-    np.savez(tmp_path / "seq2.npz", **seq)
+    _one_frame_sequence(tmp_path / "seq2.npz", 2, 3, _v2_arrays(p))
     s = load_model(tmp_path / "seq2.npz")
     assert isinstance(s, ProxySequence) and np.array_equal(s.proxy_for(3).density_index(x), p.density_index(x))
     # saved again, it is a version 3 file with its nets in cell order, the same density
@@ -204,10 +209,7 @@ def test_version_1_files_and_the_boxes_layout_still_load(tmp_path):
     x = rng.uniform(-1, 8, size=(300, 3))
     assert np.array_equal(p.density_index(x), q.density_index(x)) and q.meta == p.meta
     # a version 1 sequence: its frames in the version 1 layout
-    seq = {"qnet_format": np.array("qnet-proxy-sequence"), "qnet_format_version": np.array(1),
-           "frames": np.array([7]), "meta_json": np.array("{}")}
-    seq.update({f"frame7/{k}": v for k, v in _v1_arrays(p).items() if not k.startswith("qnet_format")})
-    np.savez(tmp_path / "seq1.npz", **seq)
+    _one_frame_sequence(tmp_path / "seq1.npz", 1, 7, _v1_arrays(p))
     s = load_model(tmp_path / "seq1.npz")
     assert isinstance(s, ProxySequence) and np.array_equal(s.proxy_for(7).density_index(x), p.density_index(x))
     # a proxy whose boxes are no lattice round-trips in the boxes layout
