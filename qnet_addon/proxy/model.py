@@ -628,7 +628,7 @@ def _occupied_cells(bits, cells):
     """The C-order indices of the set bits of a lattice's ``occupied`` array, or None where it is
     not ``cells`` bits packed by ``np.packbits`` (the wrong length or type, or bits set past the end)."""
     bits = np.asarray(bits)
-    if bits.dtype != np.uint8 or bits.shape != (-(-cells // 8),):
+    if bits.dtype != np.uint8 or bits.shape != (_ceil_div(cells, 8),):
         return None
     flags = np.unpackbits(bits)
     if flags[cells:].any():
