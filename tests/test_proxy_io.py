@@ -361,5 +361,6 @@ def test_proxy_sequence_of_a_future_version_is_refused(tmp_path):
     arrays = seq._arrays()
     arrays["qnet_format_version"] = np.array(99)
     np.savez(tmp_path / "future.npz", **arrays)
-    with pytest.raises(ProxyError, match="proxy sequence of format version 99"):
+    with pytest.raises(ProxyError, match="proxy sequence of format version 99") as e:
         load_model(tmp_path / "future.npz")
+    assert "reads versions 1, 2 and 3; refit it" in str(e.value)

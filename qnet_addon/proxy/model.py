@@ -545,7 +545,7 @@ def load_model(path):
             version = int(z["qnet_format_version"][()]) if "qnet_format_version" in files else -1
             if version not in want:
                 kind = "Q-Net proxy" if marker == FORMAT_MARKER else "Q-Net proxy sequence"
-                vtext = " and ".join(str(v) for v in want)
+                vtext = ", ".join(str(v) for v in want[:-1]) + f" and {want[-1]}"
                 raise ProxyError(f"{name!r} is a {kind} of format version {version}, but this library "
                                  f"({__version__}) reads versions {vtext}; refit it with `python -m qnet_addon fit`.")
             # a sequence of version v holds proxies in the layout of proxy version v
