@@ -1158,7 +1158,9 @@ def test_a_coarse_trial_out_of_reach_stops_early_and_the_first_model_stands(monk
     vol = _volume(_smooth_blob() + _blob(32, centre=(9.0, 20.0, 11.0), sigma=1.0, amp=0.8, cut=0.02))
 
     def run():
-        return fit(vol, neurons="auto", bricks="auto", target_rmse=0.01 * float(vol.density.max()), seconds=30,
+        # (the trial may take a quarter of the budget: 15 s, where it needs about 6-7 s idle and 10-11 s
+        # with the CPU twice oversubscribed; with 30 s it missed under a loaded CI run)
+        return fit(vol, neurons="auto", bricks="auto", target_rmse=0.01 * float(vol.density.max()), seconds=60,
                    seed=0, max_floats=10000).meta["auto_search"]
 
     a = run()
