@@ -73,7 +73,7 @@ import time
 import numpy as np
 
 from ..errors import FitCancelled, FitError, QNetError, cancel_test
-from ..proxy.model import layout_words, units_dtype
+from ..proxy.model import layout_words, nets_words, units_dtype
 
 METHODS = ("vp-lm", "lm", "vp-lbfgs", "lbfgs", "adam")
 DEFAULT_METHOD = "vp-lm"
@@ -1430,10 +1430,7 @@ def _net_floats(neurons):
 
 def _nets_floats(units):
     # exactly what Proxy.n_floats counts for nets of these unit counts (0: no net), less the lattice's
-    units = [int(h) for h in units if h > 0]
-    if not units:
-        return 0
-    return int(sum(5 * h + 1 for h in units)) + layout_words(len(units), max(units))
+    return nets_words(h for h in units if h > 0)
 
 
 def _float_cap(voxels, max_floats=None):
@@ -1527,7 +1524,7 @@ def _check_fit_size(volume, neurons, bricks, max_samples, max_floats):
     if grid != (1, 1, 1):
         # non-empty bricks, counted without building them (each axis split as _Problem splits it)
         nets = _count_bricks(mask, [_edges(n, b) for n, b in zip(mask.shape, grid)])
-        floats = nets * (5 * units + 1) + layout_words(nets, units)
+        floats = nets_words([units] * nets)
         if auto_n:
             cap = _float_cap(voxels, max_floats)
             why = f"the float cap of {cap} (max_floats; default voxels / {AUTO_FLOAT_RATIO})"

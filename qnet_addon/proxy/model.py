@@ -80,6 +80,15 @@ def layout_words(nets, largest, cells=None):
     return words
 
 
+def nets_words(hidden):
+    """8-byte words a file stores for nets of these unit counts: their 5H + 1 weights each
+    (W1, b1, w2, b2) and their unit counts (:func:`layout_words`), not their boxes."""
+    hidden = [int(h) for h in hidden]
+    if not hidden:
+        return 0
+    return sum(5 * h + 1 for h in hidden) + layout_words(len(hidden), max(hidden))
+
+
 def _ceil_div(a, b):
     return -(-a // b)
 
@@ -315,13 +324,12 @@ class Proxy(_NpzWritable):
         return n
 
     def _count_floats(self) -> int:
-        weights = int(sum(5 * n.hidden + 1 for n in self.nets))
-        largest = max(n.hidden for n in self.nets)
+        nets = nets_words(n.hidden for n in self.nets)
         lat = self.lattice()
         if lat is None:
-            return weights + 8 * len(self.nets) + layout_words(len(self.nets), largest)
+            return nets + 8 * len(self.nets)
         cells = int(np.prod([len(e) - 1 for e in lat[0]]))
-        return weights + layout_words(len(self.nets), largest, cells) + int(sum(len(e) for e in lat[0])) + 2
+        return nets + layout_words(0, 0, cells) + int(sum(len(e) for e in lat[0])) + 2
 
     def check_matches(self, volume, frame=None):
         """Raise :class:`ProxyError` unless this proxy stands for ``volume`` (of ``frame``).
